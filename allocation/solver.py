@@ -1,0 +1,81 @@
+"""Allocation solver: weighted pseudo-inverse with prioritised saturation handling.
+
+Unsaturated: f = W^-1 B^T (B W^-1 B^T)^-1 tau (minimum weighted-norm solution), exact.
+Saturated: the wrench is split into priority groups (default: heave, roll, pitch, yaw first; surge and
+sway second). First the null space of B is used to centre the thrusts inside the asymmetric limits;
+then each group, in priority order, is scaled by the largest factor in [0, 1] that keeps every thruster
+inside its limits given the groups already placed. Direction within a group is kept, so a saturated
+surge/sway demand shrinks along its own direction while heave and yaw are delivered in full whenever
+they are feasible on their own.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+DOF_NAMES = ("x", "y", "z", "roll", "pitch", "yaw")
+DEFAULT_PRIORITY = (("z", "roll", "pitch", "yaw"), ("x", "y"))
+
+
+@dataclass
+class AllocationResult:
+    thrust: np.ndarray        # per-thruster force, N, inside [lower, upper]
+    achieved: np.ndarray      # B @ thrust
+    saturated: bool
+    group_scale: tuple        # factor applied to each priority group
+
+
+class Allocator:
+    def __init__(self, B: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+                 weights: np.ndarray | None = None, priority=DEFAULT_PRIORITY):
+        self.B = np.asarray(B, dtype=float)
+        n = self.B.shape[1]
+        self.lower = np.asarray(lower, dtype=float)
+        self.upper = np.asarray(upper, dtype=float)
+        if np.any(self.lower >= self.upper):
+            raise ValueError("allocation: lower limits must be below upper limits")
+        w = np.ones(n) if weights is None else np.asarray(weights, dtype=float)
+        Winv = np.diag(1.0 / w)
+        # weighted pseudo-inverse (Fossen 11.2.2): B_W^+ = W^-1 B^T (B W^-1 B^T)^-1
+        self.B_pinv = Winv @ self.B.T @ np.linalg.pinv(self.B @ Winv @ self.B.T)
+        self.null_proj = np.eye(n) - self.B_pinv @ self.B
+        centre = 0.5 * (self.lower + self.upper)
+        self.centre_offset = self.null_proj @ centre        # null-space shift towards the range centre
+        self.groups = []
+        for g in priority:
+            idx = [DOF_NAMES.index(name) for name in g]
+            mask = np.zeros(6)
+            mask[idx] = 1.0
+            self.groups.append(mask)
+        covered = np.sum(self.groups, axis=0)
+        if np.any(covered != 1.0):
+            raise ValueError("allocation: priority groups must cover each DOF exactly once")
+
+    def allocate(self, tau: np.ndarray) -> AllocationResult:
+        tau = np.asarray(tau, dtype=float)
+        f = self.B_pinv @ tau
+        if np.all(f >= self.lower) and np.all(f <= self.upper):
+            return AllocationResult(f, self.B @ f, False, tuple(1.0 for _ in self.groups))
+        f = self.centre_offset.copy()
+        f = np.clip(f, self.lower, self.upper)
+        scales = []
+        for mask in self.groups:
+            df = self.B_pinv @ (tau * mask)
+            lam = self._max_scale(f, df)
+            f = f + lam * df
+            scales.append(lam)
+        f = np.clip(f, self.lower, self.upper)   # guards rounding only
+        achieved = self.B @ f
+        return AllocationResult(f, achieved, True, tuple(scales))
+
+    def _max_scale(self, f: np.ndarray, df: np.ndarray) -> float:
+        """Largest lam in [0, 1] with lower <= f + lam df <= upper (f itself is feasible)."""
+        lam = 1.0
+        pos = df > 1e-12
+        neg = df < -1e-12
+        if np.any(pos):
+            lam = min(lam, float(np.min((self.upper[pos] - f[pos]) / df[pos])))
+        if np.any(neg):
+            lam = min(lam, float(np.min((self.lower[neg] - f[neg]) / df[neg])))
+        return max(0.0, lam)

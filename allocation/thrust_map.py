@@ -1,0 +1,20 @@
+"""Thrust <-> normalised command map: signed square (thrust ~ propeller speed^2).
+
+u in [-1, 1]; f = F_fwd u|u| for u >= 0, f = F_rev u|u| for u < 0 (asymmetric limits).
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+def thrust_to_command(f: np.ndarray, max_forward: float, max_reverse: float) -> np.ndarray:
+    f = np.asarray(f, dtype=float)
+    scale = np.where(f >= 0.0, max_forward, max_reverse)
+    u = np.sign(f) * np.sqrt(np.minimum(np.abs(f) / scale, 1.0))
+    return np.nan_to_num(u, nan=0.0, posinf=1.0, neginf=-1.0)
+
+
+def command_to_thrust(u: np.ndarray, max_forward: float, max_reverse: float) -> np.ndarray:
+    u = np.clip(np.nan_to_num(np.asarray(u, dtype=float), nan=0.0), -1.0, 1.0)
+    scale = np.where(u >= 0.0, max_forward, max_reverse)
+    return scale * u * np.abs(u)

@@ -1,0 +1,238 @@
+"""Sphere region tracking law with barrier Lyapunov functions (paper section III, corrected per ERRATA).
+
+Translational channel (x, y, z): V1 on s = ||z_a1||^2 in the shell (eps_1b, eps_1a(t)), eq. (5)-(8), (12),
+(14), (16), (24). Attitude channel: yaw only (roll and pitch are left to the restoring moments, as in the
+paper's section IV), V2 on z_2 = psi - psi_d in (-sqrt(eps_2a), sqrt(eps_2a)), eq. (9)-(11), (13), (15),
+(17), (25). Disturbances from the finite-time observer (18)-(19). Every formula here is checked in
+tests/test_blf_derivation.py (symbolic and finite-difference).
+
+Notation (ERRATA): s = ||z_a1||^2, a = eps_1a, b = eps_1b, m = (a+b)/2, D = (a-s)(s-b), W = dV1/ds.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from vehicle.dynamics import _cross
+from vehicle.kinematics import rotation, wrap_angle
+
+from .controller import Boundaries, Controller
+from .observer import SuperTwistingObserver
+
+
+@dataclass(frozen=True)
+class BlfGains:
+    """Table I defaults (the paper's gains, as published)."""
+    beta_1: float = 0.3
+    beta_2: float = 0.3
+    k1: float = 0.3
+    k2: float = 2.1
+    k3: float = 1.1
+    k4: float = 1.21
+    p1: float = 0.3
+    p2: float = 2.1
+    p3: float = 1.1
+    p4: float = 1.21
+    guard_fraction: float = 1e-3   # barrier arguments are kept this fraction of the band inside it
+
+    def validate(self):
+        for name in ("beta_1", "beta_2"):
+            if not getattr(self, name) > 0.25:
+                raise ValueError(f"{name}: Theorem 1 needs beta > 1/4")
+        for name in ("k1", "k2", "k3", "k4", "p1", "p2", "p3", "p4"):
+            if not getattr(self, name) >= 0:
+                raise ValueError(f"{name}: observer gains must be >= 0")
+        if not 0 < self.guard_fraction < 0.5:
+            raise ValueError("guard_fraction: must be in (0, 0.5)")
+
+
+# ---- V1 and its partial derivatives -------------------------------------------------------------
+
+def V1(s: float, a: float, b: float) -> float:
+    """Eq. (5)."""
+    m = 0.5 * (a + b)
+    return (s - m) ** 2 / ((a - s) * (s - b))
+
+
+def V1_s(s: float, a: float, b: float) -> float:
+    """W = dV1/ds, eq. (6) with C_a = (a-b)^2/2 (ERRATA)."""
+    m = 0.5 * (a + b)
+    D = (a - s) * (s - b)
+    return (s - m) * (a - b) ** 2 / (2.0 * D * D)
+
+
+def V1_a(s: float, a: float, b: float) -> float:
+    """dV1/da, eq. (8): -(s-b)/(a-b) W."""
+    return -(s - b) / (a - b) * V1_s(s, a, b)
+
+
+def V1_ss(s: float, a: float, b: float) -> float:
+    """dW/ds = (a-b)^2 (D + 4(s-m)^2) / (2 D^3)."""
+    m = 0.5 * (a + b)
+    D = (a - s) * (s - b)
+    return (a - b) ** 2 * (D + 4.0 * (s - m) ** 2) / (2.0 * D ** 3)
+
+
+def V1_sa(s: float, a: float, b: float) -> float:
+    """dW/da (m depends on a: dm/da = 1/2; dD/da = s - b)."""
+    m = 0.5 * (a + b)
+    D = (a - s) * (s - b)
+    return ((-0.5 * (a - b) ** 2 + 2.0 * (s - m) * (a - b)) / (2.0 * D * D)
+            - (s - m) * (a - b) ** 2 * (s - b) / D ** 3)
+
+
+def alpha1_gain(s: float, a: float, a_dot: float, b: float):
+    """c(s, a, a_dot) with alpha_1 = R^T (eta_d1_dot + c z_a1), eq. (14) corrected (ERRATA), and its
+    partials (c, dc/ds, dc/da, dc/da_dot).
+
+    c = (s-b) a_dot / (2 s (a-b))       funnel motion compensation  [printed 2 C_a -> 4 C_a]
+        - (a+b)(s-m) / (a-b)^2           = -(a+b)(s-m)/(2 C_a)
+        - W/2                            [printed +]
+    """
+    m = 0.5 * (a + b)
+    ab = a - b
+    W = V1_s(s, a, b)
+    c1 = (s - b) * a_dot / (2.0 * s * ab)
+    c2 = -(a + b) * (s - m) / (ab * ab)
+    c = c1 + c2 - 0.5 * W
+    c_s = a_dot * b / (2.0 * ab * s * s) - (a + b) / (ab * ab) - 0.5 * V1_ss(s, a, b)
+    c_a = (-(s - b) * a_dot / (2.0 * s * ab * ab)
+           - ((s - a - b) / (ab * ab) - 2.0 * (a + b) * (s - m) / ab ** 3)
+           - 0.5 * V1_sa(s, a, b))
+    c_ad = (s - b) / (2.0 * s * ab)
+    return c, c_s, c_a, c_ad
+
+
+# ---- V2 (yaw) ------------------------------------------------------------------------------------
+
+def V2(z: float, e: float) -> float:
+    """Eq. (9), one DOF."""
+    return z * z / (e - z * z)
+
+
+def V2_z2(z: float, e: float) -> float:
+    """W2 = dV2/d(z^2) = eps / (eps - z^2)^2, eq. (10)."""
+    return e / (e - z * z) ** 2
+
+
+def yaw_gain(z: float, e: float, e_dot: float):
+    """g(z, eps, eps_dot) with psi_dot* = psi_d_dot + g z, eq. (15) for yaw, and its partials
+    (g, dg/dz, dg/deps, dg/deps_dot).  g = eps_dot/(2 eps) - 1 - W2/2."""
+    q = e - z * z
+    W2 = e / (q * q)
+    g = e_dot / (2.0 * e) - 1.0 - 0.5 * W2
+    W2_z = 4.0 * e * z / q ** 3
+    W2_e = -(e + z * z) / q ** 3
+    return g, -0.5 * W2_z, -e_dot / (2.0 * e * e) - 0.5 * W2_e, 1.0 / (2.0 * e)
+
+
+class BlfController(Controller):
+    """The paper's sphere region tracking controller, with its own observer state."""
+
+    name = "blf"
+
+    def __init__(self, model, reference, boundaries: Boundaries, gains: BlfGains = BlfGains(), **kw):
+        super().__init__(model, reference, boundaries, **kw)
+        self.gains = gains
+        self.obs1 = SuperTwistingObserver(3, gains.k1, gains.k2, gains.k3, gains.k4)
+        self.obs2 = SuperTwistingObserver(3, gains.p1, gains.p2, gains.p3, gains.p4)
+        self._f_prev = None     # (M1^-1 (tau1 - n1), M2^-1 (tau2 - n2)) over the last interval
+        self._t_obs = None
+
+    def reset(self):
+        super().reset()
+        self.obs1.reset()
+        self.obs2.reset()
+        self._f_prev = None
+        self._t_obs = None
+
+    def law(self, t, eta, nu, ref):
+        g = self.gains
+        mdl = self.model
+        n = self._n = mdl.n_nominal(eta, nu)
+        n1, n2 = n[:3], n[3:]
+        # observer (18)-(19), implicit Euler to this measurement
+        if self._f_prev is None:
+            self.obs1.update(nu[:3], np.zeros(3), 0.0)
+            self.obs2.update(nu[3:], np.zeros(3), 0.0)
+        else:
+            h = t - self._t_obs
+            self.obs1.update(nu[:3], self._f_prev[0], h)
+            self.obs2.update(nu[3:], self._f_prev[1], h)
+        d1, d2 = self.obs1.d_hat, self.obs2.d_hat
+
+        v, w = nu[:3], nu[3:]
+        phi, theta, psi = eta[3], eta[4], eta[5]
+        R = rotation(phi, theta, psi)
+
+        # ---- translational channel -----------------------------------------------------------
+        z = eta[:3] - ref.p
+        a, a_dot, a_ddot = self._f1.eps(t)
+        b = self.boundaries.eps_1b
+        s_true = float(z @ z)
+        band = a - b
+        lo, hi = b + g.guard_fraction * band, a - g.guard_fraction * band
+        s = min(max(s_true, lo), hi)
+        guard = s != s_true
+        W = V1_s(s, a, b)
+        c, c_s, c_a, c_ad = alpha1_gain(s, a, a_dot, b)
+        q_vec = ref.v + c * z                       # eq. (14): alpha_1 = R^T q
+        alpha1 = R.T @ q_vec
+        z_dot = R @ v - ref.v                       # eq. (1)
+        s_dot = 2.0 * float(z @ z_dot)
+        c_dot = c_s * s_dot + c_a * a_dot + c_ad * a_ddot
+        q_dot = ref.a + c_dot * z + c * z_dot
+        alpha1_dot = -_cross(w, alpha1) + R.T @ q_dot   # d/dt R^T = -S(omega) R^T
+        z3 = v - alpha1
+        # eq. (24), corrected: M1 does not multiply the bracket
+        M1 = mdl.M1
+        tau1 = n1 - M1 @ d1 + M1 @ (alpha1_dot - g.beta_1 * z3) - 2.0 * W * (M1 @ (R.T @ z))
+
+        # ---- yaw channel -------------------------------------------------------------------
+        e, e_dot, e_ddot = self._f2.eps(t)
+        z2_true = wrap_angle(psi - ref.psi)
+        zmax = math.sqrt(e * (1.0 - g.guard_fraction))
+        z2 = min(max(z2_true, -zmax), zmax)
+        guard = guard or z2 != z2_true
+        W2 = V2_z2(z2, e)
+        gy, gy_z, gy_e, gy_ed = yaw_gain(z2, e, e_dot)
+        cph, sph = math.cos(phi), math.sin(phi)
+        cth, sth = math.cos(theta), math.sin(theta)
+        phi_dot = w[0] + (sph * w[1] + cph * w[2]) * sth / cth      # eq. (2)
+        theta_dot = cph * w[1] - sph * w[2]
+        psi_dot = (sph * w[1] + cph * w[2]) / cth
+        z2_dot = psi_dot - ref.psi_dot
+        psi_star = ref.psi_dot + gy * z2                            # eq. (15), yaw row
+        gy_dot = gy_z * z2_dot + gy_e * e_dot + gy_ed * e_ddot
+        psi_star_dot = ref.psi_ddot + gy_dot * z2 + gy * z2_dot
+        # virtual yaw-rate command: psi_dot = (s_phi q + c_phi r)/c_theta = psi_star when r = alpha_2
+        F, G = cth / cph, sph / cph
+        F_dot = (-sth * theta_dot * cph + cth * sph * phi_dot) / (cph * cph)
+        G_dot = phi_dot / (cph * cph)
+        alpha2 = F * psi_star - G * w[1]
+        z4 = w[2] - alpha2
+        # r_dot and q_dot under tau_2 = [0, 0, N] in the nominal model (4): omega_dot = M2^-1 (tau2 - n2) + d2
+        Mi = mdl.M2_inv
+        u2 = Mi @ n2
+        i23, i33 = Mi[1, 2], Mi[2, 2]
+        # alpha2_dot = A0 - G q_dot; target r_dot = alpha2_dot - beta_2 z4 - 2 W2 (c_phi/c_theta) z2, eq. (25)
+        A0 = F_dot * psi_star + F * psi_star_dot - G_dot * w[1]
+        rhs = (A0 - G * (d2[1] - u2[1]) - g.beta_2 * z4 - 2.0 * W2 * (cph / cth) * z2 + u2[2] - d2[2])
+        tau_N = rhs / (i33 + G * i23)
+
+        wrench = np.array([tau1[0], tau1[1], tau1[2], 0.0, 0.0, tau_N])
+        extra = {"V1": V1(s, a, b), "V2": V2(z2, e), "W": W, "W2": W2, "z3": z3, "z4": z4,
+                 "alpha1": alpha1, "alpha2": alpha2, "guard": float(guard), "d1_hat": d1.copy(),
+                 "d2_hat": d2.copy()}
+        return wrench, extra
+
+    def step(self, t, eta, nu):
+        out = super().step(t, eta, nu)
+        # the observer's model input over the next interval: the wrench the allocation delivers
+        n = self._n
+        tau = out.achieved
+        self._f_prev = (self.model.M1_inv @ (tau[:3] - n[:3]), self.model.M2_inv @ (tau[3:] - n[3:]))
+        self._t_obs = t
+        return out

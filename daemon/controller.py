@@ -1,0 +1,164 @@
+"""The controller API the daemon's loop calls: one object, `step(t, eta, nu) -> ControlOutput`.
+
+Each law (the sphere BLF law, comparison laws A and B) only computes the body wrench; this base class
+owns what is common: allocation to thrusters with saturation, the thrust-to-command map, the
+non-finite guard, and the boundary report (distance vs. shell, yaw error vs. funnel) every law is
+judged by. Pure math: no I/O, no clocks.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from allocation import allocator_for, thrust_to_command
+from vehicle.dynamics import Model
+from vehicle.kinematics import wrap_angle
+from vehicle.params import VehicleParams
+
+from .funnel import Funnel
+
+
+@dataclass(frozen=True)
+class Boundaries:
+    """Prescribed boundaries: shell sqrt(eps_1b) < ||z_a1|| < sqrt(eps_1a(t)), |yaw error| < sqrt(eps_2a(t))."""
+    rho_01: float = 3.0
+    rho_inf1: float = 0.5
+    lambda_1: float = 0.1
+    eps_1b: float = 0.09
+    rho_02: float = 0.5
+    rho_inf2: float = 0.1
+    lambda_2: float = 0.1
+
+    def validate(self):
+        if not self.eps_1b > 0:
+            raise ValueError("eps_1b: must be > 0")
+        if not self.rho_inf1 ** 2 > self.eps_1b:
+            raise ValueError("rho_inf1: the outer radius must stay above sqrt(eps_1b)")
+        if not self.rho_01 >= self.rho_inf1:
+            raise ValueError("rho_01: the shell must shrink (rho_01 >= rho_inf1)")
+        if not (self.rho_02 >= self.rho_inf2 > 0):
+            raise ValueError("rho_02: need rho_02 >= rho_inf2 > 0")
+        if not (self.lambda_1 >= 0 and self.lambda_2 >= 0):
+            raise ValueError("lambda_1: must be >= 0")
+
+    @property
+    def funnel_1(self) -> Funnel:
+        return Funnel(self.rho_01, self.rho_inf1, self.lambda_1)
+
+    @property
+    def funnel_2(self) -> Funnel:
+        return Funnel(self.rho_02, self.rho_inf2, self.lambda_2)
+
+
+@dataclass
+class ControlOutput:
+    t: float
+    wrench: np.ndarray          # demanded body wrench [X Y Z K M N]
+    achieved: np.ndarray        # wrench of the allocated (saturated) thrusts
+    thrust: np.ndarray          # per-thruster force, N
+    command: np.ndarray         # per-thruster normalised command in [-1, 1]
+    ref: object                 # RefSample
+    z_a1: np.ndarray            # position error, NED
+    distance: float             # ||z_a1||
+    r_inner: float              # sqrt(eps_1b)
+    r_outer: float              # sqrt(eps_1a(t))
+    yaw_error: float            # wrapped psi - psi_d
+    yaw_bound: float            # sqrt(eps_2a(t))
+    d1_hat: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    d2_hat: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    saturated: bool = False
+    boundary_breach: bool = False   # ||z_a1|| outside its shell
+    yaw_breach: bool = False        # |yaw error| outside its funnel
+    guard_active: bool = False      # a barrier argument was clamped
+    reference_jump: bool = False    # a reference velocity jump was crossed since the last tick
+    nonfinite: bool = False         # the law produced NaN/inf and neutral thrust was sent instead
+    extra: dict = field(default_factory=dict)   # law-specific scalars (V1, V2, ...)
+
+    @property
+    def margin_outer(self) -> float:
+        return self.r_outer - self.distance
+
+    @property
+    def margin_inner(self) -> float:
+        return self.distance - self.r_inner
+
+    @property
+    def yaw_margin(self) -> float:
+        return self.yaw_bound - abs(self.yaw_error)
+
+
+class Controller:
+    """Base class: subclasses implement `law(t, eta, nu, ref) -> (wrench, extra)`."""
+
+    name = "base"
+
+    def __init__(self, model: Model, reference, boundaries: Boundaries, priority=None):
+        self.model = model
+        self.reference = reference
+        self.boundaries = boundaries
+        self._f1 = boundaries.funnel_1
+        self._f2 = boundaries.funnel_2
+        th = model.p.thrusters
+        self.allocator = allocator_for(th) if priority is None else allocator_for(th, priority)
+        self._fmax, self._frev = th.max_forward_n, th.max_reverse_n
+        # wrench sanity limit: what all thrusters together could ever produce per axis, times 4
+        self.wrench_limit = 4.0 * np.abs(self.allocator.B) @ np.full(th.count, max(self._fmax, self._frev))
+        self._t_prev = None
+        self._jumps = sorted(getattr(reference, "jumps", []))
+        self.last_achieved = np.zeros(6)
+
+    @classmethod
+    def from_vehicle(cls, params: VehicleParams, reference, boundaries: Boundaries, **kw):
+        return cls(Model(params), reference, boundaries, **kw)
+
+    def reset(self):
+        self._t_prev = None
+        self.last_achieved = np.zeros(6)
+
+    def neutral(self) -> np.ndarray:
+        return np.zeros(self.model.p.thrusters.count)
+
+    def law(self, t, eta, nu, ref):
+        raise NotImplementedError
+
+    def step(self, t: float, eta: np.ndarray, nu: np.ndarray) -> ControlOutput:
+        ref = self.reference.sample(t)
+        jump = False
+        if self._t_prev is not None:
+            jump = any(self._t_prev < tj <= t for tj in self._jumps)
+        wrench, extra = self.law(t, eta, nu, ref)
+        nonfinite = not np.all(np.isfinite(wrench))
+        if nonfinite:
+            wrench = np.zeros(6)
+        wrench = np.clip(wrench, -self.wrench_limit, self.wrench_limit)
+        res = self.allocator.allocate(wrench)
+        thrust = res.thrust
+        command = thrust_to_command(thrust, self._fmax, self._frev)
+        self.last_achieved = res.achieved
+        self._t_prev = t
+        out = self.report(t, eta, ref)
+        out.wrench, out.achieved, out.thrust, out.command = wrench, res.achieved, thrust, command
+        out.saturated, out.reference_jump, out.nonfinite = res.saturated, jump, nonfinite
+        out.extra = extra
+        out.guard_active = bool(extra.get("guard", 0.0))
+        d1, d2 = extra.get("d1_hat"), extra.get("d2_hat")
+        if d1 is not None:
+            out.d1_hat, out.d2_hat = d1, d2
+        return out
+
+    def report(self, t: float, eta: np.ndarray, ref) -> ControlOutput:
+        """Where the vehicle is against its boundaries (same for every law)."""
+        z = eta[:3] - ref.p
+        dist = math.sqrt(float(z @ z))
+        r_in = math.sqrt(self.boundaries.eps_1b)
+        r_out = self._f1.rho(t)
+        yaw_err = wrap_angle(eta[5] - ref.psi)
+        yaw_bound = self._f2.rho(t)
+        z6 = np.zeros(6)
+        return ControlOutput(
+            t=t, wrench=z6, achieved=z6, thrust=self.neutral(), command=self.neutral(), ref=ref,
+            z_a1=z, distance=dist, r_inner=r_in, r_outer=r_out, yaw_error=yaw_err, yaw_bound=yaw_bound,
+            boundary_breach=not (r_in < dist < r_out), yaw_breach=not abs(yaw_err) < yaw_bound,
+        )

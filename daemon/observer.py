@@ -1,0 +1,55 @@
+"""Finite-time disturbance observer, paper eq. (18)-(19) (super-twisting form, Moreno & Osorio 2008).
+
+    v_hat_dot = M^-1 (tau - n(eta, nu)) + d_hat + k1 |v_tilde|^1/2 sign(v_tilde) + k2 v_tilde
+    d_hat_dot = k3 sign(v_tilde) + k4 v_tilde,            v_tilde = v - v_hat
+
+applied per component to the translational (k1..k4) and rotational (p1..p4) velocities. d_hat estimates
+d = M^-1 tau_d, the lumped disturbance and model error.
+
+Discretisation: implicit (backward) Euler of the set-valued sign, as Acary & Brogliato (2010) for
+super-twisting. With the prediction e* = v_k - v_hat_{k-1} - h f_{k-1} - h d_hat_{k-1}, the new error
+e = v_k - v_hat_k solves, per component,
+    (1 + h k2 + h^2 k4) e + h k1 |e|^1/2 sign(e) + h^2 k3 sigma = e*,   sigma in sign(e),
+which has one solution in closed form: e = 0 with sigma = e*/(h^2 k3) when |e*| <= h^2 k3, otherwise a
+quadratic in |e|^1/2. An explicit Euler step of sign() at 100 Hz makes d_hat flip by h k3 every tick
+around the sliding set (numerical chattering); the implicit step settles on it exactly.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+
+class SuperTwistingObserver:
+    def __init__(self, n: int, k1: float, k2: float, k3: float, k4: float):
+        self.n = n
+        self.k = (float(k1), float(k2), float(k3), float(k4))
+        self.reset()
+
+    def reset(self, v0: np.ndarray | None = None):
+        self.v_hat = None if v0 is None else np.array(v0, dtype=float)
+        self.d_hat = np.zeros(self.n)
+        self.v_tilde = np.zeros(self.n)
+
+    def update(self, v: np.ndarray, f_prev: np.ndarray, h: float) -> np.ndarray:
+        """One implicit-Euler step to the new measurement v, with f_prev = M^-1 (tau - n) over the last
+        interval of length h. Returns d_hat."""
+        v = np.asarray(v, dtype=float)
+        if self.v_hat is None or h <= 0.0:
+            self.v_hat = v.copy()
+            return self.d_hat
+        k1, k2, k3, k4 = self.k
+        e_star = v - self.v_hat - h * (f_prev + self.d_hat)
+        A = 1.0 + h * k2 + h * h * k4
+        B = h * k1
+        c0 = h * h * k3
+        mag = np.abs(e_star)
+        inside = mag <= c0
+        c = np.maximum(mag - c0, 0.0)
+        # A y^2 + B y - c = 0, y = |e|^1/2 >= 0
+        y = 2.0 * c / (B + np.sqrt(B * B + 4.0 * A * c)) if B > 0 else np.sqrt(c / A)
+        e = np.where(inside, 0.0, np.sign(e_star) * y * y)
+        sigma = np.where(inside, e_star / c0 if c0 > 0 else 0.0, np.sign(e_star))
+        self.d_hat = self.d_hat + h * (k3 * sigma + k4 * e)
+        self.v_hat = v - e
+        self.v_tilde = e
+        return self.d_hat

@@ -1,0 +1,80 @@
+"""`rt-sitl`: the SITL plant and its runs.
+
+    rt-sitl run --scenario paper|PATH --controller blf|a|b --seed N --out DIR [--duration S] [--plot]
+    rt-sitl plot DIR
+    rt-sitl compare --scenario paper|PATH --seeds N --out DIR [--duration S]
+    rt-sitl serve ...      (the plant as its own process, MAVLink/CAN)
+    rt-sitl demo --out DIR (rtd + rt-sitl serve as separate processes)
+    rt-sitl bench
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+from pathlib import Path
+
+from vehicle.params import ConfigError
+
+
+def _add_run(sub):
+    p = sub.add_parser("run", help="closed loop in-process (same controller object as the daemon)")
+    p.add_argument("--scenario", default="paper", help="'paper' or a scenario TOML file")
+    p.add_argument("--controller", default="blf", choices=("blf", "a", "b"))
+    p.add_argument("--seed", type=int, default=None, help="overrides the scenario's seed")
+    p.add_argument("--duration", type=float, default=None, help="seconds; overrides the scenario")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--plot", action="store_true", help="also write the figures (needs matplotlib)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=cmd_run)
+
+
+def cmd_run(args) -> int:
+    from .run import run_closed_loop, write_run
+    from .scenario import load_scenario
+
+    sc = load_scenario(args.scenario).with_overrides(seed=args.seed, duration_s=args.duration)
+    rec, summary = run_closed_loop(sc, args.controller, progress=not args.quiet)
+    write_run(args.out, rec, summary)
+    if args.plot:
+        from .plot import plot_run
+        plot_run(args.out)
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from .plot import plot_run
+    for path in plot_run(args.dir):
+        print(path)
+    return 0
+
+
+def main(argv=None) -> int:
+    logging.basicConfig(level=logging.INFO, stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    ap = argparse.ArgumentParser(prog="rt-sitl", description=__doc__.splitlines()[0])
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    _add_run(sub)
+    p = sub.add_parser("plot", help="figures (paper Figs. 3-5) of a run directory")
+    p.add_argument("dir", type=Path)
+    p.set_defaults(func=cmd_plot)
+    for name, module in (("compare", "compare"), ("serve", "serve"), ("demo", "demo"), ("bench", "bench")):
+        try:
+            mod = __import__(f"sitl.{module}", fromlist=["add_parser"])
+        except ImportError:
+            continue
+        mod.add_parser(sub)
+    args = ap.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as e:
+        print(f"rt-sitl: configuration error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,122 @@
+"""Ocean current and external disturbances of the SITL plant (paper section IV; Fossen 2011 ch. 8).
+
+Both are sampled on a fixed time grid from their own seeded generators, so a seed reproduces a run bit
+for bit whatever the controller does.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class CurrentSpec:
+    enabled: bool = True
+    frame: str = "body"            # "body" (the paper's choice) or "ned" (Fossen's)
+    mean_speed: float = 0.504      # m/s
+    std_speed: float = 0.084       # stationary standard deviation, m/s
+    time_constant_s: float = 20.0  # 1/mu of the Gauss-Markov process
+    min_speed: float = 0.0
+    max_speed: float = 1.2
+    alpha_mean: float = 0.0        # angle of attack, rad
+    alpha_std: float = 0.05
+    beta_mean: float = 0.0         # sideslip angle, rad
+    beta_std: float = 0.05
+    angle_time_constant_s: float = 30.0
+
+    def validate(self):
+        if self.frame not in ("body", "ned"):
+            raise ValueError("frame: must be 'body' or 'ned'")
+        for k in ("std_speed", "alpha_std", "beta_std"):
+            if getattr(self, k) < 0:
+                raise ValueError(f"{k}: must be >= 0")
+        for k in ("time_constant_s", "angle_time_constant_s"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"{k}: must be > 0")
+        if not self.min_speed <= self.mean_speed <= self.max_speed:
+            raise ValueError("mean_speed: must lie in [min_speed, max_speed]")
+
+
+class GaussMarkov:
+    """x_dot = -mu x + w (Fossen 8.1.3), exactly discretised: x+ = e^{-mu h} x + std sqrt(1-e^{-2 mu h}) N(0,1).
+    Starts from its stationary distribution, so the mean and standard deviation hold from t = 0."""
+
+    def __init__(self, mean: float, std: float, tau: float, rng: np.random.Generator):
+        self.mean, self.std, self.mu, self.rng = mean, std, 1.0 / tau, rng
+        self.x = std * rng.standard_normal()
+
+    def step(self, h: float) -> float:
+        phi = math.exp(-self.mu * h)
+        self.x = phi * self.x + self.std * math.sqrt(1.0 - phi * phi) * self.rng.standard_normal()
+        return self.mean + self.x
+
+    @property
+    def value(self) -> float:
+        return self.mean + self.x
+
+
+class Current:
+    """Irrotational current of speed V_c and direction (alpha_c, beta_c):
+    v_c = V_c [cos a cos b, sin b, sin a cos b] in the body or NED frame (paper section IV)."""
+
+    def __init__(self, spec: CurrentSpec, rng: np.random.Generator):
+        self.spec = spec
+        self.speed = GaussMarkov(spec.mean_speed, spec.std_speed, spec.time_constant_s, rng)
+        self.alpha = GaussMarkov(spec.alpha_mean, spec.alpha_std, spec.angle_time_constant_s, rng)
+        self.beta = GaussMarkov(spec.beta_mean, spec.beta_std, spec.angle_time_constant_s, rng)
+        self.vector = self._vector()
+
+    def _vector(self) -> np.ndarray:
+        if not self.spec.enabled:
+            return np.zeros(3)
+        V = min(max(self.speed.value, self.spec.min_speed), self.spec.max_speed)
+        a, b = self.alpha.value, self.beta.value
+        return V * np.array([math.cos(a) * math.cos(b), math.sin(b), math.sin(a) * math.cos(b)])
+
+    def step(self, h: float) -> None:
+        self.speed.step(h)
+        self.alpha.step(h)
+        self.beta.step(h)
+        self.vector = self._vector()
+
+
+@dataclass(frozen=True)
+class DisturbanceSpec:
+    """tau_ed,i = rand_amplitude_i * rand + sin_amplitude_i * sin(omega_i t + phase_i), body frame, rows
+    X Y Z K M N. Defaults: the paper's tau_ed1 = [2 rand + 4 sin 0.3t, 2 rand + 8 sin 0.2t,
+    2 rand + 6 sin 0.1t] N and tau_ed2 = 2 rand + 8 cos 0.3t N m (yaw)."""
+    enabled: bool = True
+    sample_period_s: float = 0.01
+    rand_amplitude: tuple[float, ...] = (2.0, 2.0, 2.0, 0.0, 0.0, 2.0)
+    sin_amplitude: tuple[float, ...] = (4.0, 8.0, 6.0, 0.0, 0.0, 8.0)
+    omega: tuple[float, ...] = (0.3, 0.2, 0.1, 0.0, 0.0, 0.3)
+    phase: tuple[float, ...] = (0.0, 0.0, 0.0, 0.0, 0.0, math.pi / 2)
+
+    def validate(self):
+        for k in ("rand_amplitude", "sin_amplitude", "omega", "phase"):
+            if len(getattr(self, k)) != 6:
+                raise ValueError(f"{k}: needs 6 values (X Y Z K M N)")
+        if not self.sample_period_s > 0:
+            raise ValueError("sample_period_s: must be > 0")
+
+
+class Disturbance:
+    def __init__(self, spec: DisturbanceSpec, rng: np.random.Generator):
+        self.spec = spec
+        self.rng = rng
+        self.ra = np.array(spec.rand_amplitude)
+        self.sa = np.array(spec.sin_amplitude)
+        self.om = np.array(spec.omega)
+        self.ph = np.array(spec.phase)
+        self.rand_part = self.ra * rng.random(6)
+
+    def resample(self) -> None:
+        """Draw the 'rand' part (uniform [0, 1)), held for one sample period."""
+        self.rand_part = self.ra * self.rng.random(6)
+
+    def force(self, t: float) -> np.ndarray:
+        if not self.spec.enabled:
+            return np.zeros(6)
+        return self.rand_part + self.sa * np.sin(self.om * t + self.ph)
