@@ -55,7 +55,7 @@ class Allocator:
     def allocate(self, tau: np.ndarray) -> AllocationResult:
         tau = np.asarray(tau, dtype=float)
         f = self.B_pinv @ tau
-        if np.all(f >= self.lower) and np.all(f <= self.upper):
+        if (f >= self.lower).all() and (f <= self.upper).all():
             return AllocationResult(f, self.B @ f, False, tuple(1.0 for _ in self.groups))
         f = self.centre_offset.copy()
         f = np.clip(f, self.lower, self.upper)
@@ -71,11 +71,7 @@ class Allocator:
 
     def _max_scale(self, f: np.ndarray, df: np.ndarray) -> float:
         """Largest lam in [0, 1] with lower <= f + lam df <= upper (f itself is feasible)."""
-        lam = 1.0
-        pos = df > 1e-12
-        neg = df < -1e-12
-        if np.any(pos):
-            lam = min(lam, float(np.min((self.upper[pos] - f[pos]) / df[pos])))
-        if np.any(neg):
-            lam = min(lam, float(np.min((self.lower[neg] - f[neg]) / df[neg])))
-        return max(0.0, lam)
+        room = np.where(df > 0.0, self.upper - f, self.lower - f)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ratio = np.where(np.abs(df) > 1e-12, room / df, np.inf)
+        return min(1.0, max(0.0, float(ratio.min())))

@@ -10,11 +10,12 @@ import numpy as np
 def thrust_to_command(f: np.ndarray, max_forward: float, max_reverse: float) -> np.ndarray:
     f = np.asarray(f, dtype=float)
     scale = np.where(f >= 0.0, max_forward, max_reverse)
-    u = np.sign(f) * np.sqrt(np.minimum(np.abs(f) / scale, 1.0))
-    return np.nan_to_num(u, nan=0.0, posinf=1.0, neginf=-1.0)
+    u = np.sign(f) * np.sqrt(np.minimum(np.abs(f) / scale, 1.0))   # inf -> +-1
+    return np.where(np.isnan(u), 0.0, u)
 
 
 def command_to_thrust(u: np.ndarray, max_forward: float, max_reverse: float) -> np.ndarray:
-    u = np.clip(np.nan_to_num(np.asarray(u, dtype=float), nan=0.0), -1.0, 1.0)
+    u = np.asarray(u, dtype=float)
+    u = np.clip(np.where(np.isfinite(u), u, 0.0), -1.0, 1.0)
     scale = np.where(u >= 0.0, max_forward, max_reverse)
     return scale * u * np.abs(u)

@@ -376,6 +376,9 @@ class DroneCanOutput:
         adapter, ``sleep_after_open``) never stalls the control loop.
     send_timeout_s:
         Timeout handed to ``bus.send``.
+    max_frames_per_poll, max_poll_s:
+        Bounds of one ``poll()`` call (frames decoded, wall time spent
+        reading pending input); what is left is read by the next call.
     clock:
         Monotonic clock used when ``now_s`` is not passed and for reopen
         pacing (default ``time.monotonic``). ``now_s`` given to ``poll`` /
@@ -400,6 +403,7 @@ class DroneCanOutput:
         background_reopen: bool = True,
         send_timeout_s: float = 0.01,
         max_frames_per_poll: int = 1000,
+        max_poll_s: float = 0.01,
         clock: Callable[[], float] = time.monotonic,
     ):
         _check_ids(node_id, priority)
@@ -414,6 +418,8 @@ class DroneCanOutput:
         self.background_reopen = bool(background_reopen)
         self.send_timeout_s = send_timeout_s
         self.max_frames_per_poll = int(max_frames_per_poll)
+        self.max_poll_s = float(max_poll_s)
+        self.max_poll_iterations = 100000
         self._clock = clock
 
         self.esc_indices: Optional[list[int]] = None
@@ -627,14 +633,29 @@ class DroneCanOutput:
         now = self._clock() if now_s is None else float(now_s)
         n = 0
         failed = False
-        while n < self.max_frames_per_poll:
+        bus = self._bus
+        # Serial-line buses (python-can slcan): recv(0) blocks for the port's
+        # read timeout (1 ms by default) when nothing is there, and consumes
+        # only what one read returns (a single byte through pyserial's
+        # socket:// handler), returning None for a partial line or a non-frame
+        # line such as a transmit ack. So for them: only call recv while input
+        # is pending, and keep calling it (within a time budget) while it is.
+        serial_line = getattr(bus, "serialPortOrig", None) is not None
+        deadline = time.perf_counter() + self.max_poll_s
+        for _ in range(self.max_poll_iterations):
+            if n >= self.max_frames_per_poll:
+                break
+            if serial_line and (not _rx_pending(bus) or time.perf_counter() > deadline):
+                break
             try:
-                msg = self._bus.recv(timeout=0)
+                msg = bus.recv(timeout=0)
             except Exception as exc:  # can.CanError, OSError, serial errors
                 self._on_bus_error(exc, "recv")
                 failed = True
                 break
             if msg is None:
+                if serial_line:
+                    continue
                 break
             n += 1
             t = self._rx.feed(msg)
@@ -752,6 +773,18 @@ class DroneCanOutput:
 
     def __exit__(self, *exc):
         self.close()
+
+
+def _rx_pending(bus) -> bool:
+    """True if a serial-line bus (python-can slcan) has unread input bytes."""
+    port = getattr(bus, "serialPortOrig", None)
+    if port is None:
+        return False
+    try:
+        q = getattr(bus, "_queue", None)
+        return bool(port.in_waiting) or bool(q is not None and q.qsize())
+    except Exception:
+        return True  # let recv() raise and report the real error
 
 
 def _shutdown_bus(bus) -> None:

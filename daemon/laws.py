@@ -1,7 +1,7 @@
 """Controller factory: one place that maps a name (`blf`, `a`, `b`) and its config table to an object."""
 from __future__ import annotations
 
-from vehicle.dynamics import Model
+from vehicle.dynamics import FastModel
 from vehicle.params import ConfigError, VehicleParams
 
 from .config_util import dataclass_from_table
@@ -14,7 +14,7 @@ def make_controller(kind: str, params: VehicleParams, reference, boundaries: Bou
                     tables: dict | None = None, where: str = "controller"):
     """tables: {"blf": {...}, "a": {...}, "b": {...}} gain overrides (TOML tables)."""
     tables = tables or {}
-    model = Model(params)
+    model = FastModel(params)
     if kind == "blf":
         from .blf import BlfController, BlfGains
         gains = dataclass_from_table(BlfGains, tables.get("blf"), f"{where}.blf")

@@ -16,6 +16,8 @@ around the sliding set (numerical chattering); the implicit step settles on it e
 """
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -38,18 +40,25 @@ class SuperTwistingObserver:
             self.v_hat = v.copy()
             return self.d_hat
         k1, k2, k3, k4 = self.k
-        e_star = v - self.v_hat - h * (f_prev + self.d_hat)
+        e_star = (v - self.v_hat - h * (f_prev + self.d_hat)).tolist()
         A = 1.0 + h * k2 + h * h * k4
         B = h * k1
         c0 = h * h * k3
-        mag = np.abs(e_star)
-        inside = mag <= c0
-        c = np.maximum(mag - c0, 0.0)
-        # A y^2 + B y - c = 0, y = |e|^1/2 >= 0
-        y = 2.0 * c / (B + np.sqrt(B * B + 4.0 * A * c)) if B > 0 else np.sqrt(c / A)
-        e = np.where(inside, 0.0, np.sign(e_star) * y * y)
-        sigma = np.where(inside, e_star / c0 if c0 > 0 else 0.0, np.sign(e_star))
-        self.d_hat = self.d_hat + h * (k3 * sigma + k4 * e)
-        self.v_hat = v - e
-        self.v_tilde = e
+        e = [0.0] * self.n
+        sigma = [0.0] * self.n
+        for i, es in enumerate(e_star):
+            mag = abs(es)
+            if mag <= c0:                       # on the sliding set: e = 0, sigma = e*/(h^2 k3)
+                sigma[i] = es / c0 if c0 > 0 else 0.0
+                continue
+            c = mag - c0
+            # A y^2 + B y - c = 0 with y = |e|^1/2 >= 0 (rationalised root, no cancellation)
+            y = 2.0 * c / (B + math.sqrt(B * B + 4.0 * A * c)) if B > 0 else math.sqrt(c / A)
+            sg = 1.0 if es > 0 else -1.0
+            e[i] = sg * y * y
+            sigma[i] = sg
+        e_arr = np.array(e)
+        self.d_hat = self.d_hat + h * (k3 * np.array(sigma) + k4 * e_arr)
+        self.v_hat = v - e_arr
+        self.v_tilde = e_arr
         return self.d_hat

@@ -43,13 +43,27 @@ class GaussMarkov:
     """x_dot = -mu x + w (Fossen 8.1.3), exactly discretised: x+ = e^{-mu h} x + std sqrt(1-e^{-2 mu h}) N(0,1).
     Starts from its stationary distribution, so the mean and standard deviation hold from t = 0."""
 
+    _BATCH = 4096
+
     def __init__(self, mean: float, std: float, tau: float, rng: np.random.Generator):
         self.mean, self.std, self.mu, self.rng = mean, std, 1.0 / tau, rng
-        self.x = std * rng.standard_normal()
+        self._noise, self._i = [], 0
+        self.x = std * self._normal()
+        self._h = None
+
+    def _normal(self) -> float:
+        # drawn in batches from the process's own generator: same sequence, less per-call overhead
+        if self._i >= len(self._noise):
+            self._noise, self._i = self.rng.standard_normal(self._BATCH).tolist(), 0
+        self._i += 1
+        return self._noise[self._i - 1]
 
     def step(self, h: float) -> float:
-        phi = math.exp(-self.mu * h)
-        self.x = phi * self.x + self.std * math.sqrt(1.0 - phi * phi) * self.rng.standard_normal()
+        if h != self._h:
+            self._h = h
+            self._phi = math.exp(-self.mu * h)
+            self._gain = self.std * math.sqrt(1.0 - self._phi * self._phi)
+        self.x = self._phi * self.x + self._gain * self._normal()
         return self.mean + self.x
 
     @property
@@ -68,12 +82,12 @@ class Current:
         self.beta = GaussMarkov(spec.beta_mean, spec.beta_std, spec.angle_time_constant_s, rng)
         self.vector = self._vector()
 
-    def _vector(self) -> np.ndarray:
+    def _vector(self) -> tuple:
         if not self.spec.enabled:
-            return np.zeros(3)
+            return (0.0, 0.0, 0.0)
         V = min(max(self.speed.value, self.spec.min_speed), self.spec.max_speed)
         a, b = self.alpha.value, self.beta.value
-        return V * np.array([math.cos(a) * math.cos(b), math.sin(b), math.sin(a) * math.cos(b)])
+        return (V * math.cos(a) * math.cos(b), V * math.sin(b), V * math.sin(a) * math.cos(b))
 
     def step(self, h: float) -> None:
         self.speed.step(h)
@@ -110,13 +124,22 @@ class Disturbance:
         self.sa = np.array(spec.sin_amplitude)
         self.om = np.array(spec.omega)
         self.ph = np.array(spec.phase)
-        self.rand_part = self.ra * rng.random(6)
+        self._sa, self._om, self._ph = self.sa.tolist(), self.om.tolist(), self.ph.tolist()
+        self.resample()
 
     def resample(self) -> None:
         """Draw the 'rand' part (uniform [0, 1)), held for one sample period."""
         self.rand_part = self.ra * self.rng.random(6)
+        self._rp = self.rand_part.tolist()
 
     def force(self, t: float) -> np.ndarray:
         if not self.spec.enabled:
             return np.zeros(6)
         return self.rand_part + self.sa * np.sin(self.om * t + self.ph)
+
+    def force_list(self, t: float) -> list:
+        """force(t) as a list of floats (the plant's RK4 stages)."""
+        if not self.spec.enabled:
+            return [0.0] * 6
+        rp, sa, om, ph = self._rp, self._sa, self._om, self._ph
+        return [rp[i] + sa[i] * math.sin(om[i] * t + ph[i]) for i in range(6)]

@@ -20,8 +20,10 @@ DLC), each line ended by ``\\r``; ``V`` and ``N`` for version / serial number.
 It splits our output on ``\\r`` (OK) and ``\\a`` (BELL, error) and parses
 lines starting with a frame letter; everything else it ignores. We answer
 like a Lawicel CAN232: ``\\r`` for OK, ``\\a`` for error, ``z\\r`` / ``Z\\r``
-after a standard / extended frame was transmitted (``tx_ack=False`` answers
-plain ``\\r`` like CANable firmware), ``Vhhss\\r``, ``Nxxxx\\r``, ``Fxx\\r``.
+after a standard / extended frame was transmitted, ``Vhhss\\r``,
+``Nxxxx\\r``, ``Fxx\\r``. ``tx_ack="cr"`` acknowledges transmitted frames
+with a plain ``\\r``, ``tx_ack="none"`` not at all (adapter firmwares differ here); python-can
+ignores these acks either way.
 
 One client at a time; a later client waits in the listen backlog until the
 current one disconnects. Client disconnects (or :meth:`disconnect_client`,
@@ -143,7 +145,7 @@ class SlcanServer:
         host: str = "127.0.0.1",
         port: int = 0,
         *,
-        tx_ack: bool = True,
+        tx_ack: str = "lawicel",
         version: str = "1013",
         serial_number: str = "SITL",
         rx_queue_max: int = 10000,
@@ -152,6 +154,8 @@ class SlcanServer:
     ):
         self.host = host
         self._req_port = int(port)
+        if tx_ack not in ("lawicel", "cr", "none"):
+            raise ValueError("tx_ack must be 'lawicel', 'cr' or 'none'")
         self.tx_ack = tx_ack
         self.version = version
         self.serial_number = serial_number
@@ -400,9 +404,9 @@ class SlcanServer:
             except queue.Full:
                 self.rx_overflow += 1
                 self._overrun = True
-            if not self.tx_ack:
-                return _OK
-            return b"Z\r" if msg.is_extended_id else b"z\r"
+            if self.tx_ack == "lawicel":
+                return b"Z\r" if msg.is_extended_id else b"z\r"
+            return _OK if self.tx_ack == "cr" else b""
         if c == "O" and len(line) == 1:
             self.is_open, self.listen_only = True, False
             return _OK
