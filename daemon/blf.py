@@ -36,6 +36,10 @@ class BlfGains:
     p3: float = 1.1
     p4: float = 1.21
     guard_fraction: float = 1e-3   # barrier arguments are kept this fraction of the band inside it
+    # Not in the paper: feed the observer the wrench the thrusters actually deliver through their
+    # first-order lag (time constant from the vehicle file) instead of the commanded wrench, so the
+    # lag is not mistaken for a disturbance. false = the observer as published.
+    observer_thruster_lag: bool = True
 
     def validate(self):
         for name in ("beta_1", "beta_2"):
@@ -140,9 +144,11 @@ class BlfController(Controller):
         self.obs2 = SuperTwistingObserver(3, gains.p1, gains.p2, gains.p3, gains.p4)
         self._f_prev = None     # (M1^-1 (tau1 - n1), M2^-1 (tau2 - n2)) over the last interval
         self._t_obs = None
+        self._f_est = self.neutral()    # modelled thruster forces (observer_thruster_lag)
 
     def reset(self):
         super().reset()
+        self._f_est = self.neutral()
         self.obs1.reset()
         self.obs2.reset()
         self._f_prev = None
@@ -233,6 +239,16 @@ class BlfController(Controller):
         # the observer's model input over the next interval: the wrench the allocation delivers
         n = self._n
         tau = out.achieved
+        if self.gains.observer_thruster_lag:
+            # mean thrust over the coming interval of a first-order lag driven by the new command:
+            # f(s) = f_c + (f_0 - f_c) e^{-s/T}, mean over h = f_c + (f_0 - f_c) T/h (1 - e^{-h/T})
+            h = self.period
+            T = self.model.p.thrusters.time_constant_s
+            e = math.exp(-h / T)
+            f_c = out.thrust
+            f_mean = f_c + (self._f_est - f_c) * (T / h) * (1.0 - e)
+            self._f_est = f_c + (self._f_est - f_c) * e
+            tau = self.allocator.B @ f_mean
         self._f_prev = (self.model.M1_inv @ (tau[:3] - n[:3]), self.model.M2_inv @ (tau[3:] - n[3:]))
         self._t_obs = t
         return out

@@ -94,8 +94,10 @@ class Controller:
 
     name = "base"
 
-    def __init__(self, model: Model, reference, boundaries: Boundaries, priority=None):
+    def __init__(self, model: Model, reference, boundaries: Boundaries, priority=None,
+                 period: float = 0.01):
         self.model = model
+        self.period = float(period)     # nominal control period, s (the loop's rate)
         self.reference = reference
         self.boundaries = boundaries
         self._f1 = boundaries.funnel_1

@@ -11,20 +11,21 @@ CONTROLLERS = ("blf", "a", "b")
 
 
 def make_controller(kind: str, params: VehicleParams, reference, boundaries: Boundaries,
-                    tables: dict | None = None, where: str = "controller"):
-    """tables: {"blf": {...}, "a": {...}, "b": {...}} gain overrides (TOML tables)."""
+                    tables: dict | None = None, where: str = "controller", period: float = 0.01):
+    """tables: {"blf": {...}, "a": {...}, "b": {...}} gain overrides (TOML tables); period: the
+    nominal control period in seconds."""
     tables = tables or {}
     model = FastModel(params)
     if kind == "blf":
         from .blf import BlfController, BlfGains
         gains = dataclass_from_table(BlfGains, tables.get("blf"), f"{where}.blf")
-        return BlfController(model, reference, boundaries, gains)
+        return BlfController(model, reference, boundaries, gains, period=period)
     if kind == "a":
         from .comparison_a import ComparisonA, ComparisonAGains
         gains = dataclass_from_table(ComparisonAGains, tables.get("a"), f"{where}.a")
-        return ComparisonA(model, reference, boundaries, gains)
+        return ComparisonA(model, reference, boundaries, gains, period=period)
     if kind == "b":
         from .comparison_b import ComparisonB, ComparisonBGains
         gains = dataclass_from_table(ComparisonBGains, tables.get("b"), f"{where}.b")
-        return ComparisonB(model, reference, boundaries, gains)
+        return ComparisonB(model, reference, boundaries, gains, period=period)
     raise ConfigError(f"{where}.type: expected one of {', '.join(CONTROLLERS)}, got {kind!r}")

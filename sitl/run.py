@@ -21,7 +21,8 @@ log = logging.getLogger("sitl.run")
 def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = False):
     """Returns (Log, summary dict). The controller gets the nominal vehicle file; the plant the
     seeded, perturbed one."""
-    ctrl = make_controller(controller, sc.vehicle, sc.reference(), sc.boundaries, sc.controller_tables)
+    ctrl = make_controller(controller, sc.vehicle, sc.reference(), sc.boundaries, sc.controller_tables,
+                           period=sc.dt)
     plant = sc.make_plant()
     dt = sc.dt
     n = int(round(sc.duration_s / dt))
