@@ -232,6 +232,7 @@ class BlfController(Controller):
         extra = {"V1": V1(s, a, b), "V2": V2(z2, e), "W": W, "W2": W2, "z3": z3, "z4": z4,
                  "alpha1": alpha1, "alpha2": alpha2, "guard": float(guard), "d1_hat": d1.copy(),
                  "d2_hat": d2.copy()}
+        self._last_extra = extra
         return wrench, extra
 
     def step(self, t, eta, nu):

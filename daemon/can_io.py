@@ -494,17 +494,22 @@ class DroneCanOutput:
         self.link_ok = False
         self.link_reason = reason
 
-    def _drop_bus(self) -> None:
+    def _drop_bus(self, background: bool = False) -> None:
         bus, self._bus = self._bus, None
         if bus is None:
             return
-        _shutdown_bus(bus)
+        if background:
+            # a dead bus can take a while to shut down (pyserial's socket://
+            # close() sleeps 0.3 s): do not stall the control loop for it
+            threading.Thread(target=_shutdown_bus, args=(bus,), name="can-drop", daemon=True).start()
+        else:
+            _shutdown_bus(bus)
 
     def _on_bus_error(self, exc: BaseException, where: str) -> None:
         self.bus_errors += 1
         self._link_down(f"{where}: {type(exc).__name__}: {exc}")
         if self._owns_bus:
-            self._drop_bus()
+            self._drop_bus(background=True)
 
     def _reopen_worker(self) -> None:
         try:
@@ -788,15 +793,25 @@ def _rx_pending(bus) -> bool:
 
 
 def _shutdown_bus(bus) -> None:
+    """Shut a bus down, ignoring errors, leaking no file descriptor."""
+    port = getattr(bus, "serialPortOrig", None)
     try:
         bus.shutdown()
     except Exception:
         pass
+    if port is None:
+        return
     # python-can's slcan shutdown() writes "C" before closing the port and
-    # skips the close when that write fails (peer gone): close it ourselves
-    port = getattr(bus, "serialPortOrig", None)
-    if port is not None:
+    # skips the close when that write fails (peer gone); and pyserial's
+    # socket:// close() skips closing its socket when shutdown() of a dead
+    # connection raises. Close both ourselves.
+    sock = getattr(port, "_socket", None)
+    if sock is not None:
         try:
-            port.close()
+            sock.close()
         except Exception:
             pass
+    try:
+        port.close()
+    except Exception:
+        pass

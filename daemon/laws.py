@@ -10,22 +10,39 @@ from .controller import Boundaries
 CONTROLLERS = ("blf", "a", "b")
 
 
+def gains_for(kind: str, table: dict | None, where: str):
+    """The gains dataclass of a law, filled from its table (ConfigError names the key)."""
+    if kind == "blf":
+        from .blf import BlfGains as G
+    elif kind == "a":
+        from .comparison_a import ComparisonAGains as G
+    elif kind == "b":
+        from .comparison_b import ComparisonBGains as G
+    else:
+        raise ConfigError(f"{where}: unknown controller {kind!r} (known: {', '.join(CONTROLLERS)})")
+    return dataclass_from_table(G, table, where)
+
+
+def validate_tables(tables: dict, where: str = "controller") -> None:
+    for kind, table in tables.items():
+        gains_for(kind, table, f"{where}.{kind}")
+
+
 def make_controller(kind: str, params: VehicleParams, reference, boundaries: Boundaries,
                     tables: dict | None = None, where: str = "controller", period: float = 0.01):
     """tables: {"blf": {...}, "a": {...}, "b": {...}} gain overrides (TOML tables); period: the
     nominal control period in seconds."""
     tables = tables or {}
     model = FastModel(params)
+    if kind in CONTROLLERS:
+        gains = gains_for(kind, tables.get(kind), f"{where}.{kind}")
     if kind == "blf":
-        from .blf import BlfController, BlfGains
-        gains = dataclass_from_table(BlfGains, tables.get("blf"), f"{where}.blf")
+        from .blf import BlfController
         return BlfController(model, reference, boundaries, gains, period=period)
     if kind == "a":
-        from .comparison_a import ComparisonA, ComparisonAGains
-        gains = dataclass_from_table(ComparisonAGains, tables.get("a"), f"{where}.a")
+        from .comparison_a import ComparisonA
         return ComparisonA(model, reference, boundaries, gains, period=period)
     if kind == "b":
-        from .comparison_b import ComparisonB, ComparisonBGains
-        gains = dataclass_from_table(ComparisonBGains, tables.get("b"), f"{where}.b")
+        from .comparison_b import ComparisonB
         return ComparisonB(model, reference, boundaries, gains, period=period)
     raise ConfigError(f"{where}.type: expected one of {', '.join(CONTROLLERS)}, got {kind!r}")

@@ -21,6 +21,7 @@ from matplotlib.backends.backend_agg import FigureCanvasAgg
 from matplotlib.figure import Figure
 from matplotlib.lines import Line2D
 from matplotlib.patches import Patch
+from matplotlib.ticker import FixedLocator, FormatStrFormatter, NullFormatter
 from matplotlib.transforms import blended_transform_factory
 
 from daemon.record import load_log
@@ -125,7 +126,7 @@ def _mark_jumps(ax, log: dict) -> bool:
     return len(tj) > 0
 
 
-def _mark_breaches(ax, t: np.ndarray, y: np.ndarray, outside: np.ndarray) -> tuple[int, float]:
+def _mark_breaches(ax, t: np.ndarray, y: np.ndarray, outside: np.ndarray, rug: bool = True) -> tuple[int, float]:
     """Shade each breach episode (at least 0.4 % of the time axis wide, so a single tick shows), draw the
     curve red where outside and put a rug along the top edge. Returns (episodes, seconds outside)."""
     runs = _runs(outside)
@@ -141,8 +142,9 @@ def _mark_breaches(ax, t: np.ndarray, y: np.ndarray, outside: np.ndarray) -> tup
             c = 0.5 * (a + b)
             a, b = c - wmin / 2, c + wmin / 2
         ax.axvspan(a, b, color=C_BREACH, alpha=0.18, lw=0, zorder=0)
-        ax.plot([a, b], [0.985, 0.985], color=C_BREACH, lw=3, transform=trans, clip_on=False,
-                solid_capstyle="butt", zorder=5)
+        if rug:
+            ax.plot([a, b], [0.985, 0.985], color=C_BREACH, lw=3, transform=trans, clip_on=False,
+                    solid_capstyle="butt", zorder=5)
     yr = np.where(outside, y, np.nan)
     ax.plot(t, yr, color=C_BREACH, lw=1.6, zorder=4)
     single = ~np.isfinite(np.roll(yr, 1)) & ~np.isfinite(np.roll(yr, -1)) & np.isfinite(yr)
@@ -166,6 +168,14 @@ def _inset(ax, bounds=(0.42, 0.42, 0.56, 0.5)):
     for s in ins.spines.values():
         s.set_edgecolor("0.4")
     return ins
+
+
+def _legend_kw(with_inset: bool) -> dict:
+    # The initial transient lives in the first ~12 % of the time axis, the inset on the right: the
+    # legend goes in between.
+    anchor = (0.13, 1.0) if with_inset else (0.99, 1.0)
+    return dict(loc="upper left" if with_inset else "upper right", bbox_to_anchor=anchor, fontsize=7.5,
+                framealpha=0.9)
 
 
 def _draw_shell(ax, log: dict, inset: bool = True, legend: bool = True, mid: bool = True) -> dict:
@@ -193,7 +203,7 @@ def _draw_shell(ax, log: dict, inset: bool = True, legend: bool = True, mid: boo
     if win is not None and np.any(win):
         ins = _inset(ax)
         body(ins, zoom=True)
-        _mark_breaches(ins, t, d, outside)
+        _mark_breaches(ins, t, d, outside, rug=False)
         lo = min(np.nanmin(ri[win]), np.nanmin(d[win]))
         hi = max(np.nanmax(ro[win]), np.nanmax(d[win]))
         pad = 0.12 * (hi - lo + 1e-9)
@@ -212,7 +222,7 @@ def _draw_shell(ax, log: dict, inset: bool = True, legend: bool = True, mid: boo
         if len(_jump_times(log)):
             handles.append(Line2D([], [], color=C_JUMP, ls=":", label="reference velocity jump"))
         handles.append(Patch(color=C_BREACH, alpha=0.5, label=f"outside shell: {t_out:.2f} s, {n_ep} episode(s)"))
-        ax.legend(handles=handles, loc="upper left", fontsize=7.5, framealpha=0.9)
+        ax.legend(handles=handles, **_legend_kw(win is not None))
     return {"episodes": n_ep, "outside_s": t_out}
 
 
@@ -238,7 +248,7 @@ def _draw_yaw(ax, log: dict, inset: bool = True, legend: bool = True) -> dict:
     if win is not None and np.any(win):
         ins = _inset(ax)
         body(ins)
-        _mark_breaches(ins, t, ye, outside)
+        _mark_breaches(ins, t, ye, outside, rug=False)
         hi = max(np.nanmax(yb[win]), np.nanmax(ye[win]))
         ins.set_xlim(t[win][0], t[-1])
         ins.set_ylim(0, hi * 1.15)
@@ -251,7 +261,7 @@ def _draw_yaw(ax, log: dict, inset: bool = True, legend: bool = True) -> dict:
         if len(_jump_times(log)):
             handles.append(Line2D([], [], color=C_JUMP, ls=":", label="reference velocity jump"))
         handles.append(Patch(color=C_BREACH, alpha=0.5, label=f"outside funnel: {t_out:.2f} s, {n_ep} episode(s)"))
-        ax.legend(handles=handles, loc="upper left", fontsize=7.5, framealpha=0.9)
+        ax.legend(handles=handles, **_legend_kw(win is not None))
     return {"episodes": n_ep, "outside_s": t_out}
 
 
@@ -264,15 +274,15 @@ def _fig3(log: dict, summary: dict, path: Path) -> Path:
     fig.suptitle(_title(summary, "Fig. 3 trajectory"), fontsize=11)
     # (a) 3-D. Plotted as (east, north, depth) with the depth axis inverted: a right-handed picture of
     # the NED frame, seen from above-south-west, with depth growing downwards.
-    ax = fig.add_subplot(1, 2, 1, projection="3d")
+    ax = fig.add_axes((0.0, 0.08, 0.5, 0.82), projection="3d")
     ax.plot(ry, rx, rz, color=C_REF, ls="--", lw=1.2, label="reference")
     ax.plot(y, x, z, color=C_VEH, lw=1.2, label="vehicle")
     ax.scatter([y[0]], [x[0]], [z[0]], color=C_VEH, marker="o", s=25, label="vehicle start")
     ax.scatter([ry[0]], [rx[0]], [rz[0]], color=C_REF, marker="s", s=25, label="reference start")
     ax.scatter([y[-1]], [x[-1]], [z[-1]], color=C_VEH, marker="x", s=30, label="vehicle end")
-    ax.set_xlabel("y east [m]")
-    ax.set_ylabel("x north [m]")
-    ax.set_zlabel("z down (depth) [m]")
+    ax.set_xlabel("y east [m]", labelpad=6)
+    ax.set_ylabel("x north [m]", labelpad=6)
+    ax.set_zlabel("z down: depth [m]", labelpad=10)
     zall = np.concatenate((z, rz))
     zlo, zhi = float(np.min(zall)), float(np.max(zall))
     if zhi - zlo < 0.5:
@@ -284,9 +294,9 @@ def _fig3(log: dict, summary: dict, path: Path) -> Path:
     ax.set_box_aspect((ex, nx, max(zhi - zlo, 0.35 * max(ex, nx))))
     ax.view_init(elev=25, azim=-60)
     ax.set_title("(a) 3-D trajectory (depth axis down, exaggerated)", fontsize=10)
-    ax.legend(loc="upper left", fontsize=7.5)
+    ax.legend(loc="upper left", fontsize=7.5, bbox_to_anchor=(0.0, 0.95))
     # (b) XY, as a map: north up, east right.
-    bx = fig.add_subplot(1, 2, 2)
+    bx = fig.add_axes((0.6, 0.12, 0.38, 0.76))
     bx.plot(ry, rx, color=C_REF, ls="--", lw=1.2, label="reference")
     bx.plot(y, x, color=C_VEH, lw=1.2, label="vehicle")
     bx.plot(y[0], x[0], "o", color=C_VEH, ms=5, label="vehicle start")
@@ -306,8 +316,7 @@ def _fig3(log: dict, summary: dict, path: Path) -> Path:
     bx.legend(loc="best", fontsize=7.5)
     bx.text(0.99, 0.01, "grey arrows: reference heading", transform=bx.transAxes, ha="right", va="bottom",
             fontsize=7, color="0.35")
-    fig.text(0.5, 0.015, FRAME_NOTE, ha="center", fontsize=8, color="0.25")
-    fig.subplots_adjust(left=0.02, right=0.98, top=0.9, bottom=0.1, wspace=0.12)
+    fig.text(0.5, 0.012, FRAME_NOTE, ha="center", fontsize=8, color="0.25")
     return _save(fig, path)
 
 
@@ -393,50 +402,55 @@ def _fig5(log: dict, summary: dict, path: Path) -> Path:
     if spread is not None:
         names = f"T{vert[0]}-T{vert[-1]}"
         if spread <= 1e-6:
-            notes.append(f"{names} are equal (max spread {spread:.1e} N): with zero roll/pitch moment demand "
-                         f"all vertical thrusters get the same command, so only T{vert[0]} is shown.")
+            notes.append(f"{names} are identical in this run: with zero roll/pitch moment demand all "
+                         f"vertical thrusters\nget the same command, so only T{vert[0]} is shown (as in the paper).")
         else:
-            notes.append(f"{names} differ in this run (max spread {spread:.2f} N); all are drawn in the "
-                         f"T{vert[0]} panel. They are equal when the roll/pitch moments are zero.")
+            notes.append(f"{names} differ in this run (max spread {spread:.2f} N), all drawn in the "
+                         f"T{vert[0]} panel;\nthey are equal when the roll/pitch moment demand is zero.")
     if lims:
-        notes.append(f"red dashed: thrust limits +{lims[0]:.0f} / -{lims[1]:.0f} N.")
+        notes.append(f"Red dashed: thrust limits +{lims[0]:.0f} / -{lims[1]:.0f} N.")
     sat = float(np.mean(_flag(log, "saturated"))) if len(t) else 0.0
-    notes.append(f"saturated {100 * sat:.1f} % of ticks; purple dotted: reference velocity jumps.")
-    right.text(0.5, 0.01, "\n".join(notes), ha="center", va="bottom", fontsize=7.5, color="0.25", wrap=True)
+    notes.append(f"Saturated {100 * sat:.1f} % of ticks. Purple dotted: reference velocity jumps.")
+    right.text(0.02, 0.01, "\n".join(notes), ha="left", va="bottom", fontsize=7.5, color="0.25")
     right.subplots_adjust(left=0.14, right=0.97, top=0.9, bottom=0.16, hspace=0.15)
     return _save(fig, path)
 
 
 def _funnel(log: dict, summary: dict, path: Path) -> Path:
-    """The README figure: both funnels, annotated in place, no insets."""
+    """The README figure: both funnels, linear axes, labelled in place, no insets."""
     t = log["t"]
+    d, ri, ro = log["dist"], log["r_inner"], log["r_outer"]
+    yb = log["yaw_bound"]
     fig = _new_figure(10, 6.5)
     fig.suptitle(_title(summary, "Sphere region tracking"), fontsize=11.5)
     a1 = fig.add_subplot(2, 1, 1)
     a2 = fig.add_subplot(2, 1, 2, sharex=a1)
     r1 = _draw_shell(a1, log, inset=False, legend=False, mid=False)
     r2 = _draw_yaw(a2, log, inset=False, legend=False)
-    for a in (a1, a2):
-        a.set_yscale("log")
-    d, ri, ro = log["dist"], log["r_inner"], log["r_outer"]
-    a1.set_ylim(0.7 * min(np.nanmin(ri), np.nanmin(d)), 1.5 * max(np.nanmax(ro), np.nanmax(d)))
-    ye = np.abs(_wrap(log["yaw_err"]))
-    yb = log["yaw_bound"]
-    pos = ye[ye > 0]
-    floor = max(float(np.nanpercentile(pos, 1)) if pos.size else 1e-4, 1e-5)
-    a2.set_ylim(0.5 * min(floor, np.nanmin(yb)), 2.0 * max(np.nanmax(yb), np.nanmax(ye)))
-    a1.set_ylabel("distance to reference [m]")
+    a1.set_yscale("log")
+    lo = 0.68 * min(np.nanmin(ri), np.nanmin(d))
+    hi = 1.35 * max(np.nanmax(ro), np.nanmax(d))
+    a1.set_ylim(lo, hi)
+    ticks = [v for v in (0.1, 0.2, 0.3, 0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0) if lo <= v <= hi]
+    a1.yaxis.set_major_locator(FixedLocator(ticks))
+    a1.yaxis.set_major_formatter(FormatStrFormatter("%g"))
+    a1.yaxis.set_minor_formatter(NullFormatter())
+    a1.set_ylabel("distance to reference [m]\n(log scale)")
     a2.set_ylabel("|yaw error| [rad]")
     a2.set_xlabel("t [s]")
-    # in-place labels
-    k = int(0.62 * (len(t) - 1))
-    kw = dict(fontsize=8.5, va="bottom")
-    a1.text(t[k], ro[k] * 1.06, f"outer radius {L_OUTER} (shrinks)", color=C_SHELL, **kw)
-    a1.text(t[k], ri[k] * 0.86, f"inner radius {L_INNER}", color=C_SHELL, fontsize=8.5, va="top")
-    a1.text(t[int(0.02 * len(t))], ri[0] * 0.86, "", fontsize=1)
-    a2.text(t[k], yb[k] * 1.12, f"yaw bound {L_YB} (shrinks)", color=C_SHELL, **kw)
-    a1.set_title(f"position: vehicle distance {L_DIST} must stay inside the green shell  "
-                 f"(outside: {r1['outside_s']:.2f} s)", fontsize=9.5)
+    k = int(0.55 * (len(t) - 1))
+    a1.annotate(f"outer radius {L_OUTER}: shrinks from {ro[0]:.2g} m to {ro[-1]:.2g} m", (t[k], ro[k]),
+                xytext=(0, 4), textcoords="offset points", color=C_SHELL, fontsize=9, ha="center")
+    a1.annotate(f"inner radius {L_INNER} = {ri[-1]:.2g} m", (t[k], ri[k]), xytext=(0, -6),
+                textcoords="offset points", color=C_SHELL, fontsize=9, ha="center", va="top")
+    a1.annotate(f"vehicle distance {L_DIST}", (t[int(0.06 * (len(t) - 1))], d[int(0.06 * (len(t) - 1))]),
+                xytext=(40, 25), textcoords="offset points", color=C_VEH, fontsize=9,
+                arrowprops=dict(arrowstyle="->", color=C_VEH, lw=0.8))
+    a2.annotate(f"yaw bound {L_YB}: shrinks from {yb[0]:.2g} to {yb[-1]:.2g} rad", (t[k], yb[k]),
+                xytext=(0, 8), textcoords="offset points", color=C_SHELL, fontsize=9, ha="center")
+    a2.set_ylim(0, max(np.nanmax(yb), np.nanmax(np.abs(_wrap(log["yaw_err"])))) * 1.12)
+    a1.set_title(f"position: the distance must stay inside the green shell  (outside: {r1['outside_s']:.2f} s)",
+                 fontsize=9.5)
     a2.set_title(f"yaw: {L_YAW} must stay inside the green funnel  (outside: {r2['outside_s']:.2f} s)",
                  fontsize=9.5)
     handles = [Line2D([], [], color=C_VEH, lw=1.2, label="vehicle"),
@@ -444,10 +458,8 @@ def _funnel(log: dict, summary: dict, path: Path) -> Path:
                Line2D([], [], color=C_JUMP, ls=":", label="reference velocity jump"),
                Patch(color=C_BREACH, alpha=0.5, label="outside (breach)")]
     a1.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.9, ncols=2)
-    for a in (a1, a2):
-        a.grid(alpha=0.3, which="both")
-    fig.text(0.5, 0.012, "Log scale. The shell sqrt(eps_1b) < ||z_a1|| < sqrt(eps_1a(t)) is the barrier "
-             "Lyapunov function's domain; the funnels are prescribed, not tuned to the run.",
+    fig.text(0.5, 0.012, "Shell: sqrt(eps_1b) < ||z_a1|| < sqrt(eps_1a(t)), the domain of the barrier "
+             "Lyapunov function V1; both bounds are prescribed by the task, not fitted to the run.",
              ha="center", fontsize=8, color="0.3")
     fig.subplots_adjust(left=0.08, right=0.98, top=0.9, bottom=0.1, hspace=0.32)
     return _save(fig, path)
@@ -497,19 +509,20 @@ def _boundaries_compare(ctrls: dict, path: Path) -> Path:
     n = len(ctrls)
     fig = _new_figure(max(4.6 * n, 6.5), 7)
     axes = fig.subplots(2, n, squeeze=False, sharex="col", sharey="row")
-    scen, seeds = set(), []
+    scen, seeds, tops = set(), [], [[], []]
     for j, (key, seeds_dirs) in enumerate(ctrls.items()):
         seed, sd = seeds_dirs[0]
         log, summary = _load_run(sd)
+        tops[0].append(max(np.nanmax(log["r_outer"]), np.nanmax(log["dist"])))
+        tops[1].append(max(np.nanmax(log["yaw_bound"]), np.nanmax(np.abs(_wrap(log["yaw_err"])))))
         scen.add(str(summary.get("scenario", "?")))
         seeds.append(seed)
         r1 = _draw_shell(axes[0, j], log, legend=False)
         r2 = _draw_yaw(axes[1, j], log, legend=False)
         fig_no = PAPER_FIG.get(key)
-        axes[0, j].set_title(f"{_controller_label(key)}" + (f"  (paper {fig_no})" if fig_no else "")
+        axes[0, j].set_title(f"{_controller_label(key)}" + (f", cf. {fig_no}" if fig_no else "")
                              + f", seed {seed}", fontsize=10)
         for a, r, what in ((axes[0, j], r1, "shell"), (axes[1, j], r2, "funnel")):
-            a.text(0.98, 0.96 if a is axes[1, j] else 0.96, "", transform=a.transAxes)
             a.text(0.02, 0.03, f"outside {what}: {r['outside_s']:.2f} s ({r['episodes']} ep.)",
                    transform=a.transAxes, fontsize=8, va="bottom",
                    color=C_BREACH if r["outside_s"] > 0 else "0.2",
@@ -518,7 +531,9 @@ def _boundaries_compare(ctrls: dict, path: Path) -> Path:
         if j:
             axes[0, j].set_ylabel("")
             axes[1, j].set_ylabel("")
-    # shared y limits must fit every column (sharey): recompute from all columns' data
+    # rows share y: the limits must fit every column
+    axes[0, 0].set_ylim(0, 1.08 * max(tops[0]))
+    axes[1, 0].set_ylim(0, 1.08 * max(tops[1]))
     handles = [Line2D([], [], color=C_VEH, lw=1.2, label=f"{L_DIST} / {L_YAW}"),
                Line2D([], [], color=C_SHELL, ls="--", label=f"outer bound {L_OUTER} / {L_YB}"),
                Line2D([], [], color=C_SHELL, ls="-.", label=f"inner bound {L_INNER}"),
@@ -537,6 +552,14 @@ def _boundaries_compare(ctrls: dict, path: Path) -> Path:
 _METRICS = (("dbcd_outside_s", "time outside the shell [s]"),
             ("yaw_outside_s", "time outside the yaw funnel [s]"),
             ("thrust_tv_n_per_s", "thrust total variation [N/s]\n(mean over ticks of sum |df|/dt)"))
+
+
+def _fmt(v: float) -> str:
+    if not np.isfinite(v):
+        return "n/a"
+    if v == 0:
+        return "0"
+    return f"{v:.0f}" if abs(v) >= 100 else f"{v:.1f}" if abs(v) >= 1 else f"{v:.2g}"
 
 
 def _metrics_compare(ctrls: dict, path: Path) -> Path:
@@ -558,7 +581,7 @@ def _metrics_compare(ctrls: dict, path: Path) -> Path:
             if v.size > 1:
                 jitter = np.linspace(-0.15, 0.15, v.size)
                 a.plot(xs[i] + jitter, v, "o", color="0.15", ms=3, zorder=3)
-            txt = "n/a" if not np.isfinite(means[i]) else (f"{means[i]:.3g}" if means[i] else "0")
+            txt = _fmt(means[i])
             a.annotate(txt, (xs[i], np.nan_to_num(means[i])), xytext=(0, 3), textcoords="offset points",
                        ha="center", fontsize=8.5)
         a.set_xticks(xs, [_controller_label(k) for k in keys], fontsize=8.5, rotation=0)

@@ -11,6 +11,7 @@ import numpy as np
 
 from daemon.config_util import dataclass_from_table
 from daemon.controller import Boundaries
+from daemon.laws import CONTROLLERS, validate_tables
 from daemon.reference import paper_eta_to_ned, reference_from_table
 from vehicle.kinematics import nu_from_eta_dot
 from vehicle.params import ConfigError, VehicleParams, load_vehicle, perturb
@@ -156,8 +157,9 @@ def scenario_from_dict(d: dict, source: str = "scenario") -> Scenario:
     if not isinstance(ctrl, dict):
         raise ConfigError("controller: expected a table")
     for k in ctrl:
-        if k not in ("blf", "a", "b"):
-            raise ConfigError(f"controller.{k}: unknown key (known: a, b, blf)")
+        if k not in CONTROLLERS:
+            raise ConfigError(f"controller.{k}: unknown key (known: {', '.join(CONTROLLERS)})")
+    validate_tables(ctrl, "controller")
     seed = d.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError("seed: expected an integer >= 0")

@@ -431,8 +431,20 @@ def test_slcan_server_rejects_garbage_lines(server):
         assert cmd(b"T1ABCDEF02CCDD") == b"Z\r"
         for junk in (b"tXYZ1AA", b"t1239", b"t1232AA", b"T2ABCDEF000", b"\xff\xfe", b"Q", b"S8x"):
             assert cmd(junk) == b"\a", junk
-        s.sendall(b"x" * 1000)  # overlong line without terminator
-        assert cmd(b"F").endswith(b"\r")
+        s.sendall(b"x" * 1000 + b"\r")  # overlong line: one or more BELLs
+        s.settimeout(0.2)
+        junk_reply = b""
+        try:
+            for _ in range(100):
+                chunk = s.recv(64)
+                if not chunk:
+                    break
+                junk_reply += chunk
+        except socket.timeout:
+            pass
+        s.settimeout(2.0)
+        assert junk_reply and set(junk_reply) == {7}
+        assert cmd(b"F") == b"F00\r"
         assert cmd(b"C") == b"\r"
     assert server.bad_lines >= 7
     m1, m2 = server.recv(1.0), server.recv(1.0)
@@ -614,6 +626,35 @@ def test_passed_in_bus_errors_are_counted():
     bus.fail = False
     assert out.send_commands([0.1, 0.2, 0.3])
     assert out.link_ok
+
+
+def test_round_trip_over_python_can_virtual_bus():
+    """Same path as socketcan (recv(0) returns None when idle), in-process."""
+    channel = f"rt-test-{os.getpid()}"
+    esc_bus = can.Bus(interface="virtual", channel=channel)
+    out = DroneCanOutput({"interface": "virtual", "channel": channel}, node_id=OUR_NODE, priority=8,
+                         esc_indices=[2, 0, 1])
+    try:
+        assert out.link_ok
+        escs = EmulatedEscs(3, node_id=[61, 62, 63], esc_indices=[2, 0, 1], accept_from={OUR_NODE})
+        u = np.array([0.9, -0.1, math.nan])
+        assert out.send_commands(u)
+        assert escs.wait_for_command(esc_bus.recv, 0, timeout_s=2.0)
+        np.testing.assert_allclose(escs.latest_commands()[0], np.array(expected_cmd(u)) / CMD_SCALE)
+        frames = []
+        for k in range(3):  # 3 ESC periods at 20 Hz
+            frames += escs.status_frames(5.0 + k * 0.05)
+        for m in frames:
+            esc_bus.send(m)
+        assert wait_until(lambda: out.status_rx >= 9, 3.0, step=lambda: out.poll(now_s=5.1))
+        rep = out.status_report(now_s=5.1)
+        assert [r["flag"] for r in rep] == ["ok"] * 3
+        assert [r["source_node_id"] for r in rep] == [61, 62, 63]
+        assert [r["esc_index"] for r in rep] == [2, 0, 1]
+        assert rep[0]["rpm"] == round(3000 * 0.9)
+    finally:
+        out.close()
+        esc_bus.shutdown()
 
 
 # ---------------------------------------------------------------- socketcan vcan (where available)
