@@ -199,7 +199,7 @@ class Link:
             tid = m.get_type()
             if tid == "BAD_DATA":
                 self._count(_classify(m))
-            elif tid == "UNKNOWN" or m.get_msgId() < 0:
+            elif m.get_msgId() < 0:          # MAVLink_unknown: valid frame, id not in common.xml
                 self._count("unknown_msg")
             else:
                 out.append(m)
@@ -221,7 +221,7 @@ class Link:
                 except BlockingIOError:
                     break
                 except OSError:
-                    self.tx_errors += 0
+                    self._count("socket_error")
                     break
                 if not data:
                     break

@@ -161,7 +161,7 @@ def _steady_window(t: np.ndarray) -> np.ndarray | None:
     return t >= t[0] + 0.25 * (t[-1] - t[0])
 
 
-def _inset(ax, bounds=(0.42, 0.42, 0.56, 0.5)):
+def _inset(ax, bounds=(0.49, 0.36, 0.495, 0.56)):
     ins = ax.inset_axes(bounds)
     ins.tick_params(labelsize=7)
     ins.set_facecolor("white")

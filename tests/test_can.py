@@ -642,11 +642,12 @@ def test_round_trip_over_python_can_virtual_bus():
         assert escs.wait_for_command(esc_bus.recv, 0, timeout_s=2.0)
         np.testing.assert_allclose(escs.latest_commands()[0], np.array(expected_cmd(u)) / CMD_SCALE)
         frames = []
-        for k in range(3):  # 3 ESC periods at 20 Hz
+        for k in range(7):  # 0.3 s at 20 Hz per ESC (staggered): >= 5 each
             frames += escs.status_frames(5.0 + k * 0.05)
         for m in frames:
             esc_bus.send(m)
-        assert wait_until(lambda: out.status_rx >= 9, 3.0, step=lambda: out.poll(now_s=5.1))
+        assert escs.status_sent >= 15
+        assert wait_until(lambda: out.status_rx >= escs.status_sent, 3.0, step=lambda: out.poll(now_s=5.1))
         rep = out.status_report(now_s=5.1)
         assert [r["flag"] for r in rep] == ["ok"] * 3
         assert [r["source_node_id"] for r in rep] == [61, 62, 63]

@@ -1,0 +1,269 @@
+"""rtd configuration: one TOML file, validated completely at start.
+
+Every error is a `ConfigError` whose message starts with the dotted key (``loop.rate_hz: must be > 0``);
+`daemon.main` prints it and exits with status 2. See docs/daemon.md for the reference of every key and
+daemon/config/sitl.toml, daemon/config/field-example.toml for complete examples.
+"""
+from __future__ import annotations
+
+import dataclasses
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from vehicle.params import ConfigError, VehicleParams, load_vehicle
+
+from .config_util import dataclass_from_table
+from .controller import Boundaries
+from .mavlink_io import parse_url
+from .reference import reference_from_table
+
+OUTPUTS = ("mavlink", "can", "both")
+CLOCKS = ("wall", "lockstep")
+TOP_KEYS = ("vehicle", "output", "links", "loop", "safety", "arming", "telemetry", "log", "controller",
+            "boundaries", "reference", "can")
+
+
+@dataclass(frozen=True)
+class LinksConfig:
+    vehicle: str = "udpout:127.0.0.1:14560"     # odometry in, thruster commands out
+    gcs: str = ""                               # telemetry + arm/disarm; "" = none
+    baud: int = 115200                          # serial links without ",BAUD"
+    source_system: int = 1
+    source_component: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
+    odometry_system: int = 0                    # accept ODOMETRY only from this system id; 0 = any
+    client_timeout_s: float = 10.0              # udpin peers silent for longer are dropped
+
+    def validate(self):
+        for key in ("vehicle", "gcs"):
+            url = getattr(self, key)
+            if key == "gcs" and url == "":
+                continue
+            try:
+                parse_url(url, self.baud)
+            except ValueError as e:
+                raise ValueError(f"{key}: {e}") from None
+        if self.gcs and self.gcs == self.vehicle:
+            raise ValueError("gcs: must differ from links.vehicle")
+        if not 1 <= self.source_system <= 255:
+            raise ValueError("source_system: must be in 1..255")
+        if not 1 <= self.source_component <= 255:
+            raise ValueError("source_component: must be in 1..255")
+        if not 0 <= self.odometry_system <= 255:
+            raise ValueError("odometry_system: must be in 0..255")
+        if not self.baud > 0:
+            raise ValueError("baud: must be > 0")
+        if not self.client_timeout_s >= 0:
+            raise ValueError("client_timeout_s: must be >= 0")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    rate_hz: float = 100.0
+    clock: str = "wall"                         # "wall" | "lockstep"
+
+    def validate(self):
+        if not (math.isfinite(self.rate_hz) and 1.0 <= self.rate_hz <= 2000.0):
+            raise ValueError("rate_hz: must be in [1, 2000]")
+        if self.clock not in CLOCKS:
+            raise ValueError(f"clock: expected one of {', '.join(CLOCKS)}, got {self.clock!r}")
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    freshness_timeout_s: float = 0.2            # odometry older than this -> fail-safe
+    recovery_s: float = 1.0                     # healthy this long (and armed) -> control resumes
+    max_speed_m_s: float = 3.0                  # |(u, v, w)| above -> insane
+    max_rate_rad_s: float = 3.0                 # |(p, q, r)| above -> insane
+    max_position_m: float = 10000.0             # |(x, y, z)| above -> insane
+    quaternion_tolerance: float = 0.01          # | |q| - 1 | above -> insane
+    frame_ids: tuple[int, ...] = (1, 20)        # MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD
+    child_frame_ids: tuple[int, ...] = (12,)    # MAV_FRAME_BODY_FRD
+
+    def validate(self):
+        for k in ("freshness_timeout_s", "max_speed_m_s", "max_rate_rad_s", "max_position_m",
+                  "quaternion_tolerance"):
+            v = getattr(self, k)
+            if not (math.isfinite(v) and v > 0):
+                raise ValueError(f"{k}: must be a finite number > 0")
+        if not (math.isfinite(self.recovery_s) and self.recovery_s >= 0):
+            raise ValueError("recovery_s: must be >= 0")
+        if not self.frame_ids:
+            raise ValueError("frame_ids: must not be empty")
+        if not self.child_frame_ids:
+            raise ValueError("child_frame_ids: must not be empty")
+        for k in ("frame_ids", "child_frame_ids"):
+            if any(not 0 <= f <= 255 for f in getattr(self, k)):
+                raise ValueError(f"{k}: MAV_FRAME values are 0..255")
+
+
+@dataclass(frozen=True)
+class ArmingConfig:
+    auto_arm: bool = False                      # arm once, by itself, when odometry is healthy (SITL)
+    arm_healthy_s: float = 1.0                  # odometry healthy this long before an arm is accepted
+    failsafe_disarms: bool = False              # a fail-safe also disarms: recovery needs a new arm
+
+    def validate(self):
+        if not (math.isfinite(self.arm_healthy_s) and self.arm_healthy_s >= 0):
+            raise ValueError("arm_healthy_s: must be >= 0")
+
+
+@dataclass(frozen=True)
+class TelemetryConfig:
+    rate_hz: float = 10.0                       # DEBUG_FLOAT_ARRAY, NAMED_VALUE_FLOAT, ACTUATOR_OUTPUT_STATUS
+    heartbeat_hz: float = 1.0
+    named_value_float: bool = True              # also the core values as NAMED_VALUE_FLOAT
+    on_vehicle_link: bool = False               # also send telemetry on the vehicle link (autopilot routing)
+
+    def validate(self):
+        if not (math.isfinite(self.rate_hz) and 0 < self.rate_hz <= 100):
+            raise ValueError("rate_hz: must be in (0, 100]")
+        if not (math.isfinite(self.heartbeat_hz) and 0 < self.heartbeat_hz <= 10):
+            raise ValueError("heartbeat_hz: must be in (0, 10]")
+
+
+@dataclass(frozen=True)
+class LogConfig:
+    path: str = ""                              # per-tick log (daemon.record schema, .npz); "" = off
+    segment_rows: int = 0                       # > 0: write path-NNNN.npz every this many rows
+    format: str = "kv"                          # event lines: "kv" (key=value) | "json"
+    level: str = "info"                         # debug | info | warning | error
+
+    def validate(self):
+        if self.format not in ("kv", "json"):
+            raise ValueError(f"format: expected 'kv' or 'json', got {self.format!r}")
+        if self.level not in ("debug", "info", "warning", "error"):
+            raise ValueError(f"level: expected debug, info, warning or error, got {self.level!r}")
+        if self.segment_rows < 0:
+            raise ValueError("segment_rows: must be >= 0")
+        if self.path and not self.path.endswith(".npz"):
+            raise ValueError("path: must end in .npz")
+
+
+@dataclass
+class DaemonConfig:
+    vehicle_file: str
+    vehicle: VehicleParams
+    output: str
+    links: LinksConfig
+    loop: LoopConfig
+    safety: SafetyConfig
+    arming: ArmingConfig
+    telemetry: TelemetryConfig
+    log: LogConfig
+    controller_type: str
+    controller_tables: dict
+    boundaries: Boundaries
+    reference_table: dict
+    can: dict = field(default_factory=dict)     # raw [can] table, validated by the CAN output factory
+    source: str = ""
+
+    @property
+    def period_s(self) -> float:
+        return 1.0 / self.loop.rate_hz
+
+    @property
+    def lockstep(self) -> bool:
+        return self.loop.clock == "lockstep"
+
+    def reference(self):
+        return reference_from_table(self.reference_table, "reference")
+
+    def make_controller(self):
+        from .laws import make_controller
+        try:
+            return make_controller(self.controller_type, self.vehicle, self.reference(), self.boundaries,
+                                   self.controller_tables, "controller")
+        except ImportError as e:
+            raise ConfigError(f"controller.type: law {self.controller_type!r} is not available ({e})") from None
+
+
+def _table(d: dict, key: str) -> dict:
+    v = d.get(key, {})
+    if not isinstance(v, dict):
+        raise ConfigError(f"{key}: expected a table")
+    return v
+
+
+def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = None) -> DaemonConfig:
+    if not isinstance(d, dict):
+        raise ConfigError("config: expected a table")
+    for k in d:
+        if k not in TOP_KEYS:
+            raise ConfigError(f"{k}: unknown key (known: {', '.join(sorted(TOP_KEYS))})")
+    vfile = d.get("vehicle", "odin")
+    if not isinstance(vfile, str):
+        raise ConfigError("vehicle: expected a vehicle file path or 'odin'")
+    if vfile != "odin" and base_dir is not None and not Path(vfile).is_absolute():
+        vfile = str((base_dir / vfile))
+    try:
+        vehicle = load_vehicle(vfile)
+    except ConfigError as e:
+        raise ConfigError(f"vehicle: {e}") from None
+    output = d.get("output", "mavlink")
+    if output not in OUTPUTS:
+        raise ConfigError(f"output: expected one of {', '.join(OUTPUTS)}, got {output!r}")
+    ctrl = _table(d, "controller")
+    kind = ctrl.get("type", "blf")
+    from .laws import CONTROLLERS
+    if kind not in CONTROLLERS:
+        raise ConfigError(f"controller.type: expected one of {', '.join(CONTROLLERS)}, got {kind!r}")
+    tables = {}
+    for k, v in ctrl.items():
+        if k == "type":
+            continue
+        if k not in CONTROLLERS:
+            raise ConfigError(f"controller.{k}: unknown key (known: type, {', '.join(CONTROLLERS)})")
+        if not isinstance(v, dict):
+            raise ConfigError(f"controller.{k}: expected a table of gains")
+        tables[k] = v
+    if "reference" not in d:
+        raise ConfigError("reference: missing table (same keys as a scenario's [reference])")
+    ref_table = d["reference"]
+    reference_from_table(ref_table, "reference")      # validates, names the key
+    links = dataclass_from_table(LinksConfig, _table(d, "links"), "links")
+    loop = dataclass_from_table(LoopConfig, _table(d, "loop"), "loop")
+    cfg = DaemonConfig(
+        vehicle_file=vfile, vehicle=vehicle, output=output,
+        links=links,
+        loop=loop,
+        safety=dataclass_from_table(SafetyConfig, _table(d, "safety"), "safety"),
+        arming=dataclass_from_table(ArmingConfig, _table(d, "arming"), "arming"),
+        telemetry=dataclass_from_table(TelemetryConfig, _table(d, "telemetry"), "telemetry"),
+        log=dataclass_from_table(LogConfig, _table(d, "log"), "log"),
+        controller_type=kind, controller_tables=tables,
+        boundaries=dataclass_from_table(Boundaries, _table(d, "boundaries"), "boundaries"),
+        reference_table=ref_table,
+        can=_table(d, "can"),
+        source=source,
+    )
+    if cfg.safety.freshness_timeout_s < cfg.period_s:
+        raise ConfigError("safety.freshness_timeout_s: must be at least one control period (1/loop.rate_hz)")
+    if output == "mavlink" and cfg.can:
+        raise ConfigError("can: a [can] table needs output = \"can\" or \"both\"")
+    if cfg.vehicle.thrusters.count > 16:
+        raise ConfigError("vehicle: HIL_ACTUATOR_CONTROLS carries at most 16 thruster commands")
+    cfg.make_controller()     # gains validated now (errors name controller.<type>.<key>)
+    return cfg
+
+
+def load_config(path: str | Path) -> DaemonConfig:
+    p = Path(path)
+    try:
+        text = p.read_text()
+    except OSError as e:
+        raise ConfigError(f"config {p}: {e.strerror or e}") from None
+    try:
+        d = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise ConfigError(f"config {p}: not valid TOML: {e}") from None
+    return config_from_dict(d, str(p), p.parent)
+
+
+def as_dict(cfg: DaemonConfig) -> dict:
+    """The effective configuration as plain data (for the start-up log line)."""
+    out = {"vehicle": cfg.vehicle_file, "output": cfg.output, "controller": cfg.controller_type}
+    for k in ("links", "loop", "safety", "arming", "telemetry", "log"):
+        out[k] = dataclasses.asdict(getattr(cfg, k))
+    return out
