@@ -54,6 +54,7 @@ class ComparisonBGains:
     sigma: float = 0.05                 # the positive constant in alpha_1 (m/s, rad/s for yaw)
     sgn_boundary_layer: float = 0.0     # 0: sgn_eps as printed (steps at the region edge);
     #                                     > 0: the switching terms use sat(d / layer) sign(z)
+    theta_norm: str = "vector"          # "vector": rho3 ||Theta|| as printed; "per_dof": rho3_i |Theta_i|
     rho_init: float = 0.0               # initial value of every rho_hat entry
     rho_leakage: float = 0.0            # 0: the rho updates as printed; > 0: - leakage * rho_hat added
     adapt_max_dt_s: float = 0.1         # an adaptation step never integrates over more than this
@@ -75,6 +76,8 @@ class ComparisonBGains:
                 raise ValueError(f"{name}: must be >= 0")
         if not self.adapt_max_dt_s > 0:
             raise ValueError("adapt_max_dt_s: must be > 0")
+        if self.theta_norm not in ("vector", "per_dof"):
+            raise ValueError("theta_norm: must be 'vector' or 'per_dof'")
 
 
 # ---- per-DOF region functions of [26] (as COMPARISONS.md reads them) ---------------------------
@@ -212,7 +215,7 @@ class ComparisonB(Controller):
         """tau_eta[c] of (35) for the given rho_hat (rows 0..3)."""
         r = self.rho if rho is None else rho
         Theta, sw2, nd = sig["Theta"], sig["sw2"], sig["eta_dot_norm"]
-        robust = (r[3] * float(np.linalg.norm(Theta)) * sw2
+        robust = (r[3] * self._theta_mag(Theta) * sw2
                   + sig["M_c"] @ ((r[0] + r[1] * nd + r[2] * nd * nd) * sw2))
         return Theta - robust
 
@@ -223,13 +226,18 @@ class ComparisonB(Controller):
         N = te[3] / (math.cos(eta[3]) * math.cos(eta[4]))               # (J^-T tau)_psi = c_th c_ph N
         return np.array([tau1[0], tau1[1], tau1[2], 0.0, 0.0, N])
 
+    def _theta_mag(self, Theta):
+        if self.gains.theta_norm == "per_dof":
+            return np.abs(Theta)
+        return float(np.linalg.norm(Theta))
+
     def rho_dot(self, sig: dict) -> np.ndarray:
         """The adaptation laws of (35), per DOF (rows rho_hat_0..3)."""
         d2 = sig["d2"]
         k = self.gains.k
         base = k * d2 ** 2 + d2                                         # (k P2 + P1) 1
         nd = sig["eta_dot_norm"]
-        nT = float(np.linalg.norm(sig["Theta"]))
+        nT = self._theta_mag(sig["Theta"])
         out = np.empty((4, 4))
         out[0] = self.Gam[0] * base
         out[1] = self.Gam[1] * base * nd

@@ -27,7 +27,6 @@ import numpy as np
 
 from daemon.can_io import (
     CMD_SCALE,
-    ESC_STATUS_DTID,
     NODE_STATUS_DTID,
     PRIORITY_MEDIUM,
     RAW_COMMAND_DTID,

@@ -97,24 +97,27 @@ class Plant:
         tc = (self.B @ f_cmd).tolist()
         tf = (self.B @ self.f).tolist()
         dist = self.disturbance
+        deriv = self.deriv
+        x = self.x.tolist()
         for _ in range(n):
             if self.t >= self._next_sample - 1e-12:
                 dist.resample()
                 self._next_sample += dist.spec.sample_period_s
-            t, x = self.t, self.x.tolist()
+            t = self.t
             # disturbance: sinusoids at the stage times, random part held over the step
             d0, dm, d1 = dist.force_list(t), dist.force_list(t + 0.5 * h), dist.force_list(t + h)
             tau0 = [tf[i] + d0[i] for i in range(6)]
             taum = [tc[i] + (tf[i] - tc[i]) * lag_half + dm[i] for i in range(6)]
             tf = [tc[i] + (tf[i] - tc[i]) * lag_full for i in range(6)]
             tau1 = [tf[i] + d1[i] for i in range(6)]
-            k1 = self.deriv(x, tau0)
-            k2 = self.deriv([xi + 0.5 * h * ki for xi, ki in zip(x, k1)], taum)
-            k3 = self.deriv([xi + 0.5 * h * ki for xi, ki in zip(x, k2)], taum)
-            k4 = self.deriv([xi + h * ki for xi, ki in zip(x, k3)], tau1)
+            h2 = 0.5 * h
+            k1 = deriv(x, tau0)
+            k2 = deriv([xi + h2 * ki for xi, ki in zip(x, k1)], taum)
+            k3 = deriv([xi + h2 * ki for xi, ki in zip(x, k2)], taum)
+            k4 = deriv([xi + h * ki for xi, ki in zip(x, k3)], tau1)
             h6 = h / 6.0
-            self.x = np.array([xi + h6 * (a + 2.0 * b + 2.0 * c + d)
-                               for xi, a, b, c, d in zip(x, k1, k2, k3, k4)])
+            x = [xi + h6 * (a + 2.0 * b + 2.0 * c + d) for xi, a, b, c, d in zip(x, k1, k2, k3, k4)]
             self.t = t + h
             self.current.step(h)
+        self.x = np.array(x)
         self.f = f_cmd + (self.f - f_cmd) * lag_full ** n

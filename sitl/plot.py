@@ -296,17 +296,24 @@ def _fig3(log: dict, summary: dict, path: Path) -> Path:
     ax.set_title("(a) 3-D trajectory (depth axis down, exaggerated)", fontsize=10)
     ax.legend(loc="upper left", fontsize=7.5, bbox_to_anchor=(0.0, 0.95))
     # (b) XY, as a map: north up, east right.
-    bx = fig.add_axes((0.6, 0.12, 0.38, 0.76))
+    bx = fig.add_axes((0.62, 0.12, 0.36, 0.76))
     bx.plot(ry, rx, color=C_REF, ls="--", lw=1.2, label="reference")
     bx.plot(y, x, color=C_VEH, lw=1.2, label="vehicle")
     bx.plot(y[0], x[0], "o", color=C_VEH, ms=5, label="vehicle start")
     bx.plot(ry[0], rx[0], "s", color=C_REF, ms=5, label="reference start")
     bx.plot(y[-1], x[-1], "x", color=C_VEH, ms=7, label="vehicle end")
-    # heading arrows along the reference, every ~10 % of the run
-    step = max(len(rx) // 10, 1)
+    # reference heading arrows, about ten along the run, skipping repeats where the reference stands still
+    span = max(np.ptp(np.concatenate((y, ry))), np.ptp(np.concatenate((x, rx))), 0.5)
+    L = 0.045 * span
     psi = log["ref_psi"]
+    step = max(len(rx) // 10, 1)
+    last = None
     for i in range(step // 2, len(rx), step):
-        bx.annotate("", xy=(ry[i] + 0.35 * np.sin(psi[i]), rx[i] + 0.35 * np.cos(psi[i])), xytext=(ry[i], rx[i]),
+        if last is not None and np.hypot(rx[i] - rx[last], ry[i] - ry[last]) < L and \
+                abs(_wrap(psi[i] - psi[last])) < 0.3:
+            continue
+        last = i
+        bx.annotate("", xy=(ry[i] + L * np.sin(psi[i]), rx[i] + L * np.cos(psi[i])), xytext=(ry[i], rx[i]),
                     arrowprops=dict(arrowstyle="->", color="0.45", lw=0.9))
     bx.set_xlabel("y east [m]")
     bx.set_ylabel("x north [m]")

@@ -30,7 +30,6 @@ from daemon.can_io import (
     DroneCanOutput,
     TransferReceiver,
     commands_to_raw,
-    encode_message_frames,
     encode_node_status_frames,
     encode_raw_command_frames,
 )

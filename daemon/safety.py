@@ -1,0 +1,200 @@
+"""Odometry sanity checks and the arming / fail-safe state machine. Pure logic: no I/O, no clocks.
+
+State machine (one `SafetyMachine.observe(now, fault)` per tick; `now` is the loop clock):
+
+* ``armed`` is the operator's intent (COMMAND_LONG ARM_DISARM, or one auto-arm at start for SITL).
+* ``tripped`` latches the first fault seen while armed (stale/missing/insane odometry, law exception,
+  non-finite law output). While tripped the output is neutral.
+* the latch clears only when odometry has been healthy for ``recovery_s`` without interruption *and*
+  the daemon is still armed (``failsafe_disarms`` makes a fault also disarm, so a new arm is needed).
+* mode: DISARMED (not armed), FAILSAFE (armed, tripped), ACTIVE (armed, not tripped): only ACTIVE runs
+  the law and sends its commands; every other tick sends neutral.
+
+`observe` and `arm`/`disarm` return `Event`s; the loop turns them into STATUSTEXT and log lines.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from vehicle.kinematics import quaternion_to_euler
+
+
+class Mode(IntEnum):
+    DISARMED = 0
+    ACTIVE = 1
+    FAILSAFE = 2
+
+
+# rejection reasons (also telemetry counters)
+REJ_NONFINITE = "nonfinite"
+REJ_QUATERNION = "quaternion"
+REJ_FRAME = "frame"
+REJ_LIMITS = "limits"
+REJ_TIME = "time"           # time_usec not increasing (duplicate / out of order)
+REJ_QUALITY = "quality"     # quality == -1: the source says its odometry failed
+REJ_SYSTEM = "system"       # not from links.odometry_system
+REJECT_REASONS = (REJ_NONFINITE, REJ_QUATERNION, REJ_FRAME, REJ_LIMITS, REJ_TIME, REJ_QUALITY, REJ_SYSTEM)
+INSANE = frozenset({REJ_NONFINITE, REJ_QUATERNION, REJ_FRAME, REJ_LIMITS, REJ_QUALITY})
+
+
+@dataclass(frozen=True)
+class OdometryLimits:
+    max_speed_m_s: float = 3.0
+    max_rate_rad_s: float = 3.0
+    max_position_m: float = 10000.0
+    quaternion_tolerance: float = 0.01
+    frame_ids: tuple = (1, 20)
+    child_frame_ids: tuple = (12,)
+    system_id: int = 0
+
+    @classmethod
+    def from_config(cls, safety, system_id: int = 0) -> "OdometryLimits":
+        return cls(safety.max_speed_m_s, safety.max_rate_rad_s, safety.max_position_m,
+                   safety.quaternion_tolerance, tuple(safety.frame_ids), tuple(safety.child_frame_ids),
+                   system_id)
+
+
+def check_odometry(m, last_time_usec: int | None, last_reset: int | None,
+                   lim: OdometryLimits) -> str | None:
+    """None if ODOMETRY `m` is usable, else the rejection reason (see REJECT_REASONS, detail after ': ').
+
+    time_usec must increase strictly, except across a change of reset_counter (the source restarted)."""
+    if lim.system_id and m.get_srcSystem() != lim.system_id:
+        return f"{REJ_SYSTEM}: from system {m.get_srcSystem()}"
+    if m.frame_id not in lim.frame_ids:
+        return f"{REJ_FRAME}: frame_id {m.frame_id}"
+    if m.child_frame_id not in lim.child_frame_ids:
+        return f"{REJ_FRAME}: child_frame_id {m.child_frame_id}"
+    q = m.q
+    vals = (m.x, m.y, m.z, q[0], q[1], q[2], q[3], m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed)
+    for v in vals:
+        if not math.isfinite(v):
+            return f"{REJ_NONFINITE}: field not finite"
+    if getattr(m, "quality", 0) == -1:
+        return f"{REJ_QUALITY}: source reports failure"
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    if abs(n - 1.0) > lim.quaternion_tolerance:
+        return f"{REJ_QUATERNION}: |q| = {n:.4g}"
+    if math.sqrt(m.vx * m.vx + m.vy * m.vy + m.vz * m.vz) > lim.max_speed_m_s:
+        return f"{REJ_LIMITS}: speed"
+    if math.sqrt(m.rollspeed ** 2 + m.pitchspeed ** 2 + m.yawspeed ** 2) > lim.max_rate_rad_s:
+        return f"{REJ_LIMITS}: angular rate"
+    if math.sqrt(m.x * m.x + m.y * m.y + m.z * m.z) > lim.max_position_m:
+        return f"{REJ_LIMITS}: position"
+    if last_time_usec is not None and m.time_usec <= last_time_usec:
+        if last_reset is None or m.reset_counter == last_reset:
+            return f"{REJ_TIME}: time_usec {m.time_usec} <= {last_time_usec}"
+    return None
+
+
+def reason_key(reason: str) -> str:
+    return reason.split(":", 1)[0]
+
+
+def odometry_state(m) -> tuple[np.ndarray, np.ndarray]:
+    """(eta, nu) from a checked ODOMETRY: NED position + ZYX Euler angles, body velocities and rates."""
+    q = m.q
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
+    phi, theta, psi = quaternion_to_euler(q[0] / n, q[1] / n, q[2] / n, q[3] / n)
+    eta = np.array((m.x, m.y, m.z, phi, theta, psi))
+    nu = np.array((m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed))
+    return eta, nu
+
+
+@dataclass(frozen=True)
+class Event:
+    kind: str        # armed | disarmed | failsafe | recovered | arm_rejected
+    text: str        # operator-readable (STATUSTEXT)
+    severity: int    # MAV_SEVERITY
+    reset: bool = False   # the law must be reset before its next step
+
+
+SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
+
+
+class SafetyMachine:
+    def __init__(self, recovery_s: float = 1.0, arm_healthy_s: float = 1.0, auto_arm: bool = False,
+                 failsafe_disarms: bool = False):
+        self.recovery_s = float(recovery_s)
+        self.arm_healthy_s = float(arm_healthy_s)
+        self.failsafe_disarms = bool(failsafe_disarms)
+        self._auto_arm_pending = bool(auto_arm)
+        self.armed = False
+        self.tripped: str | None = None
+        self.fault: str | None = "odometry missing"
+        self.healthy_since: float | None = None
+        self.failsafe_count = 0
+        self.now = -math.inf
+
+    @classmethod
+    def from_config(cls, safety, arming) -> "SafetyMachine":
+        return cls(safety.recovery_s, arming.arm_healthy_s, arming.auto_arm, arming.failsafe_disarms)
+
+    @property
+    def mode(self) -> Mode:
+        if not self.armed:
+            return Mode.DISARMED
+        return Mode.FAILSAFE if self.tripped is not None else Mode.ACTIVE
+
+    @property
+    def output_enabled(self) -> bool:
+        return self.armed and self.tripped is None
+
+    def healthy_for(self, now: float) -> float:
+        return -math.inf if self.healthy_since is None else now - self.healthy_since
+
+    def observe(self, now: float, fault: str | None) -> list[Event]:
+        """One tick: `fault` is None when odometry is fresh and sane (and the law behaved)."""
+        self.now = now
+        self.fault = fault
+        if fault is None:
+            if self.healthy_since is None:
+                self.healthy_since = now
+        else:
+            self.healthy_since = None
+        ev: list[Event] = []
+        if self.armed:
+            if fault is not None and self.tripped is None:
+                self.failsafe_count += 1
+                self.tripped = fault
+                ev.append(Event("failsafe", f"FAILSAFE {fault}: neutral thrust", SEV_CRITICAL))
+                if self.failsafe_disarms:
+                    self.armed = False
+                    self.tripped = None
+                    ev.append(Event("disarmed", "disarmed by fail-safe: arm again to resume", SEV_WARNING))
+            elif (self.tripped is not None and fault is None
+                  and self.healthy_for(now) >= self.recovery_s - 1e-9):
+                self.tripped = None
+                ev.append(Event("recovered", f"recovered: odometry healthy {self.recovery_s:g} s, control on",
+                                SEV_NOTICE, reset=True))
+        elif self._auto_arm_pending and fault is None and self.healthy_for(now) >= self.arm_healthy_s - 1e-9:
+            self._auto_arm_pending = False
+            self.armed = True
+            ev.append(Event("armed", "armed (auto)", SEV_INFO, reset=True))
+        return ev
+
+    def arm(self, now: float, force: bool = False) -> tuple[bool, list[Event]]:
+        """Operator arm request. Returns (accepted, events)."""
+        if self.armed:
+            return True, []
+        self._auto_arm_pending = False
+        healthy = self.fault is None and self.healthy_for(now) >= self.arm_healthy_s - 1e-9
+        if not healthy and not force:
+            why = self.fault or f"odometry healthy < {self.arm_healthy_s:g} s"
+            return False, [Event("arm_rejected", f"arm rejected: {why}", SEV_WARNING)]
+        self.armed = True
+        self.tripped = None if healthy else (self.fault or "odometry not yet healthy")
+        text = "armed" if healthy else f"armed (forced), neutral until healthy: {self.tripped}"
+        return True, [Event("armed", text, SEV_INFO, reset=True)]
+
+    def disarm(self) -> tuple[bool, list[Event]]:
+        self._auto_arm_pending = False
+        if not self.armed:
+            return True, []
+        self.armed = False
+        self.tripped = None
+        return True, [Event("disarmed", "disarmed", SEV_INFO)]

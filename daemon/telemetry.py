@@ -1,0 +1,145 @@
+"""Telemetry of rtd in standard common.xml messages: what a ground station (or `rtctl`) reads.
+
+At ``telemetry.rate_hz`` on the GCS link (and the vehicle link if ``telemetry.on_vehicle_link``):
+
+* ``DEBUG_FLOAT_ARRAY`` (#350), name ``RT_FUNNEL``, array_id 1: every value of `FIELDS`, by index.
+* ``NAMED_VALUE_FLOAT`` (#251): the fields that have a name (`FIELDS[i].nvf`), one message each
+  (``telemetry.named_value_float = false`` turns these off).
+* ``ACTUATOR_OUTPUT_STATUS`` (#375): the normalised thruster commands last sent, ``active`` = bitmask of
+  thrusters.
+
+At ``telemetry.heartbeat_hz`` on every link: ``HEARTBEAT`` (see `heartbeat_for`). On events: STATUSTEXT.
+
+`FIELDS` is the single source of the table in docs/daemon.md (`markdown_table()` prints it) and of
+`decode_funnel()`, which turns a received DEBUG_FLOAT_ARRAY back into a dict for clients.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as M
+
+ARRAY_NAME = "RT_FUNNEL"
+ARRAY_ID = 1
+ARRAY_LEN = 58
+
+
+@dataclass(frozen=True)
+class Field:
+    key: str
+    unit: str
+    text: str
+    nvf: str = ""        # NAMED_VALUE_FLOAT name (<= 10 chars), "" = only in the array
+
+
+FIELDS: tuple[Field, ...] = (
+    Field("t", "s", "reference time of the last control tick (lockstep: odometry time_usec)", "t_ref"),
+    Field("mode", "-", "0 disarmed, 1 active (law running), 2 fail-safe (neutral)", "mode"),
+    Field("armed", "0/1", "operator arm state", "armed"),
+    Field("dist", "m", "distance ||z_a1|| to the reference", "dist"),
+    Field("r_inner", "m", "inner radius sqrt(eps_1b)", "r_in"),
+    Field("r_outer", "m", "outer radius sqrt(eps_1a(t))", "r_out"),
+    Field("yaw_err", "rad", "yaw error psi - psi_d, wrapped", "yaw_err"),
+    Field("yaw_bound", "rad", "yaw funnel sqrt(eps_2a(t))", "yaw_bnd"),
+    Field("margin_outer", "m", "r_outer - dist (< 0: outside the shell)", "m_out"),
+    Field("margin_inner", "m", "dist - r_inner (< 0: inside the inner sphere)", "m_in"),
+    Field("yaw_margin", "rad", "yaw_bound - |yaw_err|", "m_yaw"),
+    Field("d1_x", "m/s^2", "observer estimate d1_hat, x"),
+    Field("d1_y", "m/s^2", "observer estimate d1_hat, y"),
+    Field("d1_z", "m/s^2", "observer estimate d1_hat, z"),
+    Field("d2_p", "rad/s^2", "observer estimate d2_hat, p"),
+    Field("d2_q", "rad/s^2", "observer estimate d2_hat, q"),
+    Field("d2_r", "rad/s^2", "observer estimate d2_hat, r"),
+    Field("rate_hz", "Hz", "achieved control tick rate (EMA)", "rate_hz"),
+    Field("tick_us", "us", "duration of the last tick (checks + law + allocation + send)", "tick_us"),
+    Field("tick_us_max", "us", "longest tick since the previous telemetry message"),
+    Field("overruns", "count", "wall clock: ticks that missed their deadline (and periods skipped)", "overruns"),
+    Field("odom_age_s", "s", "age of the last accepted ODOMETRY at the last tick", "odom_age"),
+    Field("odom_rate_hz", "Hz", "rate of accepted ODOMETRY (EMA)", "odom_hz"),
+    Field("odom_rx", "count", "ODOMETRY accepted"),
+    Field("rej_total", "count", "ODOMETRY rejected, all reasons", "rej_odom"),
+    Field("rej_nonfinite", "count", "rejected: NaN/inf field"),
+    Field("rej_quaternion", "count", "rejected: quaternion not unit"),
+    Field("rej_frame", "count", "rejected: frame_id / child_frame_id not allowed"),
+    Field("rej_limits", "count", "rejected: speed, rate or position implausible"),
+    Field("rej_time", "count", "rejected: time_usec not increasing (duplicate, out of order)"),
+    Field("rej_quality", "count", "rejected: quality = -1"),
+    Field("rej_system", "count", "rejected: wrong source system"),
+    Field("bad_frames", "count", "datagrams/bytes that were no valid MAVLink (CRC, prefix, length, truncated)",
+          "bad_frm"),
+    Field("time_in_bounds_s", "s", "time active with distance and yaw inside their funnels", "in_bnd_s"),
+    Field("violations", "count", "entries into a boundary violation while active", "viol"),
+    Field("failsafes", "count", "fail-safe trips", "failsafes"),
+    Field("saturated", "0/1", "allocation saturated at the last tick"),
+    Field("guard", "0/1", "a barrier argument was clamped at the last tick"),
+    Field("ticks", "count", "control ticks run (law or neutral)"),
+    Field("law_ticks", "count", "ticks that ran the law"),
+    Field("e_x", "m", "position error z_a1, x (NED)"),
+    Field("e_y", "m", "position error z_a1, y (NED)"),
+    Field("e_z", "m", "position error z_a1, z (NED)"),
+    Field("tau_x", "N", "demanded wrench X"),
+    Field("tau_y", "N", "demanded wrench Y"),
+    Field("tau_z", "N", "demanded wrench Z"),
+    Field("tau_k", "N m", "demanded wrench K"),
+    Field("tau_m", "N m", "demanded wrench M"),
+    Field("tau_n", "N m", "demanded wrench N"),
+    Field("cmd_tx_errors", "count", "thruster command sends that failed (dead peer, bus error)"),
+    Field("gcs_clients", "count", "GCS peers currently served (udpin GCS link)"),
+)
+INDEX = {f.key: i for i, f in enumerate(FIELDS)}
+assert len(FIELDS) <= ARRAY_LEN
+assert all(len(f.nvf) <= 10 for f in FIELDS)
+_NVF = [(i, f.nvf.encode()) for i, f in enumerate(FIELDS) if f.nvf]
+
+
+def build(values: list, time_usec: int, time_boot_ms: int, commands, named_value_float: bool = True) -> list:
+    """The telemetry messages of one period. `values` is indexed like FIELDS."""
+    data = [float(v) for v in values] + [math.nan] * (ARRAY_LEN - len(values))
+    msgs = [M.MAVLink_debug_float_array_message(time_usec, ARRAY_NAME.encode(), ARRAY_ID, data)]
+    if named_value_float:
+        msgs.extend(M.MAVLink_named_value_float_message(time_boot_ms, name, data[i]) for i, name in _NVF)
+    act = [0.0] * 32
+    n = 0
+    for i, c in enumerate(commands):
+        if i < 32:
+            act[i] = float(c)
+            n = i + 1
+    msgs.append(M.MAVLink_actuator_output_status_message(time_usec, (1 << n) - 1, act))
+    return msgs
+
+
+def decode_funnel(msg) -> dict | None:
+    """A received DEBUG_FLOAT_ARRAY RT_FUNNEL as {key: value}; None for any other message."""
+    if msg.get_type() != "DEBUG_FLOAT_ARRAY":
+        return None
+    name = msg.name.decode() if isinstance(msg.name, (bytes, bytearray)) else str(msg.name)
+    if name.rstrip("\x00") != ARRAY_NAME or msg.array_id != ARRAY_ID:
+        return None
+    return {f.key: msg.data[i] for i, f in enumerate(FIELDS)}
+
+
+def heartbeat_for(mode: int, armed: bool, faulted: bool):
+    """HEARTBEAT of rtd: MAV_TYPE_SUBMARINE, base_mode SAFETY_ARMED when armed (+ CUSTOM_MODE_ENABLED),
+    custom_mode = mode (0 disarmed, 1 active, 2 fail-safe), system_status ACTIVE when the law runs,
+    CRITICAL in fail-safe, STANDBY when disarmed."""
+    base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
+    if mode == 1:
+        status = M.MAV_STATE_ACTIVE
+    elif mode == 2 or (armed and faulted):
+        status = M.MAV_STATE_CRITICAL
+    else:
+        status = M.MAV_STATE_STANDBY
+    return M.MAVLink_heartbeat_message(M.MAV_TYPE_SUBMARINE, M.MAV_AUTOPILOT_GENERIC, base, int(mode), status, 3)
+
+
+def markdown_table() -> str:
+    rows = ["| index | key | NAMED_VALUE_FLOAT | unit | meaning |", "|---:|---|---|---|---|"]
+    for i, f in enumerate(FIELDS):
+        rows.append(f"| {i} | `{f.key}` | {('`' + f.nvf + '`') if f.nvf else '-'} | {f.unit} | {f.text} |")
+    return "\n".join(rows)
+
+
+if __name__ == "__main__":    # python -m daemon.telemetry > table.md
+    import sys
+    sys.stdout.write(markdown_table() + "\n")
