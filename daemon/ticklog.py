@@ -1,0 +1,70 @@
+"""Per-tick log of the daemon in the one record schema (`daemon.record`), written as .npz.
+
+One row per tick that ran the law (same rows as the in-process run). With ``segment_rows = 0`` the
+whole run is kept in memory and written to ``path`` at exit (SITL, demo). With ``segment_rows = N`` a
+full segment is written to ``<stem>-NNNN.npz`` by a background thread, so the control thread never
+compresses or touches the disk (field); the last partial segment is written at exit.
+"""
+from __future__ import annotations
+
+import logging
+import threading
+from pathlib import Path
+
+import numpy as np
+
+from .events import event
+from .record import Log, row
+
+log = logging.getLogger("rtd.ticklog")
+
+
+class TickLogger:
+    def __init__(self, path: str | Path, n_thrusters: int, segment_rows: int = 0):
+        self.path = Path(path)
+        self.n_thr = n_thrusters
+        self.segment_rows = int(segment_rows)
+        self.segment = 0
+        self.rows = 0
+        self._log = Log(n_thrusters, capacity=self.segment_rows or 8192)
+        self._threads: list[threading.Thread] = []
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    def append(self, out, eta, nu) -> None:
+        self._log.append(row(out, eta, nu))
+        self.rows += 1
+        if self.segment_rows and self._log.n >= self.segment_rows:
+            self._rotate()
+
+    def _segment_path(self) -> Path:
+        return self.path.with_name(f"{self.path.stem}-{self.segment:04d}.npz")
+
+    def _rotate(self):
+        full, self._log = self._log, Log(self.n_thr, capacity=self.segment_rows)
+        self.segment += 1
+        dest = self._segment_path()
+        t = threading.Thread(target=self._save, args=(full, dest), name="rtd-log", daemon=True)
+        t.start()
+        self._threads = [th for th in self._threads if th.is_alive()] + [t]
+
+    @staticmethod
+    def _save(lg: Log, dest: Path):
+        try:
+            lg.save(dest)
+            event(log, "log_written", path=str(dest), rows=lg.n)
+        except OSError as e:
+            event(log, "log_write_failed", logging.ERROR, path=str(dest), error=str(e))
+
+    def close(self) -> None:
+        for t in self._threads:
+            t.join(timeout=10.0)
+        if self.segment_rows:
+            if self._log.n:
+                self.segment += 1
+                self._save(self._log, self._segment_path())
+        else:
+            self._save(self._log, self.path)
+
+    @property
+    def data(self) -> np.ndarray:
+        return self._log.data
