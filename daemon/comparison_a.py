@@ -62,6 +62,8 @@ class ComparisonAGains:
     rbf_sigma: float = 0.001                  # sigma-modification leakage
     use_nominal_model: bool = False           # False: as (34), the network learns all of C v + D v + g;
     #                                           True: add the nominal n_c, the network learns the rest
+    adapt_when_saturated: bool = True         # False: hold the adaptive state on ticks after one whose
+    #                                           allocation saturated (conditional integration, anti-windup)
     adapt_max_dt_s: float = 0.1               # an adaptation step never integrates over more than this
 
     def validate(self):
@@ -131,9 +133,11 @@ class ComparisonA(Controller):
         self.centres = rbf_centres(gains.rbf_levels, 4, gains.rbf_layout)
         self.W_hat = np.zeros((len(self.centres), 4))
         self._t_adapt = None
+        self._saturated = False       # did the last tick's allocation saturate?
 
     def reset(self):
         super().reset()
+        self._saturated = False
         self.W_hat = np.zeros_like(self.W_hat)
         self._t_adapt = None
 
@@ -213,6 +217,8 @@ class ComparisonA(Controller):
         # Gamma h is stable); nothing is integrated on the first call
         h = 0.0 if self._t_adapt is None else min(max(t - self._t_adapt, 0.0), g.adapt_max_dt_s)
         self._t_adapt = t
+        if self._saturated and not g.adapt_when_saturated:
+            h = 0.0
         if h > 0 and g.rbf_gamma > 0:
             Phi = rbf_features(sig["nu_c"], self.centres, g.rbf_width)
             gh = g.rbf_gamma * h
@@ -222,3 +228,8 @@ class ComparisonA(Controller):
                  "f_b2": sig["f_b2"], "v_tilde": sig["v_t"], "rbf_out": f_hat,
                  "W_norm": float(np.linalg.norm(self.W_hat)), "guard": 0.0}
         return wrench, extra
+
+    def step(self, t, eta, nu):
+        out = super().step(t, eta, nu)
+        self._saturated = bool(out.saturated)
+        return out

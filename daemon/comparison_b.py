@@ -57,6 +57,8 @@ class ComparisonBGains:
     theta_norm: str = "vector"          # "vector": rho3 ||Theta|| as printed; "per_dof": rho3_i |Theta_i|
     rho_init: float = 0.0               # initial value of every rho_hat entry
     rho_leakage: float = 0.0            # 0: the rho updates as printed; > 0: - leakage * rho_hat added
+    adapt_when_saturated: bool = True         # False: hold the adaptive state on ticks after one whose
+    #                                           allocation saturated (conditional integration, anti-windup)
     adapt_max_dt_s: float = 0.1         # an adaptation step never integrates over more than this
 
     def validate(self):
@@ -166,9 +168,11 @@ class ComparisonB(Controller):
         self.Gam = np.array([gains.Gamma_0, gains.Gamma_1, gains.Gamma_2, gains.Gamma_3], dtype=float)
         self.rho = np.full((4, 4), gains.rho_init)     # rows rho_hat_0..3, columns x, y, z, yaw
         self._t_adapt = None
+        self._saturated = False       # did the last tick's allocation saturate?
 
     def reset(self):
         super().reset()
+        self._saturated = False
         self.rho = np.full((4, 4), self.gains.rho_init)
         self._t_adapt = None
 
@@ -250,6 +254,8 @@ class ComparisonB(Controller):
         sig = self.signals(t, eta, nu, ref)
         h = 0.0 if self._t_adapt is None else min(max(t - self._t_adapt, 0.0), g.adapt_max_dt_s)
         self._t_adapt = t
+        if self._saturated and not g.adapt_when_saturated:
+            h = 0.0
         if h > 0:
             # right-endpoint rule over the tick interval; leakage (if any) implicit
             self.rho = (self.rho + h * self.rho_dot(sig)) / (1.0 + h * g.rho_leakage)
@@ -257,3 +263,8 @@ class ComparisonB(Controller):
         extra = {"V": sig["V"], "V1": sig["V1"], "V2": sig["V2"], "z1": sig["z1"], "z2": sig["z2"],
                  "alpha1": sig["alpha1"], "rho_hat": self.rho.copy(), "guard": 0.0}
         return wrench, extra
+
+    def step(self, t, eta, nu):
+        out = super().step(t, eta, nu)
+        self._saturated = bool(out.saturated)
+        return out
