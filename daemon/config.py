@@ -174,7 +174,7 @@ class DaemonConfig:
         from .laws import make_controller
         try:
             return make_controller(self.controller_type, self.vehicle, self.reference(), self.boundaries,
-                                   self.controller_tables, "controller")
+                                   self.controller_tables, "controller", period=self.period_s)
         except ImportError as e:
             raise ConfigError(f"controller.type: law {self.controller_type!r} is not available ({e})") from None
 

@@ -14,9 +14,10 @@ import time
 _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
 
 
-def event(logger: logging.Logger, name: str, level: int = logging.INFO, **kv) -> None:
+def event(logger: logging.Logger, what: str, level: int = logging.INFO, /, **kv) -> None:
+    """Log event `what` with key=value fields (positional-only so any field name is allowed)."""
     if logger.isEnabledFor(level):
-        logger.log(level, name, extra={"kv": kv})
+        logger.log(level, what, extra={"kv": kv})
 
 
 def _fmt_value(v) -> str:

@@ -35,6 +35,7 @@ MAV_COMP_ID_ONBOARD_COMPUTER = M.MAV_COMP_ID_ONBOARD_COMPUTER          # 191: rt
 MAV_COMP_ID_VIO = M.MAV_COMP_ID_VISUAL_INERTIAL_ODOMETRY               # 197: rt-sitl's odometry source
 
 NAN21 = [math.nan] + [0.0] * 20   # ODOMETRY covariance "unknown": first element NaN
+_ZERO16 = [0.0] * 16
 
 
 class LinkError(OSError):
@@ -181,7 +182,9 @@ class Link:
 
     @property
     def rx_error_total(self) -> int:
-        return sum(self.rx_errors.values())
+        """Datagrams/bytes that were no valid MAVLink. Frames of messages outside common.xml
+        (``unknown_msg``, e.g. ardupilotmega messages from a ground station) are counted apart."""
+        return sum(v for k, v in self.rx_errors.items() if k != "unknown_msg")
 
     def _parse(self, data: bytes, per_datagram: bool) -> list:
         mav = self.mav
@@ -261,7 +264,7 @@ class Link:
                 self._serial.write(buf)
             elif self.spec.kind == "udpin":
                 if not self.clients:
-                    return False
+                    return True          # nobody to serve yet: not an error
                 now = time.monotonic()
                 stale = []
                 for addr, seen in self.clients.items():
@@ -323,11 +326,8 @@ def actuator_controls(time_usec: int, commands, armed: bool, lockstep: bool):
 
     time_usec echoes the ODOMETRY time_usec the commands answer (the SITL matches them in lockstep);
     mode carries MAV_MODE_FLAG_SAFETY_ARMED when the output is live; flags bit 0 = lockstep (as PX4)."""
-    c = [0.0] * 16
-    for i, v in enumerate(commands):
-        if i >= 16:
-            break
-        c[i] = float(v)
+    c = commands.tolist() if hasattr(commands, "tolist") else [float(v) for v in commands]
+    c = (c + _ZERO16)[:16]
     mode = M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0
     return M.MAVLink_hil_actuator_controls_message(int(time_usec), c, mode, 1 if lockstep else 0)
 

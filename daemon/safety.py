@@ -161,15 +161,15 @@ class SafetyMachine:
             if fault is not None and self.tripped is None:
                 self.failsafe_count += 1
                 self.tripped = fault
-                ev.append(Event("failsafe", f"FAILSAFE {fault}: neutral thrust", SEV_CRITICAL))
+                ev.append(Event("failsafe", f"FAILSAFE {fault}; neutral", SEV_CRITICAL))
                 if self.failsafe_disarms:
                     self.armed = False
                     self.tripped = None
-                    ev.append(Event("disarmed", "disarmed by fail-safe: arm again to resume", SEV_WARNING))
+                    ev.append(Event("disarmed", "disarmed by fail-safe; arm to resume", SEV_WARNING))
             elif (self.tripped is not None and fault is None
                   and self.healthy_for(now) >= self.recovery_s - 1e-9):
                 self.tripped = None
-                ev.append(Event("recovered", f"recovered: odometry healthy {self.recovery_s:g} s, control on",
+                ev.append(Event("recovered", f"recovered: healthy {self.recovery_s:g} s, control on",
                                 SEV_NOTICE, reset=True))
         elif self._auto_arm_pending and fault is None and self.healthy_for(now) >= self.arm_healthy_s - 1e-9:
             self._auto_arm_pending = False

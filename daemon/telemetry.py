@@ -52,7 +52,7 @@ FIELDS: tuple[Field, ...] = (
     Field("d2_q", "rad/s^2", "observer estimate d2_hat, q"),
     Field("d2_r", "rad/s^2", "observer estimate d2_hat, r"),
     Field("rate_hz", "Hz", "achieved control tick rate (EMA)", "rate_hz"),
-    Field("tick_us", "us", "duration of the last tick (checks + law + allocation + send)", "tick_us"),
+    Field("tick_us", "us", "duration of the last tick: checks + law + allocation, up to the send", "tick_us"),
     Field("tick_us_max", "us", "longest tick since the previous telemetry message"),
     Field("overruns", "count", "wall clock: ticks that missed their deadline (and periods skipped)", "overruns"),
     Field("odom_age_s", "s", "age of the last accepted ODOMETRY at the last tick", "odom_age"),

@@ -1,7 +1,8 @@
 """Per-tick log of the daemon in the one record schema (`daemon.record`), written as .npz.
 
 One row per tick that ran the law (same rows as the in-process run). With ``segment_rows = 0`` the
-whole run is kept in memory and written to ``path`` at exit (SITL, demo). With ``segment_rows = N`` a
+whole run is kept in memory (fixed 4096-row chunks: no doubling, no copy while running) and written
+to ``path`` at exit (SITL, demo). With ``segment_rows = N`` a
 full segment is written to ``<stem>-NNNN.npz`` by a background thread, so the control thread never
 compresses or touches the disk (field); the last partial segment is written at exit.
 """
@@ -26,15 +27,21 @@ class TickLogger:
         self.segment_rows = int(segment_rows)
         self.segment = 0
         self.rows = 0
-        self._log = Log(n_thrusters, capacity=self.segment_rows or 8192)
+        self._chunk_rows = self.segment_rows or 4096
+        self._log = Log(n_thrusters, capacity=self._chunk_rows)
+        self._chunks: list[Log] = []
         self._threads: list[threading.Thread] = []
         self.path.parent.mkdir(parents=True, exist_ok=True)
 
     def append(self, out, eta, nu) -> None:
         self._log.append(row(out, eta, nu))
         self.rows += 1
-        if self.segment_rows and self._log.n >= self.segment_rows:
-            self._rotate()
+        if self._log.n >= self._chunk_rows:
+            if self.segment_rows:
+                self._rotate()
+            else:
+                self._chunks.append(self._log)
+                self._log = Log(self.n_thr, capacity=self._chunk_rows)
 
     def _segment_path(self) -> Path:
         return self.path.with_name(f"{self.path.stem}-{self.segment:04d}.npz")
@@ -43,15 +50,15 @@ class TickLogger:
         full, self._log = self._log, Log(self.n_thr, capacity=self.segment_rows)
         self.segment += 1
         dest = self._segment_path()
-        t = threading.Thread(target=self._save, args=(full, dest), name="rtd-log", daemon=True)
+        t = threading.Thread(target=self._save, args=(full.data, dest), name="rtd-log", daemon=True)
         t.start()
         self._threads = [th for th in self._threads if th.is_alive()] + [t]
 
-    @staticmethod
-    def _save(lg: Log, dest: Path):
+    def _save(self, data: np.ndarray, dest: Path):
+        """Same file format as `daemon.record.Log.save` (read by `load_log`)."""
         try:
-            lg.save(dest)
-            event(log, "log_written", path=str(dest), rows=lg.n)
+            np.savez_compressed(dest, data=data, columns=np.array(self._log.columns))
+            event(log, "log_written", path=str(dest), rows=int(data.shape[0]))
         except OSError as e:
             event(log, "log_write_failed", logging.ERROR, path=str(dest), error=str(e))
 
@@ -61,10 +68,26 @@ class TickLogger:
         if self.segment_rows:
             if self._log.n:
                 self.segment += 1
-                self._save(self._log, self._segment_path())
+                self._save(self._log.data, self._segment_path())
         else:
-            self._save(self._log, self.path)
+            self._save(self._joined(), self.path)
+
+    def _joined(self) -> np.ndarray:
+        """All chunks in one array, freeing each chunk once copied (peak = total + one chunk)."""
+        chunks, self._chunks = self._chunks + [self._log], []
+        self._log = Log(self.n_thr, capacity=1)
+        total = sum(c.n for c in chunks)
+        out = np.empty((total, len(self._log.columns)))
+        i = 0
+        while chunks:
+            c = chunks.pop(0)
+            out[i:i + c.n] = c.data
+            i += c.n
+            del c
+        return out
 
     @property
     def data(self) -> np.ndarray:
+        if self._chunks:
+            return np.concatenate([c.data for c in self._chunks] + [self._log.data])
         return self._log.data

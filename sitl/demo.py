@@ -1,0 +1,412 @@
+"""`rt-sitl demo --out DIR`: `rt-sitl serve` and `rtd` as two OS processes over UDP on 127.0.0.1.
+
+    rt-sitl demo --out DIR [--scenario paper|PATH] [--seed N] [--duration S] [--controller blf|a|b]
+                 [--realtime] [--gcs-port P] [--no-plot]
+
+1. starts ``rt-sitl serve --url udpin:127.0.0.1:0 --ready`` (the SITL binds a free port and says which),
+2. writes DIR/rtd.toml from the scenario (vehicle, reference, boundaries, gains, control rate; lockstep
+   clock, auto-arm, per-tick log) and starts ``rtd --config DIR/rtd.toml`` against that port, with a GCS
+   link on ``udpin:127.0.0.1:<gcs-port or free>`` (``rtctl status`` can watch the run there),
+3. waits for the SITL to finish the scenario, stops rtd with SIGTERM (it sends neutral thrust first),
+4. merges the daemon's per-tick log with the SITL's true state (the summary is judged on the *true*
+   state, so sensor noise cannot flatter it) into DIR/log.npz (the `daemon.record` schema) and writes
+   DIR/summary.json with `sitl.summary.summarize` (the in-process keys + demo keys), and the figures.
+
+Also in DIR: truth.npz (SITL record), daemon-log.npz (rtd's own log), rtd.log and sitl.log (events).
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import queue
+import signal
+import subprocess
+import sys
+import threading
+import time
+import tomllib
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from daemon.events import parse_kv_line
+from daemon.record import columns, load_log
+from vehicle.params import ConfigError
+
+from .scenario import load_scenario
+from .summary import summarize
+
+
+# ---- small TOML writer (stdlib has only a reader) ----------------------------------------------------------
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, np.ndarray):
+        return _toml_value(v.tolist())
+    raise TypeError(f"cannot write {type(v).__name__} to TOML")
+
+
+def toml_dumps(d: dict, _prefix: str = "") -> str:
+    lines, tables = [], []
+    for k, v in d.items():
+        if isinstance(v, dict):
+            tables.append((k, v))
+        else:
+            lines.append(f"{k} = {_toml_value(v)}")
+    out = "\n".join(lines) + ("\n" if lines else "")
+    for k, v in tables:
+        name = f"{_prefix}{k}"
+        out += f"\n[{name}]\n" + toml_dumps(v, name + ".")
+    return out
+
+
+# ---- processes -------------------------------------------------------------------------------------------
+
+class _Proc:
+    """A child process with its stdout lines collected by a thread (bounded)."""
+
+    def __init__(self, argv, stderr_path: Path, env=None):
+        self.argv = argv
+        self._err = open(stderr_path, "wb")
+        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self._err, stdin=subprocess.DEVNULL,
+                                  env=env, start_new_session=True)
+        self.lines: queue.Queue = queue.Queue(maxsize=10000)
+        self._t = threading.Thread(target=self._pump, daemon=True)
+        self._t.start()
+
+    def _pump(self):
+        for raw in self.p.stdout:
+            try:
+                self.lines.put_nowait(raw.decode(errors="replace").rstrip("\n"))
+            except queue.Full:
+                pass
+
+    def wait_line(self, prefix: str, timeout: float) -> str | None:
+        end = time.monotonic() + timeout
+        while True:
+            rem = end - time.monotonic()
+            if rem <= 0:
+                return None
+            try:
+                line = self.lines.get(timeout=min(rem, 0.2))
+            except queue.Empty:
+                if self.p.poll() is not None and self.lines.empty():
+                    return None
+                continue
+            if line.startswith(prefix):
+                return line[len(prefix):]
+
+    def terminate(self, timeout: float = 10.0) -> int:
+        if self.p.poll() is None:
+            try:
+                self.p.send_signal(signal.SIGTERM)
+            except ProcessLookupError:
+                pass
+            try:
+                self.p.wait(timeout)
+            except subprocess.TimeoutExpired:
+                self.p.kill()
+                self.p.wait(5)
+        self._err.close()
+        return self.p.returncode
+
+    def kill(self):
+        if self.p.poll() is None:
+            self.p.kill()
+            try:
+                self.p.wait(5)
+            except subprocess.TimeoutExpired:
+                pass
+        if not self._err.closed:
+            self._err.close()
+
+
+def _child_env() -> dict:
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.setdefault("PYTHONUNBUFFERED", "1")
+    return env
+
+
+def scenario_vehicle_file(name_or_path: str) -> str:
+    if name_or_path == "paper":
+        text = resources.files("sitl").joinpath("scenarios/paper.toml").read_text()
+    else:
+        text = Path(name_or_path).read_text()
+    v = tomllib.loads(text).get("vehicle", "odin")
+    if v != "odin" and name_or_path != "paper" and not Path(v).is_absolute():
+        # scenario vehicle paths are used as given (relative to the working directory)
+        v = str(Path(v).resolve())
+    return v
+
+
+def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int, gcs_port: int,
+                      log_path: Path, realtime: bool) -> dict:
+    tables = {k: dict(v) for k, v in sc.controller_tables.items()}
+    return {
+        "vehicle": scenario_vehicle_file(scenario_arg),
+        "output": "mavlink",
+        "links": {"vehicle": f"udpout:127.0.0.1:{vehicle_port}", "gcs": f"udpin:127.0.0.1:{gcs_port}"},
+        "loop": {"rate_hz": float(sc.control_rate_hz), "clock": "wall" if realtime else "lockstep"},
+        "safety": {"freshness_timeout_s": 0.2, "recovery_s": 1.0},
+        "arming": {"auto_arm": True, "arm_healthy_s": 0.0},
+        "telemetry": {"rate_hz": 10.0},
+        "log": {"path": str(log_path), "format": "kv"},
+        "controller": {"type": controller, **tables},
+        "boundaries": dataclasses.asdict(sc.boundaries),
+        "reference": dict(sc.reference_table),
+    }
+
+
+# ---- merge + summary -------------------------------------------------------------------------------------
+
+def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: float = 0.0):
+    """The demo's log in the record schema: the daemon's rows (observer, wrench, thrust, commands, flags)
+    at each SITL step, with the state, errors and funnel columns recomputed from the *true* state by the
+    same `Controller.report` the in-process run uses. Steps without a daemon row hold the previous row
+    (the command was held). Returns (data array, columns, rows matched)."""
+    from daemon.laws import make_controller
+
+    ctrl = make_controller(controller, sc.vehicle, sc.reference(), sc.boundaries, sc.controller_tables,
+                           period=sc.dt)
+    n_thr = sc.vehicle.thrusters.count
+    cols = columns(n_thr)
+    ix = {c: i for i, c in enumerate(cols)}
+    t_all = truth["t"]
+    keep = t_all >= t_offset - 1e-9
+    t_sim = t_all[keep]
+    eta_all, nu_all = truth["eta"][keep], truth["nu"][keep]
+    n = len(t_sim)
+    data = np.zeros((n, len(cols)))
+    matched = 0
+    if dlog is not None and len(dlog.get("t", [])):
+        dt_ = np.asarray(dlog["t"])
+        dmat = np.column_stack([np.asarray(dlog[c]) for c in cols])
+        dt_half = 0.5 / sc.control_rate_hz
+    else:
+        dt_, dmat, dt_half = np.zeros(0), np.zeros((0, len(cols))), 0.0
+    prev = np.zeros(len(cols))
+    j = 0
+    for k in range(n):
+        t_ref = t_sim[k] - t_offset
+        while j < len(dt_) and dt_[j] < t_ref - dt_half:
+            j += 1
+        if j < len(dt_) and abs(dt_[j] - t_ref) <= dt_half:
+            prev = dmat[j]
+            matched += 1
+        row = prev.copy()
+        eta, nu = eta_all[k], nu_all[k]
+        ref = ctrl.reference.sample(t_ref)
+        rep = ctrl.report(t_ref, eta, ref)
+        row[ix["t"]] = t_ref
+        row[ix["ref_x"]:ix["ref_x"] + 3] = ref.p
+        row[ix["ref_vx"]:ix["ref_vx"] + 3] = ref.v
+        row[ix["ref_psi"]], row[ix["ref_psi_dot"]] = ref.psi, ref.psi_dot
+        row[ix["x"]:ix["x"] + 6] = eta
+        row[ix["u"]:ix["u"] + 6] = nu
+        row[ix["e_x"]:ix["e_x"] + 3] = rep.z_a1
+        row[ix["dist"]], row[ix["r_inner"]], row[ix["r_outer"]] = rep.distance, rep.r_inner, rep.r_outer
+        row[ix["yaw_err"]], row[ix["yaw_bound"]] = rep.yaw_error, rep.yaw_bound
+        row[ix["boundary_breach"]], row[ix["yaw_breach"]] = float(rep.boundary_breach), float(rep.yaw_breach)
+        data[k] = row
+    return data, cols, matched
+
+
+def _events(log_path: Path, name: str) -> list[dict]:
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()
+    except OSError:
+        return []
+    return [parse_kv_line(ln) for ln in lines if f"event={name} " in ln or ln.endswith(f"event={name}")]
+
+
+def _daemon_stopped(log_path: Path) -> dict:
+    try:
+        lines = log_path.read_text(errors="replace").splitlines()
+    except OSError:
+        return {}
+    for line in reversed(lines):
+        if "event=stopped" in line:
+            return parse_kv_line(line)
+    return {}
+
+
+def _num(s, default=math.nan):
+    try:
+        return float(s)
+    except (TypeError, ValueError):
+        return default
+
+
+def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, duration: float | None = None,
+             controller: str = "blf", realtime: bool = False, gcs_port: int = 0, plot: bool = True,
+             sensor_errors: bool = True, on_ready=None) -> dict:
+    """Run the two-process demo; returns the summary dict (also written to out/summary.json)."""
+    sc = load_scenario(scenario).with_overrides(seed=seed, duration_s=duration)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    truth_path, dlog_path = out / "truth.npz", out / "daemon-log.npz"
+    for p in (truth_path, dlog_path):
+        if p.exists():
+            p.unlink()
+    env = _child_env()
+    py = sys.executable
+    wall0 = time.perf_counter()
+    sitl_argv = [py, "-m", "sitl.cli", "serve", "--scenario", scenario, "--seed", str(sc.seed),
+                 "--duration", repr(sc.duration_s), "--url", "udpin:127.0.0.1:0",
+                 "--mode", "realtime" if realtime else "lockstep", "--record", str(truth_path), "--ready",
+                 "--connect-timeout", "30"]
+    if not sensor_errors:
+        sitl_argv.append("--no-sensor-errors")
+    sitl = _Proc(sitl_argv, out / "sitl.log", env)
+    rtd = None
+    try:
+        ready = sitl.wait_line("READY ", 30.0)
+        if ready is None:
+            raise RuntimeError(f"rt-sitl serve did not start (see {out / 'sitl.log'})")
+        port = int(json.loads(ready)["local"].rsplit(":", 1)[1])
+        gport = gcs_port or _free_udp_port()
+        cfg = daemon_config_for(sc, scenario, controller, port, gport, dlog_path, realtime)
+        (out / "rtd.toml").write_text("# written by rt-sitl demo\n" + toml_dumps(cfg))
+        rtd = _Proc([py, "-m", "daemon.main", "--config", str(out / "rtd.toml")], out / "rtd.log", env)
+        if on_ready is not None:
+            on_ready({"sitl_port": port, "gcs_url": f"udpout:127.0.0.1:{gport}", "rtd_pid": rtd.p.pid,
+                      "sitl_pid": sitl.p.pid})
+        budget = 60.0 + (sc.duration_s * 1.5 if realtime else sc.duration_s)   # lockstep rtf >= 1 assumed
+        end = sitl.wait_line("END ", budget)
+        if end is None:
+            raise RuntimeError(f"rt-sitl serve did not finish in {budget:.0f} s (see {out / 'sitl.log'}, "
+                               f"{out / 'rtd.log'})")
+        rtd_rc = rtd.terminate(15.0)        # at once: the odometry has stopped
+        done = sitl.wait_line("DONE ", 60.0)
+        if done is None:
+            raise RuntimeError(f"rt-sitl serve did not write its record (see {out / 'sitl.log'})")
+        sitl_stats = json.loads(done)
+        sitl.p.wait(30)
+    finally:
+        for p in (rtd, sitl):
+            if p is not None:
+                p.kill()
+    demo_wall = time.perf_counter() - wall0
+    if rtd_rc != 0:
+        raise RuntimeError(f"rtd exited with status {rtd_rc} (see {out / 'rtd.log'})")
+
+    from .serve import load_truth
+    truth = load_truth(truth_path)
+    dlog = load_log(dlog_path) if dlog_path.exists() else None
+    t_offset = 0.0
+    if realtime:
+        armed = np.flatnonzero(truth["armed"])
+        t_offset = float(truth["t"][armed[0]]) if armed.size else 0.0
+    data, cols, matched = merge_truth(sc, controller, truth, dlog, t_offset)
+    np.savez_compressed(out / "log.npz", data=data, columns=np.array(cols))
+    logd = {c: data[:, i] for i, c in enumerate(cols)}
+    stopped = _daemon_stopped(out / "rtd.log")
+    done_ts = [e.get("ts", "") for e in _events(out / "sitl.log", "sitl_done")]
+    fs_all = _events(out / "rtd.log", "failsafe")
+    # a fail-safe after the SITL's last step (odometry stopped at the end of the scenario) is no failure
+    fs_run = [e for e in fs_all if not done_ts or e.get("ts", "") <= done_ts[-1]]
+    summary = {"controller": controller, "scenario": sc.name, "seed": sc.seed}
+    summary.update(summarize(logd, sc.dt))
+    summary.update({"wall_s": sitl_stats.get("wall_s"), "control_rate_hz": sc.control_rate_hz,
+                    "plant_step_s": sc.plant_step_s, "integrator": "rk4"})
+    summary.update({
+        "run": "demo (rt-sitl serve + rtd, separate processes, MAVLink 2 over UDP 127.0.0.1)",
+        "mode": "realtime" if realtime else "lockstep",
+        "state_source": "sitl truth",
+        "late_commands": sitl_stats.get("late_commands"),
+        "missing_commands": sitl_stats.get("missing_commands"),
+        "dropped_odometry": sitl_stats.get("dropped_odometry"),
+        "bad_commands": sitl_stats.get("bad_commands"),
+        "sitl_steps": sitl_stats.get("steps"),
+        "sitl_rtf": sitl_stats.get("rtf"),
+        "latency_us_p50": sitl_stats.get("latency_us_p50"),
+        "latency_us_p99": sitl_stats.get("latency_us_p99"),
+        "daemon_rows_matched": matched,
+        "daemon_ticks": int(_num(stopped.get("ticks"), -1)),
+        "daemon_law_ticks": int(_num(stopped.get("law_ticks"), -1)),
+        "daemon_failsafes": len(fs_run),
+        "daemon_failsafe_reasons": [e.get("text", "") for e in fs_run][:10],
+        "daemon_odometry_rejected": int(sum(_num(v, 0) for k, v in stopped.items()
+                                            if k.startswith("rejected."))),
+        "daemon_maxrss_mb": _num(stopped.get("maxrss_mb")),
+        "reference_time_offset_s": t_offset,
+        "demo_wall_s": round(demo_wall, 3),
+    })
+    (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
+    summary["_figures"] = []
+    if plot:
+        try:
+            from .plot import plot_run
+            summary["_figures"] = [str(p) for p in (plot_run(out) or [])]
+        except Exception as e:      # matplotlib missing, plot module not there yet, ...
+            summary["_plot_error"] = f"{type(e).__name__}: {e}"
+    return summary
+
+
+def _free_udp_port() -> int:
+    import socket
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+# ---- CLI --------------------------------------------------------------------------------------------------
+
+def add_parser(sub):
+    p = sub.add_parser("demo", help="rt-sitl serve + rtd as separate processes over UDP; summary + figures")
+    p.add_argument("--out", required=True, type=Path)
+    p.add_argument("--scenario", default="paper", help="'paper' or a scenario TOML file")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--duration", type=float, default=None, help="seconds; overrides the scenario")
+    p.add_argument("--controller", default="blf", choices=("blf", "a", "b"))
+    p.add_argument("--realtime", action="store_true", help="wall-clock paced SITL and rtd on its wall clock")
+    p.add_argument("--gcs-port", type=int, default=0, help="rtd's GCS link port (default: a free one)")
+    p.add_argument("--no-sensor-errors", action="store_true", help="ignore the scenario's [sensors] table")
+    p.add_argument("--no-plot", action="store_true")
+    p.set_defaults(func=cmd_demo)
+
+
+def cmd_demo(args) -> int:
+    def ready(info):
+        sys.stderr.write(f"rt-sitl demo: rtd pid {info['rtd_pid']}, SITL pid {info['sitl_pid']} on "
+                         f"127.0.0.1:{info['sitl_port']}; watch with: rtctl status --url {info['gcs_url']}\n")
+    try:
+        s = run_demo(args.out, args.scenario, args.seed, args.duration, args.controller, args.realtime,
+                     args.gcs_port, not args.no_plot, not args.no_sensor_errors, on_ready=ready)
+    except RuntimeError as e:
+        sys.stderr.write(f"rt-sitl demo: {e}\n")
+        return 1
+    out = args.out
+    figs = s.pop("_figures", [])
+    perr = s.pop("_plot_error", None)
+    print(f"wrote {out / 'summary.json'}, {out / 'log.npz'} (+ truth.npz, daemon-log.npz, rtd.toml, rtd.log, sitl.log)")
+    for f in figs:
+        print(f"figure {f}")
+    if perr:
+        print(f"figures skipped: {perr}")
+    keys = ("mode", "duration_s", "ticks", "dbcd_outside_s", "yaw_outside_s", "steady_dbcd_max_m",
+            "steady_yaw_max_rad", "min_outer_margin_m", "min_yaw_margin_rad", "thrust_rms_n",
+            "late_commands", "missing_commands", "dropped_odometry", "latency_us_p50", "latency_us_p99",
+            "sitl_rtf", "wall_s", "demo_wall_s", "daemon_failsafes", "daemon_maxrss_mb")
+    print(json.dumps({k: s.get(k) for k in keys}, indent=2))
+    return 0

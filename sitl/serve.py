@@ -1,0 +1,370 @@
+"""`rt-sitl serve`: the plant as its own process, speaking MAVLink 2 over UDP.
+
+    rt-sitl serve [--scenario paper|PATH] [--seed N] [--duration S] [--url udpin:127.0.0.1:14560]
+                  [--mode lockstep|realtime] [--rate HZ] [--timeout S] [--record truth.npz] [--ready]
+
+Sends HEARTBEAT (1 Hz wall) and ODOMETRY (#331) at the odometry rate (default: the scenario's control
+rate, 100 Hz): frame_id LOCAL_NED (or LOCAL_FRD with --frame frd), child_frame_id BODY_FRD, the body-to-NED
+quaternion, body velocities and rates, covariances unknown (NaN), time_usec = simulated time.
+Receives HIL_ACTUATOR_CONTROLS (#93): controls[0:n] = normalised thruster commands, time_usec = the
+ODOMETRY time_usec they answer.
+
+lockstep  after each ODOMETRY wait (up to --timeout wall seconds) for the command answering it, then
+          advance the plant one period with it. A timeout counts `missing` and holds the last command;
+          a command for an older time_usec counts `late` and is dropped.
+realtime  wall-clock paced; each period applies the newest command received (`missing` when none
+          arrived during the period).
+
+Sensor noise and odometry drop-outs come from the scenario's [sensors] table (stream 4 of its seed;
+--no-sensor-errors turns them off). A dropped ODOMETRY is not sent and the plant advances on the held
+command without waiting. The true state of every step is recorded (--record) for the demo's summary.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from daemon.events import event
+from daemon.loop import DeadlineScheduler
+from daemon.mavlink_io import M, MAV_COMP_ID_VIO, Link, LinkError, heartbeat, odometry, wait_readable
+from vehicle.kinematics import euler_to_quaternion
+from vehicle.params import ConfigError
+
+log = logging.getLogger("sitl.serve")
+
+ST_OK, ST_MISSING, ST_DROPPED, ST_HELD = 0, 1, 2, 3
+
+
+class SitlServer:
+    def __init__(self, sc, link: Link, mode: str = "lockstep", rate_hz: float | None = None,
+                 timeout_s: float = 0.5, connect_timeout_s: float = 30.0, sensor_errors: bool = True,
+                 frame: str = "ned", clock=time.perf_counter):
+        if mode not in ("lockstep", "realtime"):
+            raise ConfigError(f"mode: expected lockstep or realtime, got {mode!r}")
+        self.sc = sc
+        self.link = link
+        self.mode = mode
+        self.rate = float(rate_hz or sc.control_rate_hz)
+        if not self.rate > 0:
+            raise ConfigError("rate: must be > 0")
+        self.dt = 1.0 / self.rate
+        self.dt_us = int(round(self.dt * 1e6))
+        self.timeout_s = float(timeout_s)
+        self.connect_timeout_s = float(connect_timeout_s)
+        self.frame_id = M.MAV_FRAME_LOCAL_NED if frame == "ned" else M.MAV_FRAME_LOCAL_FRD
+        self.clock = clock
+        self.plant = sc.make_plant()
+        self.n_thr = self.plant.n_thr
+        self.rng = sc.streams()[3]
+        s = sc.sensors
+        self.noise = np.array([s.position_noise_m] * 3 + [s.attitude_noise_rad] * 3
+                              + [s.velocity_noise_m_s] * 3 + [s.rate_noise_rad_s] * 3) if sensor_errors \
+            else np.zeros(12)
+        self.p_drop = s.dropout_probability if sensor_errors else 0.0
+        self.steps = int(round(sc.duration_s / self.dt))
+        n = self.steps
+        self.rec_t = np.zeros(n)
+        self.rec_eta = np.zeros((n, 6))
+        self.rec_nu = np.zeros((n, 6))
+        self.rec_f = np.zeros((n, self.n_thr))
+        self.rec_u = np.zeros((n, self.n_thr))
+        self.rec_status = np.zeros(n, dtype=np.int8)
+        self.rec_armed = np.zeros(n, dtype=np.int8)
+        self.rec_latency_us = np.full(n, np.nan)
+        self.k = 0
+        self.cmd = np.zeros(self.n_thr)
+        self.cmd_armed = False
+        self.late = 0
+        self.missing = 0
+        self.dropped = 0
+        self.bad_commands = 0
+        self.commands_rx = 0
+        self.statustexts: list[str] = []
+        self._stop = False
+        self._next_hb = 0.0
+        self.wall_s = 0.0
+        self.overruns = 0
+
+    def stop(self, *_):
+        self._stop = True
+
+    # ---- messages -----------------------------------------------------------------------------------
+    def _heartbeat_if_due(self, now: float):
+        if now >= self._next_hb:
+            self.link.send(heartbeat(M.MAV_TYPE_SUBMARINE, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE))
+            self._next_hb = now + 1.0
+
+    def _decode_command(self, m):
+        c = np.asarray(m.controls[: self.n_thr], dtype=float)
+        if not np.all(np.isfinite(c)):
+            self.bad_commands += 1
+            c = np.where(np.isfinite(c), c, 0.0)
+        if np.any(np.abs(c) > 1.0):
+            self.bad_commands += 1
+            c = np.clip(c, -1.0, 1.0)
+        return c, bool(m.mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+
+    def _read(self, t_us: int | None, count: bool = True):
+        """Read pending messages. lockstep: the command answering t_us (others count `late`);
+        realtime: the newest command. None if there is none."""
+        answer = None
+        for m in self.link.read():
+            mid = m.get_msgId()
+            if mid == M.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
+                if not count:
+                    continue
+                self.commands_rx += 1
+                if self.mode == "lockstep":
+                    if t_us is not None and m.time_usec == t_us:
+                        answer = m
+                    else:
+                        self.late += 1
+                else:
+                    answer = m if (answer is None or m.time_usec >= answer.time_usec) else answer
+            elif mid == M.MAVLINK_MSG_ID_STATUSTEXT:
+                txt = m.text.decode(errors="replace") if isinstance(m.text, (bytes, bytearray)) else str(m.text)
+                if len(self.statustexts) < 1000:
+                    self.statustexts.append(txt)
+                event(log, "statustext", severity=m.severity, text=txt)
+        return answer
+
+    def _odometry_bytes(self, t_us: int, eta, nu):
+        if np.any(self.noise):
+            e = self.rng.standard_normal(12) * self.noise
+            eta = eta + e[:6]
+            nu = nu + e[6:]
+        quat = euler_to_quaternion(float(eta[3]), float(eta[4]), float(eta[5]))
+        return self.link.pack(odometry(t_us, eta, nu, self.frame_id, M.MAV_FRAME_BODY_FRD, quat))
+
+    # ---- run ----------------------------------------------------------------------------------------
+    def wait_for_peer(self) -> bool:
+        """Until a valid frame arrives from the daemon (bounded by connect_timeout_s)."""
+        t_end = self.clock() + self.connect_timeout_s
+        next_hb = 0.0
+        while not self._stop:
+            now = self.clock()
+            if now >= t_end:
+                return False
+            if now >= next_hb:
+                self.link.send(heartbeat(M.MAV_TYPE_SUBMARINE, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_STANDBY))
+                next_hb = now + 0.1
+            if wait_readable([self.link], min(0.05, t_end - now)):
+                before = self.link.rx_msgs
+                self._read(None, count=False)
+                if self.link.rx_msgs > before:
+                    return True
+        return False
+
+    def run(self) -> dict:
+        if not self.wait_for_peer():
+            raise TimeoutError(f"no MAVLink peer within {self.connect_timeout_s:g} s")
+        event(log, "sitl_start", mode=self.mode, rate_hz=self.rate, steps=self.steps, url=self.link.url)
+        wall0 = self.clock()
+        if self.mode == "lockstep":
+            self._run_lockstep()
+        else:
+            self._run_realtime()
+        self.wall_s = self.clock() - wall0
+        st = self.stats()
+        event(log, "sitl_done", **{k: v for k, v in st.items() if not isinstance(v, (dict, list))})
+        return st
+
+    def _record(self, k: int, t: float, eta, nu, status: int):
+        self.rec_t[k] = t
+        self.rec_eta[k] = eta
+        self.rec_nu[k] = nu
+        self.rec_f[k] = self.plant.thrust
+        self.rec_status[k] = status
+
+    def _begin_step(self, k: int):
+        """Record the true state of step k and send its ODOMETRY (unless dropped). Returns (t_us, t_sent)."""
+        p = self.plant
+        t_us = k * self.dt_us
+        eta, nu = p.eta, p.nu
+        drop = self.p_drop > 0 and self.rng.random() < self.p_drop
+        if drop:
+            self.dropped += 1
+            self._record(k, t_us * 1e-6, eta, nu, ST_DROPPED)
+            return t_us, None
+        buf = self._odometry_bytes(t_us, eta, nu)
+        t_sent = self.clock()
+        self.link.write(buf)
+        self._record(k, t_us * 1e-6, eta, nu, ST_OK)     # while the daemon computes
+        return t_us, t_sent
+
+    def _apply(self, k: int, m, t_sent):
+        if m is not None:
+            self.cmd, self.cmd_armed = self._decode_command(m)
+            if t_sent is not None and m.time_usec == k * self.dt_us:
+                self.rec_latency_us[k] = (self.clock() - t_sent) * 1e6
+        self.rec_u[k] = self.cmd
+        self.rec_armed[k] = self.cmd_armed
+        self.plant.advance(self.cmd, self.dt)
+
+    def _run_lockstep(self):
+        clock = self.clock
+        for k in range(self.steps):
+            if self._stop:
+                break
+            t_us, t_sent = self._begin_step(k)
+            answer = None
+            if t_sent is not None:
+                deadline = t_sent + self.timeout_s
+                while not self._stop:
+                    answer = self._read(t_us)
+                    if answer is not None:
+                        break
+                    rem = deadline - clock()
+                    if rem <= 0:
+                        break
+                    wait_readable([self.link], rem)
+                if answer is None:
+                    self.missing += 1
+                    self.rec_status[k] = ST_MISSING
+            self._apply(k, answer, t_sent)
+            self.k = k + 1
+            self._heartbeat_if_due(clock())
+
+    def _run_realtime(self):
+        clock = self.clock
+        sched = DeadlineScheduler(self.dt, clock())
+        wait_max = min(self.timeout_s, 0.8 * self.dt)   # leave the rest of the period for the plant step
+        for k in range(self.steps):
+            if self._stop:
+                break
+            while not self._stop:                       # until this step's deadline
+                rem = sched.deadline - clock()
+                if rem <= 0:
+                    break
+                if wait_readable([self.link], rem):
+                    self._absorb(self._read(None))
+            t_us, t_sent = self._begin_step(k)
+            answer = None
+            if t_sent is not None:
+                end = t_sent + wait_max
+                while not self._stop:
+                    m = self._read(t_us)
+                    if m is not None and m.time_usec == t_us:
+                        answer = m
+                        break
+                    self._absorb(m)
+                    rem = end - clock()
+                    if rem <= 0:
+                        break
+                    wait_readable([self.link], rem)
+            if answer is None:
+                self.missing += 1
+                if self.rec_status[k] == ST_OK:
+                    self.rec_status[k] = ST_HELD
+            self._apply(k, answer, t_sent)
+            self.k = k + 1
+            self._heartbeat_if_due(clock())
+            sched.advance(clock())
+        self.overruns = sched.overruns
+
+    def _absorb(self, m):
+        """realtime: a command that is not the answer to the current step: late, but it is the newest."""
+        if m is not None:
+            self.late += 1
+            self.cmd, self.cmd_armed = self._decode_command(m)
+
+    # ---- results ------------------------------------------------------------------------------------
+    def stats(self) -> dict:
+        lat = self.rec_latency_us[: self.k]
+        lat = lat[np.isfinite(lat)]
+        sim = self.k * self.dt
+        return {
+            "mode": self.mode, "steps": self.k, "sim_s": round(sim, 6), "wall_s": round(self.wall_s, 4),
+            "rtf": round(sim / self.wall_s, 3) if self.wall_s > 0 else math.nan,
+            "late_commands": self.late, "missing_commands": self.missing, "dropped_odometry": self.dropped,
+            "bad_commands": self.bad_commands, "commands_rx": self.commands_rx, "overruns": self.overruns,
+            "latency_us_p50": round(float(np.percentile(lat, 50)), 1) if lat.size else math.nan,
+            "latency_us_p99": round(float(np.percentile(lat, 99)), 1) if lat.size else math.nan,
+            "latency_us_max": round(float(np.max(lat)), 1) if lat.size else math.nan,
+            "rx_errors": dict(self.link.rx_errors),
+            "statustexts": self.statustexts[-20:],
+        }
+
+    def save(self, path: Path, extra: dict | None = None):
+        k = self.k
+        meta = {"scenario": self.sc.name, "seed": self.sc.seed, "dt": self.dt, "mode": self.mode,
+                "status_codes": {"ok": ST_OK, "missing": ST_MISSING, "dropped": ST_DROPPED, "held": ST_HELD}}
+        meta.update(extra or {})
+        path.parent.mkdir(parents=True, exist_ok=True)
+        np.savez_compressed(path, t=self.rec_t[:k], eta=self.rec_eta[:k], nu=self.rec_nu[:k],
+                            thrust=self.rec_f[:k], command=self.rec_u[:k], status=self.rec_status[:k],
+                            armed=self.rec_armed[:k], latency_us=self.rec_latency_us[:k],
+                            meta=np.array(json.dumps(meta)))
+
+
+def load_truth(path) -> dict:
+    with np.load(path) as z:
+        d = {k: z[k] for k in z.files if k != "meta"}
+        d["meta"] = json.loads(str(z["meta"]))
+    return d
+
+
+# ---- CLI --------------------------------------------------------------------------------------------------
+
+def add_parser(sub):
+    p = sub.add_parser("serve", help="the plant as its own process (MAVLink 2 over UDP)")
+    p.add_argument("--scenario", default="paper", help="'paper' or a scenario TOML file")
+    p.add_argument("--seed", type=int, default=None)
+    p.add_argument("--duration", type=float, default=None, help="seconds of simulated time")
+    p.add_argument("--url", default="udpin:127.0.0.1:14560", help="pymavlink URL (udpin: port 0 = any free)")
+    p.add_argument("--mode", choices=("lockstep", "realtime"), default="lockstep")
+    p.add_argument("--rate", type=float, default=None, help="odometry rate, Hz (default: scenario control rate)")
+    p.add_argument("--timeout", type=float, default=0.5, help="lockstep: wall seconds to wait for a command")
+    p.add_argument("--connect-timeout", type=float, default=30.0, help="wall seconds to wait for the daemon")
+    p.add_argument("--frame", choices=("ned", "frd"), default="ned", help="ODOMETRY frame_id LOCAL_NED/LOCAL_FRD")
+    p.add_argument("--no-sensor-errors", action="store_true", help="ignore the scenario's [sensors] table")
+    p.add_argument("--record", type=Path, default=None, help="write the true-state record (.npz) here")
+    p.add_argument("--ready", action="store_true",
+                   help="print 'READY {json}' on stdout once bound, 'END {json}' when the scenario is over "
+                        "and 'DONE {json}' (statistics) after the record is written")
+    p.set_defaults(func=cmd_serve)
+
+
+def cmd_serve(args) -> int:
+    from .scenario import load_scenario
+
+    from daemon.events import KeyValueFormatter
+    for h in logging.getLogger().handlers:     # one event per line, key=value, as rtd
+        h.setFormatter(KeyValueFormatter())
+    sc = load_scenario(args.scenario).with_overrides(seed=args.seed, duration_s=args.duration)
+    try:
+        link = Link(args.url, "sitl", 1, MAV_COMP_ID_VIO)
+    except (LinkError, ValueError) as e:
+        raise ConfigError(f"url: {e}") from None
+    srv = SitlServer(sc, link, args.mode, args.rate, args.timeout, args.connect_timeout,
+                     not args.no_sensor_errors, args.frame)
+    signal.signal(signal.SIGTERM, srv.stop)
+    signal.signal(signal.SIGINT, srv.stop)
+    if args.ready:
+        sys.stdout.write("READY " + json.dumps({"local": link.local_address, "url": args.url}) + "\n")
+        sys.stdout.flush()
+    code = 0
+    try:
+        st = srv.run()
+        if args.ready:                     # the scenario is over: say so before the (slow) record write
+            sys.stdout.write("END " + json.dumps({"steps": srv.k}) + "\n")
+            sys.stdout.flush()
+    except TimeoutError as e:
+        event(log, "sitl_no_peer", logging.ERROR, error=str(e))
+        st = srv.stats()
+        code = 3
+    finally:
+        if args.record is not None:
+            srv.save(args.record, {"stats": {k: v for k, v in srv.stats().items() if k != "statustexts"}})
+        link.close()
+    if args.ready:
+        sys.stdout.write("DONE " + json.dumps(st) + "\n")
+        sys.stdout.flush()
+    return code

@@ -1,0 +1,555 @@
+"""Unit tests of rtd: config validation, odometry sanity, fail-safe state machine, scheduler, tick logic.
+
+No timing assertions; sockets only on 127.0.0.1 with ephemeral ports; every loop bounded."""
+from __future__ import annotations
+
+import math
+import socket
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from daemon import telemetry
+from daemon.config import config_from_dict, load_config
+from daemon.loop import Daemon, DeadlineScheduler
+from daemon.main import main as rtd_main
+from daemon.mavlink_io import M, Link, new_mav, odometry, parse_url, statustexts
+from daemon.safety import Mode, OdometryLimits, SafetyMachine, check_odometry, odometry_state, reason_key
+from vehicle.kinematics import euler_to_quaternion
+from vehicle.params import ConfigError
+
+ROOT = Path(__file__).resolve().parent.parent
+SITL_TOML = ROOT / "daemon" / "config" / "sitl.toml"
+FIELD_TOML = ROOT / "daemon" / "config" / "field-example.toml"
+
+
+def base_config() -> dict:
+    return tomllib.loads(SITL_TOML.read_text())
+
+
+def with_key(d: dict, dotted: str, value):
+    d = {k: (dict(v) if isinstance(v, dict) else v) for k, v in d.items()}
+    parts = dotted.split(".")
+    cur = d
+    for p in parts[:-1]:
+        cur[p] = dict(cur.get(p, {}))
+        cur = cur[p]
+    cur[parts[-1]] = value
+    return d
+
+
+# ---- config ---------------------------------------------------------------------------------------------
+
+def test_shipped_configs_validate():
+    c = load_config(SITL_TOML)
+    assert c.lockstep and c.arming.auto_arm and c.output == "mavlink"
+    f = load_config(FIELD_TOML)
+    assert f.loop.clock == "wall" and not f.arming.auto_arm and f.links.vehicle.startswith("/dev/")
+
+
+@pytest.mark.parametrize("key, value", [
+    ("loop.rate_hz", 0.0),
+    ("loop.rate_hz", "fast"),
+    ("loop.clock", "gps"),
+    ("loop.rate", 100.0),                       # unknown key
+    ("links.vehicle", "udpout:127.0.0.1"),      # no port
+    ("links.vehicle", "bogus:1:2"),
+    ("links.gcs", "udpin:127.0.0.1:99999"),
+    ("links.source_system", 0),
+    ("safety.freshness_timeout_s", -1.0),
+    ("safety.freshness_timeout_s", 0.001),      # shorter than one period
+    ("safety.frame_ids", []),
+    ("safety.quaternion_tolerance", "x"),
+    ("arming.auto_arm", "yes"),
+    ("arming.arm_healthy_s", -0.5),
+    ("telemetry.rate_hz", 0.0),
+    ("log.format", "xml"),
+    ("log.path", "/tmp/x.csv"),
+    ("controller.type", "pid"),
+    ("controller.blf.k1", "x"),
+    ("controller.blf.no_such_gain", 1.0),
+    ("boundaries.rho_inf1", 0.1),               # outer radius below sqrt(eps_1b)
+    ("reference.type", "spiral"),
+    ("output", "serial"),
+    ("vehicle", "/nonexistent/vehicle.toml"),
+    ("telemetri", {}),                          # unknown table
+])
+def test_config_errors_name_the_key(key, value):
+    d = with_key(base_config(), key, value)
+    with pytest.raises(ConfigError) as ei:
+        config_from_dict(d)
+    msg = str(ei.value)
+    top = key.split(".")[0]
+    if top == "safety" and key.endswith("freshness_timeout_s"):
+        assert msg.startswith("safety.freshness_timeout_s"), msg
+    elif top in ("output", "vehicle", "telemetri"):
+        assert msg.startswith(top), msg
+    else:
+        assert msg.startswith(key), msg
+
+
+def test_missing_reference_named():
+    d = base_config()
+    del d["reference"]
+    with pytest.raises(ConfigError, match=r"^reference"):
+        config_from_dict(d)
+
+
+def test_can_output_is_a_clean_hook():
+    d = with_key(base_config(), "output", "can")
+    d["can"] = {"interface": "virtual"}
+    try:
+        cfg = config_from_dict(d)
+    except ConfigError as e:                       # can_io.make_output not written yet: a config error
+        assert str(e).startswith(("output", "can")), e
+        return
+    assert cfg.output == "can" and cfg.can == {"interface": "virtual"}
+
+
+def test_main_exit_2_without_traceback(tmp_path, capsys):
+    p = tmp_path / "bad.toml"
+    p.write_text('[loop]\nrate_hz = -5\n[reference]\ntype = "paper_dubins"\n')
+    assert rtd_main(["--config", str(p)]) == 2
+    err = capsys.readouterr().err
+    assert "loop.rate_hz" in err and "Traceback" not in err
+    p.write_text("not = [toml")
+    assert rtd_main(["--config", str(p)]) == 2
+    assert rtd_main(["--config", str(tmp_path / "missing.toml")]) == 2
+
+
+def test_console_script_exit_2(tmp_path):
+    p = tmp_path / "bad.toml"
+    p.write_text('[arming]\nauto_arm = 1\n[reference]\ntype = "paper_dubins"\n')
+    r = subprocess.run([sys.executable, "-m", "daemon.main", "--config", str(p)], capture_output=True,
+                       text=True, timeout=30)
+    assert r.returncode == 2
+    assert "arming.auto_arm" in r.stderr and "Traceback" not in r.stderr
+
+
+def test_url_parsing():
+    assert parse_url("udpin:127.0.0.1:14550").kind == "udpin"
+    assert parse_url("udp:0.0.0.0:0").kind == "udpin"
+    u = parse_url("udpout:127.0.0.1:14560")
+    assert (u.kind, u.host, u.port) == ("udpout", "127.0.0.1", 14560)
+    s = parse_url("/dev/ttyUSB0,57600")
+    assert (s.kind, s.device, s.baud) == ("serial", "/dev/ttyUSB0", 57600)
+    for bad in ("", "udpin:1.2.3.4", "udpout:h:0", "mcast:", "foo:bar", "/dev/tty,x"):
+        with pytest.raises(ValueError):
+            parse_url(bad)
+
+
+# ---- odometry sanity ------------------------------------------------------------------------------------
+
+_tx = new_mav(1, 197)
+_rx = new_mav(1, 191)
+
+
+def wire(msg):
+    """Pack + parse through pymavlink: fields come back float32 as on the wire."""
+    buf = msg.pack(_tx)
+    _rx.buf = bytearray()
+    _rx.buf_index = 0
+    out = _rx.parse_buffer(buf)
+    assert out and out[0].get_type() == msg.get_type()
+    return out[0]
+
+
+ETA = np.array([1.0, -2.0, 2.5, 0.1, -0.2, 2.9])
+NU = np.array([0.2, -0.1, 0.05, 0.01, -0.02, 0.3])
+
+
+def odo(t_us=1000, eta=ETA, nu=NU, **kw):
+    return wire(odometry(t_us, eta, nu, **kw))
+
+
+def test_good_odometry_and_state_roundtrip():
+    m = odo()
+    assert check_odometry(m, None, None, OdometryLimits()) is None
+    assert check_odometry(m, 999, 0, OdometryLimits()) is None
+    eta, nu = odometry_state(m)
+    assert np.allclose(eta, ETA, atol=1e-6) and np.allclose(nu, NU, atol=1e-6)
+
+
+@pytest.mark.parametrize("mk, key", [
+    (lambda: odo(eta=np.array([math.nan, 0, 0, 0, 0, 0])), "nonfinite"),
+    (lambda: odo(nu=np.array([0, math.inf, 0, 0, 0, 0])), "nonfinite"),
+    (lambda: odo(quat=(math.nan, 0, 0, 1)), "nonfinite"),
+    (lambda: odo(quat=(1.1, 0.0, 0.0, 0.0)), "quaternion"),
+    (lambda: odo(quat=(0.0, 0.0, 0.0, 0.0)), "quaternion"),
+    (lambda: odo(nu=np.array([5.0, 0, 0, 0, 0, 0])), "limits"),
+    (lambda: odo(nu=np.array([0, 0, 0, 0, 0, 9.0])), "limits"),
+    (lambda: odo(eta=np.array([2e4, 0, 0, 0, 0, 0])), "limits"),
+    (lambda: odo(frame_id=M.MAV_FRAME_BODY_FRD), "frame"),
+    (lambda: odo(child_frame_id=M.MAV_FRAME_LOCAL_NED), "frame"),
+    (lambda: odo(quality=-1), "quality"),
+])
+def test_insane_odometry_rejected(mk, key):
+    r = check_odometry(mk(), None, None, OdometryLimits())
+    assert r is not None and reason_key(r) == key, r
+
+
+def test_time_must_increase_unless_reset():
+    lim = OdometryLimits()
+    assert reason_key(check_odometry(odo(1000), 1000, 0, lim)) == "time"      # duplicate
+    assert reason_key(check_odometry(odo(900), 1000, 0, lim)) == "time"       # out of order
+    assert check_odometry(odo(900, reset_counter=1), 1000, 0, lim) is None   # source restarted
+
+
+def test_system_filter():
+    lim = OdometryLimits(system_id=7)
+    assert reason_key(check_odometry(odo(), None, None, lim)) == "system"
+
+
+# ---- fail-safe state machine ----------------------------------------------------------------------------
+
+def kinds(events):
+    return [e.kind for e in events]
+
+
+def test_starts_disarmed_and_arm_needs_healthy_odometry():
+    sm = SafetyMachine(recovery_s=1.0, arm_healthy_s=0.5)
+    assert sm.mode == Mode.DISARMED and not sm.output_enabled
+    ok, ev = sm.arm(0.0)
+    assert not ok and kinds(ev) == ["arm_rejected"]
+    sm.observe(0.0, None)
+    ok, _ = sm.arm(0.2)                   # healthy only 0.2 s < 0.5 s
+    assert not ok
+    sm.observe(0.5, None)
+    ok, ev = sm.arm(0.5)
+    assert ok and kinds(ev) == ["armed"] and ev[0].reset
+    assert sm.mode == Mode.ACTIVE and sm.output_enabled
+
+
+def test_fault_trips_in_the_same_tick_and_recovery_needs_continuous_health():
+    sm = SafetyMachine(recovery_s=1.0, arm_healthy_s=0.0)
+    sm.observe(0.0, None)
+    assert sm.arm(0.0)[0]
+    ev = sm.observe(0.01, "odometry stale 0.21 s > 0.2 s")
+    assert kinds(ev) == ["failsafe"] and ev[0].severity == 2
+    assert sm.mode == Mode.FAILSAFE and not sm.output_enabled
+    assert sm.observe(0.02, "odometry stale") == []          # no repeated events
+    sm.observe(0.10, None)                                     # healthy again from 0.10
+    sm.observe(0.60, None)
+    sm.observe(0.70, "odometry rejected (nonfinite)")          # streak broken
+    sm.observe(0.80, None)
+    assert sm.observe(1.70, None) == [] and sm.mode == Mode.FAILSAFE   # only 0.9 s since 0.80
+    ev = sm.observe(1.80, None)
+    assert kinds(ev) == ["recovered"] and ev[0].reset and sm.mode == Mode.ACTIVE
+    assert sm.failsafe_count == 1
+
+
+def test_disarm_and_failsafe_disarms():
+    sm = SafetyMachine(recovery_s=0.0, arm_healthy_s=0.0, failsafe_disarms=True)
+    sm.observe(0.0, None)
+    sm.arm(0.0)
+    ev = sm.observe(0.1, "law exception: ZeroDivisionError")
+    assert kinds(ev) == ["failsafe", "disarmed"] and sm.mode == Mode.DISARMED
+    sm.observe(0.2, None)
+    assert sm.mode == Mode.DISARMED                      # no silent re-arm
+    assert sm.arm(0.2)[0] and sm.mode == Mode.ACTIVE
+    ok, ev = sm.disarm()
+    assert ok and kinds(ev) == ["disarmed"] and sm.mode == Mode.DISARMED
+
+
+def test_forced_arm_waits_for_health():
+    sm = SafetyMachine(recovery_s=0.5, arm_healthy_s=1.0)
+    ok, ev = sm.arm(0.0, force=True)
+    assert ok and sm.armed and sm.mode == Mode.FAILSAFE
+    sm.observe(0.0, None)
+    sm.observe(0.4, None)
+    assert sm.mode == Mode.FAILSAFE
+    assert kinds(sm.observe(0.5, None)) == ["recovered"]
+
+
+def test_auto_arm_only_once():
+    sm = SafetyMachine(recovery_s=0.0, arm_healthy_s=0.0, auto_arm=True)
+    assert kinds(sm.observe(0.0, "odometry missing")) == []
+    assert kinds(sm.observe(0.01, None)) == ["armed"]
+    sm.disarm()
+    for k in range(10):
+        assert sm.observe(0.02 + k * 0.01, None) == []
+    assert sm.mode == Mode.DISARMED
+
+
+# ---- scheduler ------------------------------------------------------------------------------------------
+
+def test_scheduler_no_drift_with_fake_clock():
+    """Deadlines stay on t0 + k P whatever the tick durations; overruns are counted, slots skipped."""
+    rng = np.random.default_rng(1)
+    P = 0.01
+    t0 = 1234.5678
+    s = DeadlineScheduler(P, t0)
+    now = t0
+    injected = 0
+    for k in range(100_000):
+        assert now <= s.deadline + 1e-12 or k == 0
+        now = s.deadline                          # the fake clock wakes exactly at the deadline
+        work = rng.uniform(0.1, 0.9) * P          # normal tick
+        if k % 997 == 5:
+            work = 2.5 * P                        # an overrun: misses 2 deadlines
+            injected += 1
+        now += work
+        s.advance(now)
+    assert s.overruns == injected
+    assert s.skipped == 2 * injected
+    assert s.k == 100_000 + s.skipped
+    # absolute grid: no accumulated error after 1e5 periods
+    assert s.deadline == pytest.approx(t0 + s.k * P, abs=1e-9)
+    assert (s.deadline - t0) / s.k == pytest.approx(P, rel=1e-12)
+
+
+def test_scheduler_resumes_on_grid_after_long_stall():
+    s = DeadlineScheduler(0.01, 0.0)
+    s.advance(0.005)
+    assert s.deadline == pytest.approx(0.01)
+    s.advance(1.2345)                             # stalled for > 120 periods
+    assert s.overruns == 1 and s.deadline == pytest.approx(1.24) and s.deadline > 1.2345
+
+
+# ---- tick logic of the daemon (real sockets on loopback, fake clock, no processes) -------------------------
+
+class FakeClock:
+    def __init__(self):
+        self.t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+class CaptureOutput:
+    name = "capture"
+
+    def __init__(self):
+        self.sent = []
+        self.failed = 0
+
+    def send(self, commands, time_usec, armed):
+        self.sent.append((np.array(commands, dtype=float), time_usec, armed))
+        return True
+
+    def service(self, now):
+        pass
+
+    def close(self):
+        pass
+
+    def counters(self):
+        return {"sent": len(self.sent)}
+
+
+def make_daemon(**over):
+    d = base_config()
+    d = with_key(d, "links.vehicle", "udpin:127.0.0.1:0")
+    d = with_key(d, "links.gcs", "")
+    for k, v in over.items():
+        d = with_key(d, k.replace("__", "."), v)
+    cfg = config_from_dict(d)
+    clock = FakeClock()
+    dm = Daemon(cfg, clock=clock)
+    cap = CaptureOutput()
+    dm.outputs = [cap]
+    return dm, clock, cap
+
+
+def feed(dm, clock, k, eta=ETA, nu=NU, dt=0.01, **kw):
+    m = odo(int(round(k * dt * 1e6)), eta, nu, **kw)
+    accepted, insane = dm._on_odometry(m, clock())
+    if accepted:
+        dm._safety_now = m.time_usec * 1e-6
+        dm._tick(dm._safety_now, dm._safety_now, m.time_usec)
+    elif insane:
+        dm._tick(dm._safety_now, None, m.time_usec)
+    return accepted, insane
+
+
+def test_daemon_disarmed_sends_neutral_then_arms():
+    dm, clock, cap = make_daemon(arming__auto_arm=False, arming__arm_healthy_s=0.0)
+    try:
+        eta = ETA.copy()
+        eta[:3] += 1.0                            # a large error: the law would push hard
+        for k in range(20):
+            clock.t += 0.001
+            feed(dm, clock, k, eta)
+        assert len(cap.sent) == 20 and all(not c.any() and not armed for c, _, armed in cap.sent)
+        ok, _ = dm.safety.arm(dm._safety_now)
+        assert ok
+        clock.t += 0.001
+        feed(dm, clock, 20, eta)
+        c, t_us, armed = cap.sent[-1]
+        assert armed and np.abs(c).max() > 0 and t_us == 200000
+    finally:
+        dm.close_links()
+
+
+def test_daemon_stale_and_insane_go_neutral_within_the_tick():
+    dm, clock, cap = make_daemon(safety__recovery_s=0.05)
+    try:
+        for k in range(10):
+            clock.t += 0.001
+            feed(dm, clock, k)
+        assert dm.safety.mode == Mode.ACTIVE and cap.sent[-1][2]
+        # insane odometry: neutral in its own tick
+        clock.t += 0.001
+        acc, ins = feed(dm, clock, 10, eta=np.array([math.nan, 0, 0, 0, 0, 0]))
+        assert ins and dm.safety.mode == Mode.FAILSAFE and not cap.sent[-1][0].any()
+        # recovery after 0.05 s (sim time) of healthy odometry
+        modes = []
+        for k in range(11, 20):
+            clock.t += 0.001
+            feed(dm, clock, k)
+            modes.append(dm.safety.mode)
+        assert modes[:5] == [Mode.FAILSAFE] * 5 and modes[-1] == Mode.ACTIVE
+        # stale: wall age beyond the timeout -> watchdog tick is neutral
+        clock.t += 0.25
+        dm._tick(dm._safety_now, None, dm.last_time_usec)
+        assert dm.safety.mode == Mode.FAILSAFE and not cap.sent[-1][0].any()
+        assert "stale" in dm.safety.tripped
+    finally:
+        dm.close_links()
+
+
+@pytest.mark.parametrize("bad", ["raise", "nan"])
+def test_daemon_law_exception_is_failsafe(bad):
+    dm, clock, cap = make_daemon()
+    try:
+        for k in range(3):
+            clock.t += 0.001
+            feed(dm, clock, k)
+        assert dm.safety.mode == Mode.ACTIVE
+
+        real = dm.ctrl.step
+
+        def broken(t, eta, nu):
+            if bad == "raise":
+                raise ZeroDivisionError("boom")
+            out = real(t, eta, nu)
+            out.command = out.command * math.nan
+            return out
+
+        dm.ctrl.step = broken
+        clock.t += 0.001
+        feed(dm, clock, 3)
+        c, _, armed = cap.sent[-1]
+        assert not c.any() and np.all(np.isfinite(c)) and not armed
+        assert dm.safety.mode == Mode.FAILSAFE and "law exception" in dm.safety.tripped
+    finally:
+        dm.close_links()
+
+
+def test_daemon_duplicate_time_is_ignored_not_a_fault():
+    dm, clock, cap = make_daemon()
+    try:
+        for k in range(3):
+            clock.t += 0.001
+            feed(dm, clock, k)
+        n = len(cap.sent)
+        acc, ins = feed(dm, clock, 1)         # replayed older time_usec
+        assert not acc and not ins and len(cap.sent) == n
+        assert dm.rejected["time"] == 1 and dm.safety.mode == Mode.ACTIVE
+    finally:
+        dm.close_links()
+
+
+# ---- link: malformed input is counted, not raised -----------------------------------------------------------
+
+def test_link_counts_malformed_datagrams():
+    lk = Link("udpin:127.0.0.1:0", "t", 1, 191)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        addr = ("127.0.0.1", int(lk.local_address.rsplit(":", 1)[1]))
+        good = odometry(5, ETA, NU).pack(new_mav(1, 197))
+        bad_crc = bytearray(good)
+        bad_crc[-1] ^= 0xFF
+        flipped = bytearray(good)
+        flipped[20] ^= 0x55
+        for dg in (b"\x00\x01garbage", bytes(bad_crc), bytes(flipped), good[:30], b"", good,
+                   bytes(range(256)) * 4):
+            tx.sendto(dg, addr)
+        msgs = []
+        for _ in range(50):
+            msgs += lk.read()
+            if lk.rx_datagrams >= 7:
+                break
+            import select
+            select.select([lk], [], [], 0.1)
+        assert [m.get_type() for m in msgs] == ["ODOMETRY"]
+        assert lk.rx_errors.get("bad_crc", 0) >= 2
+        assert lk.rx_errors.get("truncated", 0) >= 1
+        assert lk.rx_error_total >= 4
+        assert len(lk.clients) == 1                 # only the sender of a valid frame is a peer
+    finally:
+        tx.close()
+        lk.close()
+
+
+def test_statustext_chunks():
+    short = statustexts(2, "x" * 50)
+    assert len(short) == 1 and short[0].id == 0
+    long = statustexts(2, "y" * 120, chunk_id=7)
+    assert [m.chunk_seq for m in long] == [0, 1, 2] and all(m.id == 7 for m in long)
+
+
+# ---- telemetry table ------------------------------------------------------------------------------------
+
+def test_telemetry_roundtrip_and_doc_table():
+    vals = [float(i) for i in range(len(telemetry.FIELDS))]
+    msgs = telemetry.build(vals, 123, 4, np.linspace(-1, 1, 8))
+    back = [wire(m) for m in msgs]
+    d = telemetry.decode_funnel(back[0])
+    assert d == {f.key: float(i) for i, f in enumerate(telemetry.FIELDS)}
+    nvf = {m.name.decode() if isinstance(m.name, bytes) else m.name: m.value
+           for m in back if m.get_type() == "NAMED_VALUE_FLOAT"}
+    assert nvf["dist"] == telemetry.INDEX["dist"]
+    aos = back[-1]
+    assert aos.get_type() == "ACTUATOR_OUTPUT_STATUS" and aos.active == 0xFF
+    doc = (ROOT / "docs" / "daemon.md").read_text()
+    assert telemetry.markdown_table() in doc, "docs/daemon.md telemetry table is out of date"
+
+
+def test_demo_writes_a_valid_daemon_config(tmp_path):
+    from sitl.demo import daemon_config_for, toml_dumps
+    from sitl.scenario import load_scenario
+    sc = load_scenario("paper")
+    text = toml_dumps(daemon_config_for(sc, "paper", "blf", 40000, 40001, tmp_path / "l.npz", False))
+    cfg = config_from_dict(tomllib.loads(text))
+    assert cfg.lockstep and cfg.links.vehicle == "udpout:127.0.0.1:40000"
+    assert cfg.boundaries == sc.boundaries and cfg.reference_table == sc.reference_table
+
+
+def test_quaternion_convention_matches_kinematics():
+    q = euler_to_quaternion(0.1, -0.2, 2.9)
+    m = odo(quat=q)
+    eta, _ = odometry_state(m)
+    assert np.allclose(eta[3:], [0.1, -0.2, 2.9], atol=1e-6)
+
+
+# ---- per-tick log ---------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("segment_rows", [0, 5])
+def test_ticklog_same_schema_as_in_process(tmp_path, segment_rows):
+    from daemon.record import columns, load_log, row
+    from daemon.ticklog import TickLogger
+    cfg = load_config(SITL_TOML)
+    ctrl = cfg.make_controller()
+    tl = TickLogger(tmp_path / "ticks.npz", 8, segment_rows)
+    tl._chunk_rows = 4 if not segment_rows else tl._chunk_rows      # exercise chunking
+    rows = []
+    for k in range(12):
+        out = ctrl.step(k * 0.01, ETA, NU)
+        tl.append(out, ETA, NU)
+        rows.append(row(out, ETA, NU))
+    tl.close()
+    if segment_rows:
+        files = sorted(tmp_path.glob("ticks-*.npz"))
+        assert [f.name for f in files] == ["ticks-0001.npz", "ticks-0002.npz", "ticks-0003.npz"]
+        parts = [load_log(f) for f in files]
+        got = np.concatenate([np.column_stack([p[c] for c in columns(8)]) for p in parts])
+    else:
+        d = load_log(tmp_path / "ticks.npz")
+        assert list(d) == columns(8)
+        got = np.column_stack([d[c] for c in columns(8)])
+    assert np.array_equal(got, np.array(rows), equal_nan=True)
