@@ -10,8 +10,9 @@ import numpy as np
 def thrust_to_command(f: np.ndarray, max_forward: float, max_reverse: float) -> np.ndarray:
     f = np.asarray(f, dtype=float)
     scale = np.where(f >= 0.0, max_forward, max_reverse)
-    u = np.sign(f) * np.sqrt(np.minimum(np.abs(f) / scale, 1.0))   # inf -> +-1
-    return np.where(np.isnan(u), 0.0, u)
+    u = np.copysign(np.sqrt(np.minimum(np.abs(f) / scale, 1.0)), f)   # inf -> +-1
+    u[np.isnan(u)] = 0.0
+    return u
 
 
 def command_to_thrust(u: np.ndarray, max_forward: float, max_reverse: float) -> np.ndarray:

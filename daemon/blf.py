@@ -140,17 +140,20 @@ class BlfController(Controller):
     def __init__(self, model, reference, boundaries: Boundaries, gains: BlfGains = BlfGains(), **kw):
         super().__init__(model, reference, boundaries, **kw)
         self.gains = gains
-        self.obs1 = SuperTwistingObserver(3, gains.k1, gains.k2, gains.k3, gains.k4)
-        self.obs2 = SuperTwistingObserver(3, gains.p1, gains.p2, gains.p3, gains.p4)
-        self._f_prev = None     # (M1^-1 (tau1 - n1), M2^-1 (tau2 - n2)) over the last interval
+        # (18) on v with k1..k4 and (19) on omega with p1..p4, as one 6-component observer
+        self.obs = SuperTwistingObserver(6, *([k] * 3 + [p] * 3 for k, p in (
+            (gains.k1, gains.p1), (gains.k2, gains.p2), (gains.k3, gains.p3), (gains.k4, gains.p4))))
+        self._f_prev = None     # [M1^-1 (tau1 - n1); M2^-1 (tau2 - n2)] over the last interval
+        self._M_blocks_inv = np.zeros((6, 6))
+        self._M_blocks_inv[:3, :3] = model.M1_inv
+        self._M_blocks_inv[3:, 3:] = model.M2_inv
         self._t_obs = None
         self._f_est = self.neutral()    # modelled thruster forces (observer_thruster_lag)
 
     def reset(self):
         super().reset()
         self._f_est = self.neutral()
-        self.obs1.reset()
-        self.obs2.reset()
+        self.obs.reset()
         self._f_prev = None
         self._t_obs = None
 
@@ -161,13 +164,10 @@ class BlfController(Controller):
         n1, n2 = n[:3], n[3:]
         # observer (18)-(19), implicit Euler to this measurement
         if self._f_prev is None:
-            self.obs1.update(nu[:3], np.zeros(3), 0.0)
-            self.obs2.update(nu[3:], np.zeros(3), 0.0)
+            d = self.obs.update(nu, np.zeros(6), 0.0)
         else:
-            h = t - self._t_obs
-            self.obs1.update(nu[:3], self._f_prev[0], h)
-            self.obs2.update(nu[3:], self._f_prev[1], h)
-        d1, d2 = self.obs1.d_hat, self.obs2.d_hat
+            d = self.obs.update(nu, self._f_prev, t - self._t_obs)
+        d1, d2 = d[:3], d[3:]
 
         v, w = nu[:3], nu[3:]
         phi, theta, psi = eta[3], eta[4], eta[5]
@@ -250,6 +250,6 @@ class BlfController(Controller):
             f_mean = f_c + (self._f_est - f_c) * (T / h) * (1.0 - e)
             self._f_est = f_c + (self._f_est - f_c) * e
             tau = self.allocator.B @ f_mean
-        self._f_prev = (self.model.M1_inv @ (tau[:3] - n[:3]), self.model.M2_inv @ (tau[3:] - n[3:]))
+        self._f_prev = self._M_blocks_inv @ (tau - n)    # [M1^-1 (tau1 - n1); M2^-1 (tau2 - n2)]
         self._t_obs = t
         return out

@@ -22,9 +22,12 @@ import numpy as np
 
 
 class SuperTwistingObserver:
-    def __init__(self, n: int, k1: float, k2: float, k3: float, k4: float):
+    """Per-component observer; the gains k1..k4 are scalars or one value per component (the BLF law
+    runs one 6-component instance: k on the linear velocities, p on the angular rates)."""
+
+    def __init__(self, n: int, k1, k2, k3, k4):
         self.n = n
-        self.k = (float(k1), float(k2), float(k3), float(k4))
+        self.k = tuple(np.broadcast_to(np.asarray(k, dtype=float), (n,)).tolist() for k in (k1, k2, k3, k4))
         self.reset()
 
     def reset(self, v0: np.ndarray | None = None):
@@ -39,26 +42,28 @@ class SuperTwistingObserver:
         if self.v_hat is None or h <= 0.0:
             self.v_hat = v.copy()
             return self.d_hat
-        k1, k2, k3, k4 = self.k
+        K1, K2, K3, K4 = self.k
         e_star = (v - self.v_hat - h * (f_prev + self.d_hat)).tolist()
-        A = 1.0 + h * k2 + h * h * k4
-        B = h * k1
-        c0 = h * h * k3
         e = [0.0] * self.n
-        sigma = [0.0] * self.n
+        dd = [0.0] * self.n
+        hh = h * h
         for i, es in enumerate(e_star):
+            k1, k2, k3, k4 = K1[i], K2[i], K3[i], K4[i]
+            c0 = hh * k3
             mag = abs(es)
             if mag <= c0:                       # on the sliding set: e = 0, sigma = e*/(h^2 k3)
-                sigma[i] = es / c0 if c0 > 0 else 0.0
+                dd[i] = h * k3 * (es / c0) if c0 > 0 else 0.0
                 continue
+            A = 1.0 + h * k2 + hh * k4
+            B = h * k1
             c = mag - c0
             # A y^2 + B y - c = 0 with y = |e|^1/2 >= 0 (rationalised root, no cancellation)
             y = 2.0 * c / (B + math.sqrt(B * B + 4.0 * A * c)) if B > 0 else math.sqrt(c / A)
             sg = 1.0 if es > 0 else -1.0
             e[i] = sg * y * y
-            sigma[i] = sg
+            dd[i] = h * (k3 * sg + k4 * e[i])
         e_arr = np.array(e)
-        self.d_hat = self.d_hat + h * (k3 * np.array(sigma) + k4 * e_arr)
+        self.d_hat = self.d_hat + np.array(dd)
         self.v_hat = v - e_arr
         self.v_tilde = e_arr
         return self.d_hat
