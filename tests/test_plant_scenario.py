@@ -113,3 +113,12 @@ def test_cli_run_writes_summary_with_required_keys(tmp_path):
     from daemon.record import load_log
     log = load_log(out / "log.npz")
     assert len(log["t"]) == 200 and "dist" in log and "u8" in log
+
+
+def test_user_waypoint_scenario_holds_its_funnels():
+    """The shipped example of a user reference (waypoints, arcs, NED current) through the first turn."""
+    from pathlib import Path
+    path = Path(__file__).resolve().parents[1] / "sitl" / "scenarios" / "pipeline.toml"
+    sc = load_scenario(str(path)).with_overrides(duration_s=60.0)
+    _, s = run_closed_loop(sc)
+    assert s["dbcd_outside_s"] == 0.0 and s["yaw_outside_s"] == 0.0 and s["nonfinite_ticks"] == 0
