@@ -193,8 +193,7 @@ class BlfController(Controller):
         alpha1_dot = -_cross(w, alpha1) + R.T @ q_dot   # d/dt R^T = -S(omega) R^T
         z3 = v - alpha1
         # eq. (24), corrected: M1 does not multiply the bracket
-        M1 = mdl.M1
-        tau1 = n1 - M1 @ d1 + M1 @ (alpha1_dot - g.beta_1 * z3) - 2.0 * W * (M1 @ (R.T @ z))
+        tau1 = n1 + mdl.M1 @ (alpha1_dot - g.beta_1 * z3 - d1 - 2.0 * W * (R.T @ z))
 
         # ---- yaw channel -------------------------------------------------------------------
         e, e_dot, e_ddot = self._f2.eps(t)

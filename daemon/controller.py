@@ -7,6 +7,7 @@ judged by. Pure math: no I/O, no clocks.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass, field
 
@@ -128,13 +129,15 @@ class Controller:
     def step(self, t: float, eta: np.ndarray, nu: np.ndarray) -> ControlOutput:
         ref = self.reference.sample(t)
         jump = False
-        if self._t_prev is not None:
-            jump = any(self._t_prev < tj <= t for tj in self._jumps)
+        if self._t_prev is not None and self._jumps:
+            # a join in (t_prev, t]: the number of jump times <= t grew
+            jump = bisect.bisect_right(self._jumps, t) > bisect.bisect_right(self._jumps, self._t_prev)
         wrench, extra = self.law(t, eta, nu, ref)
-        nonfinite = not np.all(np.isfinite(wrench))
+        nonfinite = not math.isfinite(float(np.abs(wrench).sum()))   # any NaN/inf makes the sum so
         if nonfinite:
             wrench = np.zeros(6)
-        wrench = np.clip(wrench, -self.wrench_limit, self.wrench_limit)
+        else:
+            wrench = np.minimum(np.maximum(wrench, -self.wrench_limit), self.wrench_limit)
         res = self.allocator.allocate(wrench)
         thrust = res.thrust
         command = thrust_to_command(thrust, self._fmax, self._frev)
