@@ -147,6 +147,7 @@ class BlfController(Controller):
         self._M_blocks_inv = np.zeros((6, 6))
         self._M_blocks_inv[:3, :3] = model.M1_inv
         self._M_blocks_inv[3:, 3:] = model.M2_inv
+        self._i23, self._i33 = float(model.M2_inv[1, 2]), float(model.M2_inv[2, 2])
         self._t_obs = None
         self._f_est = self.neutral()    # modelled thruster forces (observer_thruster_lag)
 
@@ -170,7 +171,7 @@ class BlfController(Controller):
         d1, d2 = d[:3], d[3:]
 
         v, w = nu[:3], nu[3:]
-        phi, theta, psi = eta[3], eta[4], eta[5]
+        phi, theta, psi = eta[3:].tolist()     # plain floats (numpy scalars are slow in scalar math)
         R = rotation(phi, theta, psi)
 
         # ---- translational channel -----------------------------------------------------------
@@ -205,9 +206,10 @@ class BlfController(Controller):
         gy, gy_z, gy_e, gy_ed = yaw_gain(z2, e, e_dot)
         cph, sph = math.cos(phi), math.sin(phi)
         cth, sth = math.cos(theta), math.sin(theta)
-        phi_dot = w[0] + (sph * w[1] + cph * w[2]) * sth / cth      # eq. (2)
-        theta_dot = cph * w[1] - sph * w[2]
-        psi_dot = (sph * w[1] + cph * w[2]) / cth
+        p_, q_, r_ = w.tolist()
+        phi_dot = p_ + (sph * q_ + cph * r_) * sth / cth      # eq. (2)
+        theta_dot = cph * q_ - sph * r_
+        psi_dot = (sph * q_ + cph * r_) / cth
         z2_dot = psi_dot - ref.psi_dot
         psi_star = ref.psi_dot + gy * z2                            # eq. (15), yaw row
         gy_dot = gy_z * z2_dot + gy_e * e_dot + gy_ed * e_ddot
@@ -216,15 +218,16 @@ class BlfController(Controller):
         F, G = cth / cph, sph / cph
         F_dot = (-sth * theta_dot * cph + cth * sph * phi_dot) / (cph * cph)
         G_dot = phi_dot / (cph * cph)
-        alpha2 = F * psi_star - G * w[1]
-        z4 = w[2] - alpha2
+        alpha2 = F * psi_star - G * q_
+        z4 = r_ - alpha2
         # r_dot and q_dot under tau_2 = [0, 0, N] in the nominal model (4): omega_dot = M2^-1 (tau2 - n2) + d2
         Mi = mdl.M2_inv
-        u2 = Mi @ n2
-        i23, i33 = Mi[1, 2], Mi[2, 2]
+        _, u2q, u2r = (Mi @ n2).tolist()
+        _, d2q, d2r = d2.tolist()
+        i23, i33 = self._i23, self._i33
         # alpha2_dot = A0 - G q_dot; target r_dot = alpha2_dot - beta_2 z4 - 2 W2 (c_phi/c_theta) z2, eq. (25)
-        A0 = F_dot * psi_star + F * psi_star_dot - G_dot * w[1]
-        rhs = (A0 - G * (d2[1] - u2[1]) - g.beta_2 * z4 - 2.0 * W2 * (cph / cth) * z2 + u2[2] - d2[2])
+        A0 = F_dot * psi_star + F * psi_star_dot - G_dot * q_
+        rhs = (A0 - G * (d2q - u2q) - g.beta_2 * z4 - 2.0 * W2 * (cph / cth) * z2 + u2r - d2r)
         tau_N = rhs / (i33 + G * i23)
 
         wrench = np.array([tau1[0], tau1[1], tau1[2], 0.0, 0.0, tau_N])

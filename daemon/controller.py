@@ -159,7 +159,7 @@ class Controller:
         dist = math.sqrt(float(z @ z))
         r_in = math.sqrt(self.boundaries.eps_1b)
         r_out = self._f1.rho(t)
-        yaw_err = wrap_angle(eta[5] - ref.psi)
+        yaw_err = wrap_angle(float(eta[5]) - ref.psi)
         yaw_bound = self._f2.rho(t)
         z6 = np.zeros(6)
         return ControlOutput(

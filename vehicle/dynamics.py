@@ -168,11 +168,12 @@ class FastModel(Model):
         self._dl_l = self._dl.tolist()
         self._dq_l = self._dq.tolist()
         self._rg = p.r_g.tolist()
-        W, B = p.weight, p.buoyancy
+        W, B = float(p.weight), float(p.buoyancy)     # plain floats: numpy scalars are 10x slower here
         self._WB = W - B
-        xg, yg, zg = p.r_g
-        xb, yb, zb = p.r_b
+        xg, yg, zg = p.r_g.tolist()
+        xb, yb, zb = p.r_b.tolist()
         self._gx, self._gy, self._gz = xg * W - xb * B, yg * W - yb * B, zg * W - zb * B
+        self._mass = float(p.mass)
 
     def nu_dot_fast(self, eta, nu, tau, vc=(0.0, 0.0, 0.0), vc_dot=None):
         """eta, nu, tau: sequences of floats; vc: body-frame current (linear), vc_dot its derivative.
@@ -194,7 +195,7 @@ class FastModel(Model):
 
     def n_terms(self, eta, nu, vc=(0.0, 0.0, 0.0)) -> list:
         """C_RB(nu) nu + C_A(nu_r) nu_r + D(nu_r) nu_r + g(eta) as a list of floats."""
-        m = self.p.mass
+        m = self._mass
         u, v, w, p, q, r = nu
         xg, yg, zg = self._rg
         # C_RB(nu) nu = [m (w x v - w x (r_g x w)); m r_g x (w x v) + w x I_o w]   (Fossen 3.60)
