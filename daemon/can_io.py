@@ -26,10 +26,12 @@ This module ships to vehicles: it must not import anything from ``sitl``.
 
 from __future__ import annotations
 
+import binascii
 import logging
 import math
 import threading
 import time
+from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable, Optional, Sequence
 
 import numpy as np
@@ -196,6 +198,68 @@ def encode_node_status_frames(
         vendor_specific_status_code=int(vendor_status) & 0xFFFF,
     )
     return encode_message_frames(msg, node_id, priority, transfer_id)
+
+
+class RawCommandEncoder:
+    """Fast encoder of ``uavcan.equipment.esc.RawCommand`` transfers for one
+    fixed node id / priority / ESC mapping: the daemon's hot path.
+
+    Produces byte-for-byte the frames :func:`encode_raw_command_frames`
+    (dronecan's own serialiser and ``Transfer.to_frames``) produces, about ten
+    times faster: the ``int14`` values are packed with integer arithmetic
+    (DroneCAN v0 bit order: for each value its low byte, then its top six
+    bits, MSB first; the ``cmd`` array is the last field, so its length is
+    implicit), the transfer CRC is ``binascii.crc_hqx`` (CRC-16-CCITT, poly
+    0x1021, no reflection) seeded with the data type's ``base_crc`` from
+    dronecan, and the tail bytes follow ``Transfer.to_frames``. tests/test_can.py
+    and tests/test_e2e_can.py check the equivalence and decode the frames
+    with dronecan's parser.
+
+    ``frames(a, transfer_id)`` expects ``a`` already sanitised
+    (:func:`sanitize_commands`): finite, in [-1, 1], one value per thruster.
+    """
+
+    def __init__(self, node_id: int, priority: int, esc_indices: Sequence[int]):
+        _check_ids(node_id, priority)
+        self.esc_indices = _check_esc_indices(esc_indices)
+        self.length = (max(self.esc_indices) + 1) if self.esc_indices else 0
+        dc = _dronecan()
+        self.base_crc = dc.get_dronecan_data_type(dc.uavcan.equipment.esc.RawCommand()).base_crc
+        self.can_id = (int(priority) << 24) | (RAW_COMMAND_DTID << 8) | int(node_id)
+        self._Message = _can().Message
+        nbits = 14 * self.length
+        self._pad = (-nbits) % 8
+        self._nbytes = (nbits + self._pad) // 8
+        # slot order of the cmd array; None = a slot no thruster uses (sent as 0)
+        slot_of = {e: i for i, e in enumerate(self.esc_indices)}
+        self._order = [slot_of.get(k) for k in range(self.length)]
+
+    def payload(self, a) -> bytes:
+        raw = np.rint(np.asarray(a, dtype=np.float64) * CMD_SCALE).astype(np.int64).tolist()
+        bits = 0
+        for i in self._order:
+            x = (raw[i] & 0x3FFF) if i is not None else 0
+            bits = (bits << 14) | ((x & 0xFF) << 6) | (x >> 8)
+        return (bits << self._pad).to_bytes(self._nbytes, "big")
+
+    def frames(self, a, transfer_id: int) -> list:
+        tid = int(transfer_id) & 0x1F
+        payload = self.payload(a)
+        Message, can_id = self._Message, self.can_id
+        if len(payload) <= 7:
+            return [Message(arbitration_id=can_id, is_extended_id=True, data=payload + bytes((0xC0 | tid,)),
+                            check=False)]
+        crc = binascii.crc_hqx(payload, self.base_crc)
+        buf = bytes((crc & 0xFF, crc >> 8)) + payload
+        out = []
+        n = len(buf)
+        toggle = 0
+        for off in range(0, n, 7):
+            tail = (0x80 if off == 0 else 0) | (0x40 if off + 7 >= n else 0) | toggle | tid
+            out.append(Message(arbitration_id=can_id, is_extended_id=True, data=buf[off:off + 7] + bytes((tail,)),
+                               check=False))
+            toggle ^= 0x20
+        return out
 
 
 # --------------------------------------------------------------------------
@@ -453,6 +517,7 @@ class DroneCanOutput:
         self._status: dict[int, dict] = {}  # thruster -> latest decoded status
         self._reported_err: dict[int, int] = {}
 
+        self.settings = None  # CanSettings, when built by make_output()
         self.link_ok = False
         self.link_reason = "not opened"
         self._owns_bus = bus is None
@@ -471,7 +536,7 @@ class DroneCanOutput:
             self._last_reopen_try = self._clock()
             self.reopen_attempts += 1
             try:
-                self._bus = _can().Bus(**self.bus_kwargs)
+                self._bus = _read_ahead(_can().Bus(**self.bus_kwargs))
                 self.link_ok = True
                 self.link_reason = ""
             except Exception as exc:
@@ -482,6 +547,7 @@ class DroneCanOutput:
     def _set_esc_indices(self, esc_indices: Iterable[int]) -> None:
         self.esc_indices = _check_esc_indices(list(esc_indices))
         self._esc_to_thruster = {e: i for i, e in enumerate(self.esc_indices)}
+        self._encoder = RawCommandEncoder(self.node_id, self.priority, self.esc_indices)
 
     @property
     def n_thrusters(self) -> int:
@@ -513,7 +579,7 @@ class DroneCanOutput:
 
     def _reopen_worker(self) -> None:
         try:
-            bus = _can().Bus(**self.bus_kwargs)
+            bus = _read_ahead(_can().Bus(**self.bus_kwargs))
             result = (bus, None)
         except Exception as exc:
             result = (None, exc)
@@ -573,9 +639,15 @@ class DroneCanOutput:
             self.send_failures += 1
             return False
         try:
-            for m in frames:
-                self._bus.send(m, timeout=self.send_timeout_s)
-                self.frames_sent += 1
+            bus = self._bus
+            port = getattr(bus, "serialPortOrig", None)
+            if port is not None and len(frames) > 1 and type(bus).__name__ == "slcanBus":
+                _slcan_write(port, frames, self.send_timeout_s)
+                self.frames_sent += len(frames)
+            else:
+                for m in frames:
+                    bus.send(m, timeout=self.send_timeout_s)
+                    self.frames_sent += 1
         except Exception as exc:  # can.CanError, OSError, serial errors, driver bugs
             self.send_failures += 1
             self._on_bus_error(exc, "send")
@@ -599,7 +671,7 @@ class DroneCanOutput:
             self._set_esc_indices(range(a.size))
         if a.size != len(self.esc_indices):
             raise ValueError(f"got {a.size} commands, configured for {len(self.esc_indices)} thrusters")
-        frames = encode_raw_command_frames(a, self.node_id, self.priority, self._tid_raw, self.esc_indices)
+        frames = self._encoder.frames(a, self._tid_raw)   # == encode_raw_command_frames(), faster
         self._tid_raw = (self._tid_raw + 1) % 32
         self.last_u = a
         return self._send_frames(frames)
@@ -650,7 +722,9 @@ class DroneCanOutput:
         for _ in range(self.max_poll_iterations):
             if n >= self.max_frames_per_poll:
                 break
-            if serial_line and (not _rx_pending(bus) or time.perf_counter() > deadline):
+            if time.perf_counter() > deadline:
+                break
+            if serial_line and not _rx_pending(bus):
                 break
             try:
                 msg = bus.recv(timeout=0)
@@ -780,6 +854,110 @@ class DroneCanOutput:
         self.close()
 
 
+class _ReadAheadPort:
+    """Wraps the pyserial port of a python-can ``slcan`` bus so that its byte-by-byte reads come from memory.
+
+    python-can's slcan reader calls ``port.read(1)`` once per received byte, and through pyserial each call
+    is a ``select`` plus a ``recv`` (``socket://``) or a ``read`` (a tty): a 27-byte frame line costs
+    ~50 system calls, and even the adapter's 2-byte transmit acks (``Z\\r``, three per 8-thruster
+    RawCommand) cost ~0.1 ms per tick. This wrapper fetches everything pending in one call (``recv`` with
+    MSG_DONTWAIT on the socket, ``read(in_waiting)`` on a tty) and serves ``read``/``in_waiting`` from
+    that buffer; when the buffer is empty, ``read`` falls through to the port with its own timeout, so
+    python-can's blocking semantics are unchanged. Everything else (write, flush, timeouts, close)
+    passes through to the real port.
+    """
+
+    __slots__ = ("_port", "_buf")
+
+    def __init__(self, port):
+        object.__setattr__(self, "_port", port)
+        object.__setattr__(self, "_buf", bytearray())
+
+    def __getattr__(self, name):
+        return getattr(self._port, name)
+
+    def __setattr__(self, name, value):
+        setattr(self._port, name, value)
+
+    def _fill(self) -> None:
+        port = self._port
+        sock = getattr(port, "_socket", None)
+        if sock is not None:                     # pyserial socket:// (the SITL's adapter emulation, ser2net)
+            import socket as _socket  # noqa: PLC0415
+
+            try:
+                data = sock.recv(65536, _socket.MSG_DONTWAIT)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                import serial  # noqa: PLC0415
+
+                raise serial.SerialException(f"read failed: {exc}") from None
+            if not data:
+                import serial  # noqa: PLC0415
+
+                raise serial.SerialException("socket disconnected")
+        else:
+            n = port.in_waiting
+            if not n:
+                return
+            data = port.read(n)
+        self._buf.extend(data)
+
+    @property
+    def in_waiting(self) -> int:
+        if not self._buf:
+            self._fill()
+        return len(self._buf)
+
+    def read(self, size: int = 1) -> bytes:
+        buf = self._buf
+        if not buf:
+            self._fill()
+            if not buf:
+                return self._port.read(size)
+        out = bytes(buf[:size])
+        del buf[:size]
+        return out
+
+    def reset_input_buffer(self) -> None:
+        self._buf.clear()
+        self._port.reset_input_buffer()
+
+
+def _read_ahead(bus):
+    """Install `_ReadAheadPort` on a python-can serial-line (slcan) bus; other buses are returned as they are."""
+    port = getattr(bus, "serialPortOrig", None)
+    if port is not None and not isinstance(port, _ReadAheadPort):
+        try:
+            bus.serialPortOrig = _ReadAheadPort(port)
+        except Exception:  # an unexpected bus class: keep python-can's own reader
+            pass
+    return bus
+
+
+def _slcan_write(port, frames: list, timeout: Optional[float]) -> None:
+    """All frames of one transfer to a python-can slcan bus's port in one write.
+
+    The same ASCII lines python-can's ``slcanBus.send`` writes for classic data frames (``Tiiiiiiiildd..``
+    / ``tiiildd..`` + CR), but one ``write`` + ``flush`` instead of one per frame: a multi-frame
+    RawCommand costs one system call, and its frames reach the adapter together.
+    """
+    if timeout != port.write_timeout:
+        port.write_timeout = timeout
+    parts = []
+    for m in frames:
+        if m.is_remote_frame or m.is_fd:
+            raise ValueError("_slcan_write: classic data frames only")
+        data = bytes(m.data)
+        if m.is_extended_id:
+            parts.append(b"T%08X%d%s\r" % (m.arbitration_id, len(data), data.hex().upper().encode()))
+        else:
+            parts.append(b"t%03X%d%s\r" % (m.arbitration_id, len(data), data.hex().upper().encode()))
+    port.write(b"".join(parts))
+    port.flush()
+
+
 def _rx_pending(bus) -> bool:
     """True if a serial-line bus (python-can slcan) has unread input bytes."""
     port = getattr(bus, "serialPortOrig", None)
@@ -815,3 +993,149 @@ def _shutdown_bus(bus) -> None:
         port.close()
     except Exception:
         pass
+
+
+# --------------------------------------------------------------------------
+# Daemon configuration: the ``[can]`` table
+# --------------------------------------------------------------------------
+
+#: the daemon's poll() budget per call (one call per loop iteration, after the tick's commands went out):
+#: a burst of queued esc.Status frames is spread over several periods instead of delaying the next tick
+POLL_BUDGET_S = 0.003
+
+#: python-can ``can.Bus`` arguments that may be given directly in ``[can]``
+BUS_KEYS = ("interface", "channel", "bitrate", "sleep_after_open", "tty_baudrate")
+
+
+@dataclass(frozen=True)
+class CanSettings:
+    """The validated ``[can]`` table of the daemon configuration (docs/daemon.md)."""
+
+    bus_kwargs: dict = field(default_factory=dict)   # handed to can.Bus(**bus_kwargs)
+    node_id: int = 10
+    priority: int = PRIORITY_HIGH
+    esc_indices: tuple = ()
+    status_timeout_s: float = 0.5
+    error_hold_s: float = 2.0
+    failsafe_on_link_loss: bool = False
+    reopen_interval_s: float = 1.0
+
+
+CAN_KEYS = BUS_KEYS + ("bus_options", "node_id", "priority", "esc_indices", "status_timeout_s", "error_hold_s",
+                       "failsafe_on_link_loss", "reopen_interval_s")
+
+
+def _config_error(msg: str):
+    from vehicle.params import ConfigError  # noqa: PLC0415  (daemon-side only)
+
+    return ConfigError(msg)
+
+
+def _int_key(table: dict, key: str, default: int, lo: int, hi: int) -> int:
+    v = table.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise _config_error(f"can.{key}: expected an integer, got {v!r}")
+    if not lo <= v <= hi:
+        raise _config_error(f"can.{key}: must be in {lo}..{hi}, got {v}")
+    return int(v)
+
+
+def _float_key(table: dict, key: str, default: float, lo: float, strict: bool = False) -> float:
+    v = table.get(key, default)
+    if isinstance(v, bool) or not isinstance(v, (int, float)):
+        raise _config_error(f"can.{key}: expected a number, got {v!r}")
+    v = float(v)
+    if not math.isfinite(v) or v < lo or (strict and v == lo):
+        raise _config_error(f"can.{key}: must be a finite number {'>' if strict else '>='} {lo:g}, got {v!r}")
+    return v
+
+
+def parse_can_table(table: dict, n_thrusters: int) -> CanSettings:
+    """Validate the raw ``[can]`` table; raises ``ConfigError`` naming ``can.<key>``.
+
+    Imports python-can (~0.1 s, for the list of interface names) but not
+    dronecan, and opens nothing: ``rtd --check`` uses it.
+    """
+    if not isinstance(table, dict):
+        raise _config_error("can: expected a table")
+    for k in table:
+        if k not in CAN_KEYS:
+            raise _config_error(f"can.{k}: unknown key (known: {', '.join(CAN_KEYS)})")
+    interface = table.get("interface", "socketcan")
+    if not isinstance(interface, str) or not interface:
+        raise _config_error(f"can.interface: expected a python-can interface name, got {interface!r}")
+    try:
+        valid = sorted(_can().VALID_INTERFACES)
+    except ImportError as exc:
+        raise _config_error(f"can.interface: python-can is not installed ({exc})") from None
+    if interface not in valid:
+        raise _config_error(f"can.interface: unknown python-can interface {interface!r} "
+                            f"(e.g. socketcan, slcan, virtual; all: {', '.join(valid)})")
+    if "channel" not in table:
+        raise _config_error('can.channel: missing (e.g. "can0", "vcan0", "/dev/ttyACM0", "socket://127.0.0.1:PORT")')
+    channel = table["channel"]
+    if not isinstance(channel, str) or not channel.strip():
+        raise _config_error(f"can.channel: expected a non-empty string, got {channel!r}")
+    bus_kwargs: dict = {"interface": interface, "channel": channel}
+    if "bitrate" in table:
+        bus_kwargs["bitrate"] = _int_key(table, "bitrate", 1000000, 10000, 8000000)
+    for key in ("sleep_after_open", "tty_baudrate"):
+        if key in table:
+            if interface != "slcan":
+                raise _config_error(f'can.{key}: only for interface = "slcan"')
+            bus_kwargs[key] = (_float_key(table, key, 0.0, 0.0) if key == "sleep_after_open"
+                               else _int_key(table, key, 115200, 1, 100000000))
+    opts = table.get("bus_options", {})
+    if not isinstance(opts, dict):
+        raise _config_error("can.bus_options: expected a table of extra can.Bus arguments")
+    for k, v in opts.items():
+        if k in bus_kwargs or k in BUS_KEYS:
+            raise _config_error(f"can.bus_options.{k}: give it as can.{k}")
+        bus_kwargs[k] = v
+    node_id = _int_key(table, "node_id", 10, 1, 127)
+    priority = _int_key(table, "priority", PRIORITY_HIGH, 0, 31)
+    esc = table.get("esc_indices", list(range(n_thrusters)))
+    if not isinstance(esc, list) or any(isinstance(e, bool) or not isinstance(e, int) for e in esc):
+        raise _config_error(f"can.esc_indices: expected a list of integers, got {esc!r}")
+    if len(esc) != n_thrusters:
+        raise _config_error(f"can.esc_indices: need one ESC index per thruster ({n_thrusters}), got {len(esc)}")
+    try:
+        esc = _check_esc_indices(esc)
+    except ValueError as exc:
+        raise _config_error(f"can.esc_indices: {exc}") from None
+    fs = table.get("failsafe_on_link_loss", False)
+    if not isinstance(fs, bool):
+        raise _config_error(f"can.failsafe_on_link_loss: expected true or false, got {fs!r}")
+    return CanSettings(
+        bus_kwargs=bus_kwargs,
+        node_id=node_id,
+        priority=priority,
+        esc_indices=tuple(esc),
+        status_timeout_s=_float_key(table, "status_timeout_s", 0.5, 0.0, strict=True),
+        error_hold_s=_float_key(table, "error_hold_s", 2.0, 0.0),
+        failsafe_on_link_loss=fs,
+        reopen_interval_s=_float_key(table, "reopen_interval_s", 1.0, 0.0, strict=True),
+    )
+
+
+def make_output(table: dict, n_thrusters: int) -> DroneCanOutput:
+    """The daemon's CAN output from its ``[can]`` table (``daemon.outputs`` wraps it).
+
+    Validates the table (``ConfigError`` naming ``can.<key>``) and opens the
+    bus. A bus that cannot be opened now is no configuration error: the
+    output starts with ``link_ok = False`` and keeps trying to reopen it every
+    ``reopen_interval_s`` (the daemon reports the link as down). The settings
+    are on the returned object as ``.settings``.
+    """
+    settings = parse_can_table(table, n_thrusters)
+    out = DroneCanOutput(
+        settings.bus_kwargs,
+        node_id=settings.node_id,
+        priority=settings.priority,
+        esc_indices=list(settings.esc_indices),
+        reopen_interval_s=settings.reopen_interval_s,
+        max_frames_per_poll=200,
+        max_poll_s=POLL_BUDGET_S,
+    )
+    out.settings = settings
+    return out

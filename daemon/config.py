@@ -242,6 +242,9 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         raise ConfigError("safety.freshness_timeout_s: must be at least one control period (1/loop.rate_hz)")
     if output == "mavlink" and cfg.can:
         raise ConfigError("can: a [can] table needs output = \"can\" or \"both\"")
+    if output in ("can", "both"):
+        from .can_io import parse_can_table    # validates every can.<key> (opens nothing)
+        parse_can_table(cfg.can, cfg.vehicle.thrusters.count)
     if cfg.vehicle.thrusters.count > 16:
         raise ConfigError("vehicle: HIL_ACTUATOR_CONTROLS carries at most 16 thruster commands")
     cfg.make_controller()     # gains validated now (errors name controller.<type>.<key>)

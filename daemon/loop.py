@@ -27,7 +27,7 @@ from .config import DaemonConfig
 from .events import event
 from .mavlink_io import M, Link, LinkError, statustexts, wait_readable
 from .outputs import build_outputs
-from .safety import INSANE, REJECT_REASONS, SEV_NOTICE, OdometryLimits, SafetyMachine, check_odometry, \
+from .safety import INSANE, REJECT_REASONS, SEV_NOTICE, SEV_WARNING, OdometryLimits, SafetyMachine, check_odometry, \
     odometry_state, reason_key
 from .ticklog import TickLogger
 
@@ -108,6 +108,9 @@ class Daemon:
         except ConfigError:
             self.close_links()
             raise
+        self.can_outputs = [o for o in self.outputs if o.name == "can"]
+        self._fs_links = [o for o in self.can_outputs if o.failsafe_on_link_loss]   # link loss -> fail-safe
+        self._esc_counter = 0
         self.tel_links = [lk for lk in (self.glink,) if lk is not None]
         if cfg.telemetry.on_vehicle_link or not self.tel_links:
             self.tel_links.append(self.vlink)
@@ -171,6 +174,12 @@ class Daemon:
               output=cfg.output, vehicle=cfg.vehicle_file, config=cfg.source)
         for lk in self.links:
             event(log, "link_open", name=lk.name, url=lk.url, local=lk.local_address)
+        for o in self.can_outputs:
+            st = getattr(o.dev, "settings", None)
+            kw = dict(st.bus_kwargs) if st is not None else {}
+            event(log, "can_open", interface=kw.get("interface", ""), channel=kw.get("channel", ""),
+                  node_id=getattr(o.dev, "node_id", 0), link_ok=o.link_ok, reason=o.link_reason,
+                  failsafe_on_link_loss=o.failsafe_on_link_loss)
         self._heartbeat()
         # Everything built so far (modules, model, controller) lives as long as the process: move it out
         # of the cyclic collector's reach so its collections stay short and rare while we run.
@@ -322,6 +331,8 @@ class Daemon:
         sm = self.safety
         fault = self._odometry_fault(c0) if t_ref is not None else (
             self._odometry_fault(c0) or "odometry rejected: insane")
+        if fault is None and self._fs_links:
+            fault = self._link_fault()
         events = sm.observe(safety_now, fault)
         self._prepare(events)
         cmd = self.neutral
@@ -375,6 +386,12 @@ class Daemon:
             self._rate.add(1.0 / (c0 - self._tick_prev))
         self._tick_prev = c0
 
+    def _link_fault(self) -> str | None:
+        for o in self._fs_links:
+            if not o.link_ok:
+                return "CAN link lost"
+        return None
+
     def _send(self, cmd, answer_usec: int, live: bool):
         self.last_cmd = cmd
         for o in self.outputs:
@@ -421,6 +438,23 @@ class Daemon:
             self._next_tel = max(self._next_tel + 1.0 / self.cfg.telemetry.rate_hz, now)
         for o in self.outputs:
             o.service(now)
+        if self.can_outputs:
+            self._check_links()
+
+    def _check_links(self):
+        """STATUSTEXT + event once per change of a CAN output's link state."""
+        for o in self.can_outputs:
+            ch = o.link_change()
+            if ch is None:
+                continue
+            ok, reason = ch
+            if ok:
+                event(log, "can_link_restored", mode=self.safety.mode.name.lower())
+                self._statustext(SEV_NOTICE, "rtd: CAN link restored")
+            else:
+                event(log, "can_link_lost", logging.WARNING, reason=reason, mode=self.safety.mode.name.lower(),
+                      failsafe=o.failsafe_on_link_loss)
+                self._statustext(SEV_WARNING, f"rtd: CAN link lost: {reason}")
 
     def telemetry_values(self, now: float) -> list:
         F = telemetry.INDEX
@@ -462,12 +496,26 @@ class Daemon:
         v[F["law_ticks"]] = self.law_ticks
         v[F["cmd_tx_errors"]] = sum(o.failed for o in self.outputs)
         v[F["gcs_clients"]] = len(self.glink.clients) if self.glink is not None else 0
+        v[F["fault"]] = telemetry.fault_code(sm.tripped if sm.tripped is not None else sm.fault)
+        if self.can_outputs:
+            v[F["can_link"]] = float(all(o.link_ok for o in self.can_outputs))
+            mask, shift = 0, 0
+            for o in self.can_outputs:
+                mask |= o.esc_fault_mask << shift
+                shift += o.n
+            v[F["esc_fault_mask"]] = mask
+            v[F["esc_status_rx"]] = sum(o.status_rx for o in self.can_outputs)
         return v
 
     def _send_telemetry(self, now: float):
         up = now - self._t0_wall
+        esc = []
+        for o in self.can_outputs:          # ESC status first: it also updates the fault mask
+            self._esc_counter += 1
+            esc.extend(telemetry.esc_messages(o.esc_report(), int(up * 1e6), self._esc_counter))
         msgs = telemetry.build(self.telemetry_values(now), int(up * 1e6), int(up * 1e3) & 0xFFFFFFFF,
                                self.last_cmd, self.cfg.telemetry.named_value_float)
+        msgs.extend(esc)
         self.tick_us_max = 0.0
         for lk in self.tel_links:
             if lk.has_peer:

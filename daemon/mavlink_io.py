@@ -27,7 +27,10 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from . import mavlink_esc  # noqa: E402
+
 M = mavlink2                      # message classes and enums, e.g. M.MAV_FRAME_LOCAL_NED
+mavlink_esc.register(M)           # ESC_INFO / ESC_STATUS: WIP in common.xml, left out of pymavlink's dialect
 UDP_MAX = 65535
 
 # identities

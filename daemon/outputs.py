@@ -7,15 +7,16 @@ Every output has the same small interface, called from the control thread once p
     close() -> None
     counters() -> dict
 
-The MAVLink output sends HIL_ACTUATOR_CONTROLS on the vehicle link. The CAN output is the hook for the
-DroneCAN integration: `make_can_output(table, n_thrusters)` calls ``daemon.can_io.make_output(table,
-n_thrusters)`` (the raw ``[can]`` table of the config; it validates it and raises ConfigError naming
-``can.<key>``) and adapts the returned object (`send_commands(u)`, `tick(now)`, `poll(now)`, `close()`).
-Until can_io provides `make_output`, selecting "can" or "both" is a configuration error.
+The MAVLink output sends HIL_ACTUATOR_CONTROLS on the vehicle link. The CAN output sends DroneCAN
+RawCommand: `make_can_output(table, n_thrusters)` calls ``daemon.can_io.make_output(table, n_thrusters)``
+(the raw ``[can]`` table of the config; it validates it and raises ConfigError naming ``can.<key>``) and
+adapts the returned `DroneCanOutput` (`send_commands(u)`, `tick()`, `poll()`, `status_report()`,
+`close()`); `CanOutput` adds link-change reporting, ESC status for telemetry and timing.
 """
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 
@@ -43,6 +44,9 @@ class MavlinkOutput:
     def service(self, now_s: float) -> None:
         pass
 
+    def link_change(self):
+        return None
+
     def close(self) -> None:
         pass
 
@@ -51,30 +55,99 @@ class MavlinkOutput:
 
 
 class CanOutput:
-    """Adapter around the object returned by daemon.can_io.make_output (e.g. DroneCanOutput)."""
+    """Adapter around the object returned by daemon.can_io.make_output (a DroneCanOutput).
+
+    `send` is the hot path: one RawCommand transfer per tick (the device sanitises, encodes and writes the
+    frames; it never raises on bus trouble). `service` polls the ESC Status frames, sends the 1 Hz
+    NodeStatus and lets the device reopen a lost bus. `link_change` reports transitions of the link state
+    once each; `esc_report` gives the per-thruster ESC status for telemetry. Durations of `send` and
+    `service` are kept (last 4096) for the counters: the per-tick cost of the CAN output."""
     name = "can"
 
     def __init__(self, dev):
         self.dev = dev
+        st = getattr(dev, "settings", None)
+        self.status_timeout_s = float(getattr(st, "status_timeout_s", 0.5))
+        self.error_hold_s = float(getattr(st, "error_hold_s", 2.0))
+        self.failsafe_on_link_loss = bool(getattr(st, "failsafe_on_link_loss", False))
+        self.n = int(getattr(dev, "n_thrusters", 0) or 0)
+        self._clock = getattr(dev, "_clock", time.monotonic)
         self.sent = 0
         self.failed = 0
+        self.service_errors = 0
+        self._send_us = np.zeros(4096)
+        self._service_us = np.zeros(4096)
+        self._n_service = 0
+        self._reported_link = True          # a link that is down at start is reported as a change
+        self._err_until = [-math.inf] * self.n
+        self.esc_fault_mask = 0
+
+    @property
+    def link_ok(self) -> bool:
+        return bool(self.dev.link_ok)
+
+    @property
+    def link_reason(self) -> str:
+        return str(getattr(self.dev, "link_reason", ""))
 
     def send(self, commands, time_usec: int, armed: bool) -> bool:
+        t0 = time.perf_counter()
         try:
             ok = bool(self.dev.send_commands(commands))
         except Exception:    # the bus must never take the loop down
             ok = False
+        self._send_us[self.sent & 4095] = (time.perf_counter() - t0) * 1e6
         self.sent += 1
         if not ok:
             self.failed += 1
         return ok
 
     def service(self, now_s: float) -> None:
+        t0 = time.perf_counter()
         try:
-            self.dev.tick()
             self.dev.poll()
+            self.dev.tick()
         except Exception:
-            self.failed += 1
+            self.service_errors += 1
+        self._service_us[self._n_service & 4095] = (time.perf_counter() - t0) * 1e6
+        self._n_service += 1
+
+    def link_change(self):
+        """(link_ok, reason) when the link state changed since the last call, else None."""
+        ok = self.link_ok
+        if ok == self._reported_link:
+            return None
+        self._reported_link = ok
+        return ok, ("" if ok else self.link_reason)
+
+    def esc_report(self) -> list:
+        """The device's status_report with errors held for error_hold_s (`error_held`); updates
+        `esc_fault_mask` (bit i: thruster i not ok)."""
+        now = self._clock()
+        try:
+            rep = self.dev.status_report(now, self.status_timeout_s)
+        except Exception:
+            self.service_errors += 1
+            return []
+        mask = 0
+        for r in rep:
+            i = int(r["thruster"])
+            if i >= len(self._err_until):
+                self._err_until.extend([-math.inf] * (i + 1 - len(self._err_until)))
+            if r["flag"] == "error":
+                self._err_until[i] = now + self.error_hold_s
+            held = now < self._err_until[i]
+            r["error_held"] = held
+            if r["flag"] == "ok" and held:
+                r["flag"] = "error"
+            if r["flag"] != "ok":
+                mask |= 1 << i
+        self.esc_fault_mask = mask
+        return rep
+
+    @property
+    def status_rx(self) -> int:
+        return int(getattr(self.dev, "status_rx", 0))
 
     def close(self) -> None:
         try:
@@ -82,8 +155,20 @@ class CanOutput:
         except Exception:
             pass
 
+    def timing(self) -> dict:
+        out = {}
+        for key, ring, n in (("send_us", self._send_us, self.sent), ("service_us", self._service_us,
+                                                                      self._n_service)):
+            h = ring[: min(n, ring.size)]
+            if h.size:
+                p50, p99 = np.percentile(h, (50, 99))
+                out[f"{key}_p50"], out[f"{key}_p99"] = round(float(p50), 1), round(float(p99), 1)
+        return out
+
     def counters(self) -> dict:
-        c = {"sent": self.sent, "failed": self.failed}
+        c = {"sent": self.sent, "failed": self.failed, "service_errors": self.service_errors,
+             "link_ok": self.link_ok}
+        c.update(self.timing())
         extra = getattr(self.dev, "counters", None)
         if callable(extra):
             try:
@@ -101,7 +186,11 @@ def make_can_output(table: dict, n_thrusters: int) -> CanOutput:
     factory = getattr(can_io, "make_output", None)
     if factory is None:
         raise ConfigError("output: 'can' is not wired yet (daemon.can_io.make_output(table, n) is missing)")
-    return CanOutput(factory(table, n_thrusters))
+    try:
+        dev = factory(table, n_thrusters)
+    except ImportError as e:
+        raise ConfigError(f"output: 'can' needs python-can and dronecan installed ({e})") from None
+    return CanOutput(dev)
 
 
 def build_outputs(kind: str, vehicle_link: Link, lockstep: bool, can_table: dict, n_thrusters: int) -> list:

@@ -7,6 +7,9 @@ At ``telemetry.rate_hz`` on the GCS link (and the vehicle link if ``telemetry.on
   (``telemetry.named_value_float = false`` turns these off).
 * ``ACTUATOR_OUTPUT_STATUS`` (#375): the normalised thruster commands last sent, ``active`` = bitmask of
   thrusters.
+* with a CAN output: ``ESC_STATUS`` (#291: rpm, voltage, current) and ``ESC_INFO`` (#290: online bits,
+  failure flags, error counts, temperature) per group of 4 ESCs (``index`` 0, 4, ...), from the DroneCAN
+  ``esc.Status`` messages rtd receives (`esc_messages`).
 
 At ``telemetry.heartbeat_hz`` on every link: ``HEARTBEAT`` (see `heartbeat_for`). On events: STATUSTEXT.
 
@@ -18,7 +21,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from pymavlink.dialects.v20 import common as M
+from .mavlink_esc import ESC_CONNECTION_TYPE_CAN, ESC_FAILURE_GENERIC, ESC_FAILURE_NONE, INT16_MAX
+from .mavlink_io import M
 
 ARRAY_NAME = "RT_FUNNEL"
 ARRAY_ID = 1
@@ -86,7 +90,42 @@ FIELDS: tuple[Field, ...] = (
     Field("tau_n", "N m", "demanded wrench N"),
     Field("cmd_tx_errors", "count", "thruster command sends that failed (dead peer, bus error)"),
     Field("gcs_clients", "count", "GCS peers currently served (udpin GCS link)"),
+    Field("fault", "code", "why the output is neutral: in fail-safe the fault that tripped it, else the fault "
+          "now (0 none, 1 odometry missing, 2 odometry stale, 3 odometry rejected (insane), 4 law exception or "
+          "non-finite output, 5 CAN link lost, 6 forced arm: odometry not yet healthy, 9 other)", "fault"),
+    Field("can_link", "0/1", "CAN adapter/bus link up (NaN: no CAN output)", "can_link"),
+    Field("esc_fault_mask", "bits", "bit i: thruster i's ESC status is missing, stale (> can.status_timeout_s) "
+          "or its error count rose within can.error_hold_s (NaN: no CAN output)", "esc_fault"),
+    Field("esc_status_rx", "count", "DroneCAN esc.Status messages received (NaN: no CAN output)"),
 )
+
+# ---- fail-safe reason codes (`fault`) ------------------------------------------------------------------------
+
+FAULT_NONE, FAULT_ODOM_MISSING, FAULT_ODOM_STALE, FAULT_ODOM_INSANE, FAULT_LAW, FAULT_CAN_LINK, \
+    FAULT_NOT_HEALTHY, FAULT_OTHER = 0, 1, 2, 3, 4, 5, 6, 9
+FAULT_NAMES = {FAULT_NONE: "none", FAULT_ODOM_MISSING: "odometry missing", FAULT_ODOM_STALE: "odometry stale",
+               FAULT_ODOM_INSANE: "odometry rejected (insane)", FAULT_LAW: "law exception / non-finite output",
+               FAULT_CAN_LINK: "CAN link lost", FAULT_NOT_HEALTHY: "forced arm, odometry not yet healthy",
+               FAULT_OTHER: "other"}
+# prefixes of the fault texts of daemon.loop / daemon.safety
+_FAULT_PREFIXES = (("odometry missing", FAULT_ODOM_MISSING), ("odometry stale", FAULT_ODOM_STALE),
+                   ("odometry rejected", FAULT_ODOM_INSANE), ("law exception", FAULT_LAW),
+                   ("CAN link lost", FAULT_CAN_LINK), ("odometry not yet healthy", FAULT_NOT_HEALTHY))
+_fault_cache: dict = {}
+
+
+def fault_code(text: str | None) -> int:
+    """`fault` code of a fault text (None: 0)."""
+    if text is None:
+        return FAULT_NONE
+    code = _fault_cache.get(text)
+    if code is None:
+        code = next((c for p, c in _FAULT_PREFIXES if text.startswith(p)), FAULT_OTHER)
+        if len(_fault_cache) < 256:
+            _fault_cache[text] = code
+    return code
+
+
 INDEX = {f.key: i for i, f in enumerate(FIELDS)}
 assert len(FIELDS) <= ARRAY_LEN
 assert all(len(f.nvf) <= 10 for f in FIELDS)
@@ -107,6 +146,44 @@ def build(values: list, time_usec: int, time_boot_ms: int, commands, named_value
             n = i + 1
     msgs.append(M.MAVLink_actuator_output_status_message(time_usec, (1 << n) - 1, act))
     return msgs
+
+
+def esc_messages(report: list, time_usec: int, counter: int) -> list:
+    """ESC_STATUS + ESC_INFO per group of 4 ESCs from a CAN output's `esc_report()` (one dict per thruster:
+    flag ok/stale/missing/error, rpm, voltage, current, temperature [K], error_count, error_held).
+
+    ESC_STATUS: rpm, voltage [V], current [A] as last reported (0 for an ESC never heard from).
+    ESC_INFO: ``count`` = number of ESCs, ``connection_type`` CAN, ``info`` = online bits of all ESCs
+    (bit i: thruster i's status is fresh; same value in every group), ``failure_flags`` ESC_FAILURE_GENERIC
+    while the ESC's error count rose within the hold time, ``error_count`` as reported, ``temperature`` in
+    cdegC (INT16_MAX: not reported)."""
+    n = len(report)
+    online = 0
+    for i, r in enumerate(report):
+        if r["flag"] in ("ok", "error") and i < 8:
+            online |= 1 << i
+    esc_status = M.mavlink_map[291]
+    esc_info = M.mavlink_map[290]
+    out = []
+    for base in range(0, n, 4):
+        group = report[base:base + 4]
+        pad = 4 - len(group)
+        rpm = [int(r["rpm"] or 0) for r in group] + [0] * pad
+        volt = [float(r["voltage"] or 0.0) for r in group] + [0.0] * pad
+        cur = [float(r["current"] or 0.0) for r in group] + [0.0] * pad
+        flags = [ESC_FAILURE_GENERIC if (r["flag"] == "error" or r.get("error_held")) else ESC_FAILURE_NONE
+                 for r in group] + [0] * pad
+        errs = [int(r["error_count"] or 0) & 0xFFFFFFFF for r in group] + [0] * pad
+        temp = []
+        for r in group:
+            t = r["temperature"]
+            temp.append(INT16_MAX if t is None or not math.isfinite(t)
+                        else max(-32768, min(32766, int(round((t - 273.15) * 100.0)))))
+        temp += [INT16_MAX] * pad
+        out.append(esc_status(base, time_usec, rpm, volt, cur))
+        out.append(esc_info(base, time_usec, counter & 0xFFFF, n, ESC_CONNECTION_TYPE_CAN, online, flags, errs,
+                            temp))
+    return out
 
 
 def decode_funnel(msg) -> dict | None:

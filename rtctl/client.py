@@ -8,7 +8,8 @@ is open, and collects what rtd sends:
 * ``DEBUG_FLOAT_ARRAY`` RT_FUNNEL, decoded by `daemon.telemetry.decode_funnel` (keys: `daemon.telemetry.FIELDS`),
 * ``ACTUATOR_OUTPUT_STATUS`` (thruster commands), ``HEARTBEAT`` (armed flag, custom_mode, system_status),
 * ``STATUSTEXT`` (events; MAVLink 2 chunks reassembled), ``COMMAND_ACK``,
-* ``ESC_STATUS`` / ``ESC_INFO`` if rtd ever sends them (it does not today: see docs/operating.md).
+* ``ESC_STATUS`` / ``ESC_INFO`` (rtd sends them when it drives the thrusters over CAN: the DroneCAN
+  ``esc.Status`` of each ESC; decoded through `daemon.mavlink_esc`, pymavlink's common dialect lacks them).
 
 Links, URL parsing and framing are `daemon.mavlink_io.Link` (pymavlink underneath): one implementation.
 """
@@ -102,6 +103,7 @@ class Snapshot:
     actuators_rx: float = math.nan
     esc_status: dict | None = None                  # ESC_STATUS / ESC_INFO, if ever received
     esc_rx: float = math.nan
+    esc_count: int | None = None                    # ESC_INFO.count: ESCs rtd reports
     statustexts: list[StatusText] = field(default_factory=list)
     acks: list = field(default_factory=list)
     system: int | None = None
@@ -224,10 +226,15 @@ class DaemonClient:
                                                   current_a=float(m.current[i]))
         else:
             base = int(m.index)
+            s.esc_count = int(m.count) if m.count else None
             for i in range(min(4, int(m.count) - base if m.count else 4)):
                 d.setdefault(base + i, {}).update(failure_flags=int(m.failure_flags[i]),
                                                   error_count=int(m.error_count[i]),
-                                                  temperature_cdeg=int(m.temperature[i]))
+                                                  temperature_cdeg=int(m.temperature[i]),
+                                                  online=bool(int(m.info) >> (base + i) & 1)
+                                                  if base + i < 8 else None)
+        if s.esc_count is not None:
+            d = {k: v for k, v in d.items() if k < s.esc_count}
         s.esc_status, s.esc_rx = d, now
 
 

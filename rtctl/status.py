@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import time
 
-from daemon.telemetry import FIELDS
+from daemon.telemetry import FAULT_CAN_LINK, FAULT_NAMES, FAULT_NONE, FIELDS
 
 from .client import Snapshot
 
@@ -29,7 +29,7 @@ VERDICT_CODE = {"inside": 0, "violated": 1, "failsafe": 1, "disarmed": 1, "no_co
                 "unreachable": 2}
 REJECT_KEYS = tuple(f.key[4:] for f in FIELDS if f.key.startswith("rej_") and f.key != "rej_total")
 ESC_NOT_AVAILABLE = ("not available: rtd's telemetry carries no ESC status (no ESC_STATUS/ESC_INFO received; "
-                     "the DroneCAN esc.Status rtd decodes on CAN is not forwarded to MAVLink)")
+                     "rtd sends them only when it drives the thrusters over CAN: output = \"can\" or \"both\")")
 
 
 def _num(v):
@@ -55,14 +55,22 @@ def _strip(text: str) -> str:
     return text[5:] if text.startswith("rtd: ") else text
 
 
+def fault_name(code) -> str | None:
+    """Text of a telemetry `fault` code (None: the daemon does not send the field)."""
+    if code is None:
+        return None
+    return FAULT_NAMES.get(code, f"fault code {code}")
+
+
 def failsafe_reason(snap: Snapshot, f: dict) -> tuple[str | None, str]:
-    """(reason, source) of the current fail-safe: the FAILSAFE STATUSTEXT if this session saw it, else what
-    the telemetry shows (rtd announces the reason once, when it trips)."""
+    """(reason, source) of the current fail-safe: the FAILSAFE STATUSTEXT if this session saw it, else the
+    telemetry's `fault` code (the fault that tripped it) with the odometry hints."""
     st = snap.last_text("FAILSAFE")
     if st is not None:
         r = _strip(st.text)
         r = r[len("FAILSAFE "):] if r.startswith("FAILSAFE ") else r
         return (r[: -len("; neutral")] if r.endswith("; neutral") else r), "statustext"
+    code = _int(f.get("fault"))
     hints = []
     age = _num(f.get("odom_age_s"))
     if age is None:
@@ -71,6 +79,8 @@ def failsafe_reason(snap: Snapshot, f: dict) -> tuple[str | None, str]:
         hints.append(f"odometry age {age:.3f} s")
     if (f.get("rej_total") or 0) > 0:
         hints.append(f"{_int(f['rej_total'])} odometry rejected")
+    if code is not None and code != FAULT_NONE:
+        return f"{fault_name(code)} (telemetry fault code {code}); " + ", ".join(hints), "telemetry"
     return ("reason not seen (tripped before rtctl connected); " + ", ".join(hints)), "telemetry"
 
 
@@ -107,6 +117,14 @@ def build_status(snap: Snapshot, now: float | None = None) -> dict:
             problems.append(f"inside the inner sphere: {-m_in:.3f} m")
     if yaw_inside is False:
         problems.append(f"yaw error outside its funnel by {-yaw_m:.4f} rad")
+    can_link = _int(f.get("can_link"))
+    esc_mask = _int(f.get("esc_fault_mask"))
+    if can_link == 0:
+        problems.append("CAN link to the ESCs down" + (" (fail-safe)" if _int(f.get("fault")) == FAULT_CAN_LINK
+                                                       else ""))
+    if esc_mask:
+        bad = [i + 1 for i in range(esc_mask.bit_length()) if esc_mask >> i & 1]
+        problems.append("ESC status missing, stale or reporting errors: " + ", ".join(f"T{i}" for i in bad))
     if mode == 2:
         verdict = "failsafe"
     elif mode != 1:
@@ -143,6 +161,8 @@ def build_status(snap: Snapshot, now: float | None = None) -> dict:
             "failsafe": mode == 2,
             "failsafe_reason": reason,
             "failsafe_reason_source": reason_src,
+            "fault_code": _int(f.get("fault")),
+            "fault": fault_name(_int(f.get("fault"))),
             "failsafes": _int(f.get("failsafes")),
             "last_statustext": None if last is None else {
                 "severity": SEVERITIES.get(last.severity, str(last.severity)), "text": last.text,
@@ -203,6 +223,9 @@ def build_status(snap: Snapshot, now: float | None = None) -> dict:
             "esc_available": esc is not None,
             "esc": None if esc is None else [dict(esc[k], index=k) for k in sorted(esc)],
             "esc_note": None if esc is not None else ESC_NOT_AVAILABLE,
+            "esc_age_s": None if esc is None else now - snap.esc_rx,
+            "can_link": None if can_link is None else bool(can_link),
+            "esc_fault_mask": esc_mask,
         },
         "wrench": {k: _num(f.get("tau_" + k.lower())) for k in ("X", "Y", "Z", "K", "M", "N")},
         "gcs_clients": _int(f.get("gcs_clients")),
@@ -262,6 +285,8 @@ def status_lines(st: dict) -> list[tuple[str, str]]:
     out.append((f"state      {mtxt}  ({hbtxt})", "green" if s["mode"] == "active" else "red"))
     if s["failsafe"]:
         out.append((f"fail-safe  ACTIVE: {s['failsafe_reason']}  (trips so far {s['failsafes']})", "bold red"))
+    elif s.get("fault_code"):
+        out.append((f"fail-safe  none  (trips so far {s['failsafes']}; fault now: {s['fault']})", ""))
     else:
         out.append((f"fail-safe  none  (trips so far {s['failsafes']})", ""))
     lt = s["last_statustext"]
@@ -299,9 +324,12 @@ def status_lines(st: dict) -> list[tuple[str, str]]:
         parts = []
         for e in th["esc"]:
             bits = [f"{e['rpm']} rpm" if "rpm" in e else "", f"{e['current_a']:.1f} A" if "current_a" in e else "",
-                    f"flags {e['failure_flags']:#x}" if "failure_flags" in e else ""]
+                    f"flags {e['failure_flags']:#x}" if e.get("failure_flags") else "",
+                    "OFFLINE" if e.get("online") is False else ""]
             parts.append(f"E{e['index'] + 1} " + " ".join(x for x in bits if x))
-        out.append(("ESC        " + "  ".join(parts), ""))
+        link = {None: "", True: "CAN link up  ", False: "CAN link DOWN  "}[th.get("can_link")]
+        bad = bool(th.get("esc_fault_mask")) or th.get("can_link") is False
+        out.append(("ESC        " + link + "  ".join(parts), "red" if bad else ""))
     else:
         out.append(("ESC        not available (rtd's telemetry carries no ESC status)", "dim"))
     for p in st["problems"]:

@@ -10,12 +10,25 @@ latency_us_p50/p99  ODOMETRY sent by the SITL -> the command answering it receiv
 lockstep_rtf        simulated seconds per wall second of the lockstep demo loop over sockets.
 rss_mb              peak resident set size of the rtd process (ru_maxrss at its exit).
 plant_us_p50        one plant period (sitl.plant advance over 1/rate) in process: what bounds lockstep_rtf.
+can_latency_us_p50/p99   DroneCAN: RawCommand (8 thrusters, 3 frames) encoded by the daemon's CAN output
+                    (`daemon.outputs.CanOutput` from `daemon.can_io.make_output`, slcan over TCP) -> its last
+                    frame received by the SITL's slcan adapter emulation in another process (time.monotonic
+                    of both processes); can_decode_us_*: -> decoded by the emulated ESCs. 100 Hz, with the ESCs
+                    sending esc.Status at 20 Hz each back to the daemon, as in the SITL.
+can_send_us_*, can_service_us_*   the per-tick cost the CAN output adds to the daemon: `send` (sanitise +
+                    encode + write the frames) and `service` (poll esc.Status + NodeStatus); can_encode_us_*:
+                    the encoding alone (and can_encode_dronecan_us_*: the same with dronecan's serialiser).
+can_lockstep_rtf, can_demo_latency_us_*   the lockstep demo with --output can (ODOMETRY sent -> RawCommand
+                    decoded by the SITL).
 Targets: tick p99 <= 150 us, latency p99 <= 1 ms, lockstep_rtf >= 50, rss <= 80 MB.
 """
 from __future__ import annotations
 
 import gc
 import json
+import os
+import subprocess
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -87,8 +100,115 @@ def bench_tick(scenario: str = "paper", controller: str = "blf", ticks: int = 30
             "plant_us_p50": _pct(plant_us, 50), "plant_us_p99": _pct(plant_us, 99), "ticks": ticks}
 
 
+def _can_sink(n_transfers: int, timeout_s: float, status_rate_hz: float) -> int:
+    """Child process of `bench_can`: the SITL's receiving side (SlcanServer + EmulatedEscs, as in
+    `rt-sitl serve --commands can`). Prints READY <port>, then DONE {t_frame, t_decoded} per RawCommand."""
+    from daemon.can_io import RAW_COMMAND_DTID
+
+    from .can_esc import EmulatedEscs
+    from .slcan_server import SlcanServer
+
+    server = SlcanServer(port=0).start()
+    escs = EmulatedEscs(8, node_id=60, accept_from={10}, status_rate_hz=status_rate_hz)
+    print(f"READY {server.port}", flush=True)
+    t_frame, t_dec = [], []
+    end = time.monotonic() + timeout_s
+    try:
+        while len(t_dec) < n_transfers and time.monotonic() < end:
+            m = server.recv(0.01)
+            now = time.monotonic()
+            if m is not None:
+                if (m.arbitration_id >> 8) & 0xFFFF == RAW_COMMAND_DTID and m.data and m.data[-1] & 0x40:
+                    t_frame.append(m.timestamp)           # last frame of the transfer, as parsed
+                if escs.feed(m, now):
+                    t_dec.append(time.monotonic())
+            for f in escs.status_frames(now):
+                server.send(f)
+    finally:
+        print("DONE " + json.dumps({"t_frame": t_frame, "t_decoded": t_dec}), flush=True)
+        server.stop()
+    return 0
+
+
+def bench_can(transfers: int = 2000, rate_hz: float = 100.0, status_rate_hz: float = 20.0) -> dict:
+    """The daemon's CAN output against the SITL's slcan adapter emulation in a child process."""
+    from daemon.can_io import RawCommandEncoder, encode_raw_command_frames, make_output, sanitize_commands
+    from daemon.outputs import CanOutput
+
+    rng = np.random.default_rng(0)
+    U = np.clip(rng.normal(0.0, 0.4, (transfers, 8)), -1.0, 1.0)
+    enc = RawCommandEncoder(10, 8, range(8))
+    pc = time.perf_counter
+    e_fast, e_ref = [], []
+    for u in U[:1000]:
+        t0 = pc()
+        enc.frames(sanitize_commands(u), 0)
+        t1 = pc()
+        encode_raw_command_frames(u, 10, 8, 0, range(8))
+        e_fast.append((t1 - t0) * 1e6)
+        e_ref.append((pc() - t1) * 1e6)
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    budget = transfers / rate_hz + 30.0
+    child = subprocess.Popen([sys.executable, "-m", "sitl.bench", "--can-sink", str(transfers), str(budget),
+                              str(status_rate_hz)], stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, env=env,
+                             text=True, start_new_session=True)
+    out = None
+    try:
+        line = child.stdout.readline()
+        if not line.startswith("READY "):
+            raise RuntimeError(f"CAN sink did not start: {line!r}")
+        port = int(line.split()[1])
+        out = CanOutput(make_output({"interface": "slcan", "channel": f"socket://127.0.0.1:{port}",
+                                     "bitrate": 1000000, "sleep_after_open": 0.0}, 8))
+        if not out.link_ok:
+            raise RuntimeError(f"CAN output could not open the bus: {out.link_reason}")
+        time.sleep(0.2)
+        t_enc = []
+        period = 1.0 / rate_hz
+        t_next = time.monotonic()
+        for u in U:
+            while time.monotonic() < t_next:       # pace at rate_hz, serving the bus meanwhile
+                out.service(0.0)
+                time.sleep(min(0.002, max(0.0, t_next - time.monotonic())))
+            t_next += period
+            t_enc.append(time.monotonic())
+            out.send(u, 0, True)
+            out.service(0.0)
+        done = None
+        for _ in range(100000):
+            line = child.stdout.readline()
+            if not line or line.startswith("DONE "):
+                done = line
+                break
+        if not done:
+            raise RuntimeError("CAN sink gave no result")
+        res = json.loads(done[5:])
+        status_rx = out.status_rx
+        timing = out.timing()
+    finally:
+        if out is not None:
+            out.close()
+        if child.poll() is None:
+            child.kill()
+        child.wait(10)
+    n = min(len(t_enc), len(res["t_frame"]), len(res["t_decoded"]))
+    lat = (np.array(res["t_frame"][:n]) - np.array(t_enc[:n])) * 1e6
+    dec = (np.array(res["t_decoded"][:n]) - np.array(t_enc[:n])) * 1e6
+    return {
+        "can_latency_us_p50": _pct(lat, 50) if n else None, "can_latency_us_p99": _pct(lat, 99) if n else None,
+        "can_decode_us_p50": _pct(dec, 50) if n else None, "can_decode_us_p99": _pct(dec, 99) if n else None,
+        "can_send_us_p50": timing.get("send_us_p50"), "can_send_us_p99": timing.get("send_us_p99"),
+        "can_service_us_p50": timing.get("service_us_p50"), "can_service_us_p99": timing.get("service_us_p99"),
+        "can_encode_us_p50": _pct(e_fast, 50), "can_encode_us_p99": _pct(e_fast, 99),
+        "can_encode_dronecan_us_p50": _pct(e_ref, 50), "can_encode_dronecan_us_p99": _pct(e_ref, 99),
+        "can_transfers": n, "can_transfers_sent": len(t_enc), "can_status_rx": status_rx,
+    }
+
+
 def run_bench(duration: float = 200.0, ticks: int = 3000, scenario: str = "paper", controller: str = "blf",
-              out: Path | None = None) -> dict:
+              out: Path | None = None, can: bool = True, can_duration: float = 50.0) -> dict:
     from .demo import run_demo
 
     res = {"scenario": scenario, "controller": controller}
@@ -112,6 +232,24 @@ def run_bench(duration: float = 200.0, ticks: int = 3000, scenario: str = "paper
     # per-step budget of the lockstep loop, and what a step would need for the rtf target
     if s.get("wall_s") and s.get("ticks"):
         res["lockstep_step_us"] = round(float(s["wall_s"]) / int(s["ticks"]) * 1e6, 1)
+    if can:
+        res.update(bench_can())
+        tmp = tempfile.TemporaryDirectory(prefix="rt-bench-can-")
+        try:
+            c = run_demo(Path(tmp.name), scenario, None, can_duration, controller, realtime=False, plot=False,
+                         output="can")
+        finally:
+            tmp.cleanup()
+        res.update({
+            "can_lockstep_rtf": c.get("sitl_rtf"), "can_lockstep_sim_s": c.get("duration_s"),
+            "can_demo_latency_us_p50": c.get("latency_us_p50"), "can_demo_latency_us_p99": c.get("latency_us_p99"),
+            "can_demo_send_us_p50": c.get("daemon_can_send_us_p50"),
+            "can_demo_send_us_p99": c.get("daemon_can_send_us_p99"),
+            "can_demo_service_us_p50": c.get("daemon_can_service_us_p50"),
+            "can_demo_service_us_p99": c.get("daemon_can_service_us_p99"),
+            "can_demo_missing_commands": c.get("missing_commands"),
+            "can_demo_dbcd_outside_s": c.get("dbcd_outside_s"),
+        })
     res["targets"] = TARGETS
     res["met"] = {k: (res.get(k) is not None and (res[k] >= v if k == "lockstep_rtf" else res[k] <= v))
                   for k, v in TARGETS.items()}
@@ -125,10 +263,19 @@ def add_parser(sub):
     p.add_argument("--scenario", default="paper")
     p.add_argument("--controller", default="blf", choices=("blf", "a", "b"))
     p.add_argument("--out", type=Path, default=None, help="keep the demo run here (default: temporary)")
+    p.add_argument("--no-can", action="store_true", help="skip the CAN figures (can_*)")
+    p.add_argument("--can-duration", type=float, default=50.0, help="simulated seconds of the CAN lockstep demo")
     p.set_defaults(func=cmd_bench)
 
 
 def cmd_bench(args) -> int:
-    res = run_bench(args.duration, args.ticks, args.scenario, args.controller, args.out)
+    res = run_bench(args.duration, args.ticks, args.scenario, args.controller, args.out, not args.no_can,
+                    args.can_duration)
     print(json.dumps(res, indent=2))
     return 0
+
+
+if __name__ == "__main__":      # python -m sitl.bench --can-sink N TIMEOUT_S STATUS_HZ (child of bench_can)
+    if len(sys.argv) == 5 and sys.argv[1] == "--can-sink":
+        sys.exit(_can_sink(int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])))
+    sys.exit("usage: python -m sitl.bench --can-sink N TIMEOUT_S STATUS_HZ (use rt-sitl bench)")

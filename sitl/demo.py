@@ -1,7 +1,7 @@
 """`rt-sitl demo --out DIR`: `rt-sitl serve` and `rtd` as two OS processes over UDP on 127.0.0.1.
 
     rt-sitl demo --out DIR [--scenario paper|PATH] [--seed N] [--duration S] [--controller blf|a|b]
-                 [--realtime] [--gcs-port P] [--no-plot]
+                 [--realtime] [--gcs-port P] [--output mavlink|can|both] [--no-plot]
 
 1. starts ``rt-sitl serve --url udpin:127.0.0.1:0 --ready`` (the SITL binds a free port and says which),
 2. writes DIR/rtd.toml from the scenario (vehicle, reference, boundaries, gains, control rate; lockstep
@@ -13,6 +13,11 @@
    DIR/summary.json with `sitl.summary.summarize` (the in-process keys + demo keys), and the figures.
 
 Also in DIR: truth.npz (SITL record), daemon-log.npz (rtd's own log), rtd.log and sitl.log (events).
+
+``--output can`` (or ``both``): the SITL takes the thruster commands as DroneCAN RawCommand from emulated
+ESCs behind an slcan adapter emulation on 127.0.0.1 (``rt-sitl serve --commands can``), rtd gets
+``output = "can"`` and a ``[can]`` table pointing at it; odometry, telemetry and the GCS link stay MAVLink.
+Every CAN frame rtd sent is kept in DIR/can-frames.npz (`sitl.can_commands.load_capture`).
 """
 from __future__ import annotations
 
@@ -158,11 +163,11 @@ def scenario_vehicle_file(name_or_path: str) -> str:
 
 
 def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int, gcs_port: int,
-                      log_path: Path, realtime: bool) -> dict:
+                      log_path: Path, realtime: bool, output: str = "mavlink", can_url: str = "") -> dict:
     tables = {k: dict(v) for k, v in sc.controller_tables.items()}
-    return {
+    cfg = {
         "vehicle": scenario_vehicle_file(scenario_arg),
-        "output": "mavlink",
+        "output": output,
         "links": {"vehicle": f"udpout:127.0.0.1:{vehicle_port}", "gcs": f"udpin:127.0.0.1:{gcs_port}"},
         "loop": {"rate_hz": float(sc.control_rate_hz), "clock": "wall" if realtime else "lockstep"},
         "safety": {"freshness_timeout_s": 0.2, "recovery_s": 1.0},
@@ -173,6 +178,10 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
         "boundaries": dataclasses.asdict(sc.boundaries),
         "reference": dict(sc.reference_table),
     }
+    if output in ("can", "both"):
+        cfg["can"] = {"interface": "slcan", "channel": can_url, "bitrate": 1000000, "sleep_after_open": 0.0,
+                      "node_id": 10, "priority": 8, "status_timeout_s": 0.5}
+    return cfg
 
 
 # ---- merge + summary -------------------------------------------------------------------------------------
@@ -257,13 +266,16 @@ def _num(s, default=math.nan):
 
 def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, duration: float | None = None,
              controller: str = "blf", realtime: bool = False, gcs_port: int = 0, plot: bool = True,
-             sensor_errors: bool = True, on_ready=None) -> dict:
+             sensor_errors: bool = True, on_ready=None, output: str = "mavlink") -> dict:
     """Run the two-process demo; returns the summary dict (also written to out/summary.json)."""
     sc = load_scenario(scenario).with_overrides(seed=seed, duration_s=duration)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    truth_path, dlog_path = out / "truth.npz", out / "daemon-log.npz"
-    for p in (truth_path, dlog_path):
+    if output not in ("mavlink", "can", "both"):
+        raise ConfigError(f"output: expected mavlink, can or both, got {output!r}")
+    use_can = output in ("can", "both")
+    truth_path, dlog_path, cap_path = out / "truth.npz", out / "daemon-log.npz", out / "can-frames.npz"
+    for p in (truth_path, dlog_path, cap_path):
         if p.exists():
             p.unlink()
     env = _child_env()
@@ -275,20 +287,24 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
                  "--connect-timeout", "30"]
     if not sensor_errors:
         sitl_argv.append("--no-sensor-errors")
+    if use_can:
+        sitl_argv += ["--commands", "can", "--can-capture", str(cap_path)]
     sitl = _Proc(sitl_argv, out / "sitl.log", env)
     rtd = None
     try:
         ready = sitl.wait_line("READY ", 30.0)
         if ready is None:
             raise RuntimeError(f"rt-sitl serve did not start (see {out / 'sitl.log'})")
-        port = int(json.loads(ready)["local"].rsplit(":", 1)[1])
+        ready_info = json.loads(ready)
+        port = int(ready_info["local"].rsplit(":", 1)[1])
         gport = gcs_port or _free_udp_port()
-        cfg = daemon_config_for(sc, scenario, controller, port, gport, dlog_path, realtime)
+        cfg = daemon_config_for(sc, scenario, controller, port, gport, dlog_path, realtime, output,
+                                ready_info.get("can_url", ""))
         (out / "rtd.toml").write_text("# written by rt-sitl demo\n" + toml_dumps(cfg))
         rtd = _Proc([py, "-m", "daemon.main", "--config", str(out / "rtd.toml")], out / "rtd.log", env)
         if on_ready is not None:
             on_ready({"sitl_port": port, "gcs_url": f"udpout:127.0.0.1:{gport}", "rtd_pid": rtd.p.pid,
-                      "sitl_pid": sitl.p.pid})
+                      "sitl_pid": sitl.p.pid, "can_url": ready_info.get("can_url")})
         budget = 60.0 + (sc.duration_s * 1.5 if realtime else sc.duration_s)   # lockstep rtf >= 1 assumed
         end = sitl.wait_line("END ", budget)
         if end is None:
@@ -328,8 +344,10 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     summary.update({"wall_s": sitl_stats.get("wall_s"), "control_rate_hz": sc.control_rate_hz,
                     "plant_step_s": sc.plant_step_s, "integrator": "rk4"})
     summary.update({
-        "run": "demo (rt-sitl serve + rtd, separate processes, MAVLink 2 over UDP 127.0.0.1)",
+        "run": "demo (rt-sitl serve + rtd, separate processes, MAVLink 2 over UDP 127.0.0.1"
+               + (", thruster commands DroneCAN over slcan/TCP 127.0.0.1)" if use_can else ")"),
         "mode": "realtime" if realtime else "lockstep",
+        "output": output,
         "state_source": "sitl truth",
         "late_commands": sitl_stats.get("late_commands"),
         "missing_commands": sitl_stats.get("missing_commands"),
@@ -350,6 +368,22 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         "reference_time_offset_s": t_offset,
         "demo_wall_s": round(demo_wall, 3),
     })
+    if use_can:
+        cs = sitl_stats.get("can", {})
+        summary.update({
+            "can_commands_rx": cs.get("commands_rx"),
+            "can_frames_rx": cs.get("frames_rx"),
+            "can_garbage_rx": cs.get("garbage_rx"),
+            "can_rejected_source": cs.get("rejected_source"),
+            "can_status_sent": cs.get("status_sent"),
+            "mavlink_commands_ignored": sitl_stats.get("mavlink_commands_ignored"),
+            "daemon_can_send_us_p50": _num(stopped.get("outputs.can.send_us_p50")),
+            "daemon_can_send_us_p99": _num(stopped.get("outputs.can.send_us_p99")),
+            "daemon_can_service_us_p50": _num(stopped.get("outputs.can.service_us_p50")),
+            "daemon_can_service_us_p99": _num(stopped.get("outputs.can.service_us_p99")),
+            "daemon_can_status_rx": int(_num(stopped.get("outputs.can.dev_status_rx"), -1)),
+            "daemon_can_bus_errors": int(_num(stopped.get("outputs.can.dev_bus_errors"), -1)),
+        })
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     summary["_figures"] = []
     if plot:
@@ -382,6 +416,8 @@ def add_parser(sub):
     p.add_argument("--realtime", action="store_true", help="wall-clock paced SITL and rtd on its wall clock")
     p.add_argument("--gcs-port", type=int, default=0, help="rtd's GCS link port (default: a free one)")
     p.add_argument("--no-sensor-errors", action="store_true", help="ignore the scenario's [sensors] table")
+    p.add_argument("--output", choices=("mavlink", "can", "both"), default="mavlink",
+                   help="thruster commands: MAVLink (default), DroneCAN over an emulated slcan adapter, or both")
     p.add_argument("--no-plot", action="store_true")
     p.set_defaults(func=cmd_demo)
 
@@ -392,7 +428,8 @@ def cmd_demo(args) -> int:
                          f"127.0.0.1:{info['sitl_port']}; watch with: rtctl status --url {info['gcs_url']}\n")
     try:
         s = run_demo(args.out, args.scenario, args.seed, args.duration, args.controller, args.realtime,
-                     args.gcs_port, not args.no_plot, not args.no_sensor_errors, on_ready=ready)
+                     args.gcs_port, not args.no_plot, not args.no_sensor_errors, on_ready=ready,
+                     output=args.output)
     except RuntimeError as e:
         sys.stderr.write(f"rt-sitl demo: {e}\n")
         return 1
@@ -404,9 +441,10 @@ def cmd_demo(args) -> int:
         print(f"figure {f}")
     if perr:
         print(f"figures skipped: {perr}")
-    keys = ("mode", "duration_s", "ticks", "dbcd_outside_s", "yaw_outside_s", "steady_dbcd_max_m",
+    keys = ("mode", "output", "duration_s", "ticks", "dbcd_outside_s", "yaw_outside_s", "steady_dbcd_max_m",
             "steady_yaw_max_rad", "min_outer_margin_m", "min_yaw_margin_rad", "thrust_rms_n",
             "late_commands", "missing_commands", "dropped_odometry", "latency_us_p50", "latency_us_p99",
-            "sitl_rtf", "wall_s", "demo_wall_s", "daemon_failsafes", "daemon_maxrss_mb")
+            "sitl_rtf", "wall_s", "demo_wall_s", "daemon_failsafes", "daemon_maxrss_mb", "can_commands_rx",
+            "daemon_can_send_us_p50", "daemon_can_send_us_p99")
     print(json.dumps({k: s.get(k) for k in keys}, indent=2))
     return 0

@@ -2,6 +2,8 @@
 
     rt-sitl serve [--scenario paper|PATH] [--seed N] [--duration S] [--url udpin:127.0.0.1:14560]
                   [--mode lockstep|realtime] [--rate HZ] [--timeout S] [--record truth.npz] [--ready]
+                  [--commands mavlink|can] [--can-transport slcan|socketcan] [--can-channel vcan0]
+                  [--can-port P] [--esc-status-rate 20] [--can-capture frames.npz]
 
 Sends HEARTBEAT (1 Hz wall) and ODOMETRY (#331) at the odometry rate (default: the scenario's control
 rate, 100 Hz): frame_id LOCAL_NED (or LOCAL_FRD with --frame frd), child_frame_id BODY_FRD, the body-to-NED
@@ -14,6 +16,14 @@ lockstep  after each ODOMETRY wait (up to --timeout wall seconds) for the comman
           a command for an older time_usec counts `late` and is dropped.
 realtime  wall-clock paced; each period applies the newest command received (`missing` when none
           arrived during the period).
+
+--commands can: the thruster commands come as DroneCAN RawCommand from emulated ESCs on a CAN bus instead
+(`sitl.can_commands.CanCommandPort`: an slcan adapter emulation on 127.0.0.1, or SocketCAN), odometry and
+everything else stay on MAVLink. The lockstep handshake is then the RawCommand transfer itself: the daemon
+sends exactly one per ODOMETRY it processes, so the first RawCommand decoded after an ODOMETRY was sent is
+its answer (frames that arrived before are decoded first, so an older transfer is never taken for it).
+HIL_ACTUATOR_CONTROLS that still arrive (rtd with output = "both") are counted and ignored. The ESCs
+publish esc.Status (default 20 Hz each, on the wall clock) with the plant's actual thrust.
 
 Sensor noise and odometry drop-outs come from the scenario's [sensors] table (stream 4 of its seed;
 --no-sensor-errors turns them off). A dropped ODOMETRY is not sent and the plant advances on the held
@@ -45,7 +55,7 @@ ST_OK, ST_MISSING, ST_DROPPED, ST_HELD = 0, 1, 2, 3
 class SitlServer:
     def __init__(self, sc, link: Link, mode: str = "lockstep", rate_hz: float | None = None,
                  timeout_s: float = 0.5, connect_timeout_s: float = 30.0, sensor_errors: bool = True,
-                 frame: str = "ned", clock=time.perf_counter):
+                 frame: str = "ned", clock=time.perf_counter, can=None):
         if mode not in ("lockstep", "realtime"):
             raise ConfigError(f"mode: expected lockstep or realtime, got {mode!r}")
         self.sc = sc
@@ -86,6 +96,8 @@ class SitlServer:
         self.dropped = 0
         self.bad_commands = 0
         self.commands_rx = 0
+        self.can = can                               # CanCommandPort: commands over CAN (None: MAVLink)
+        self.mavlink_commands_ignored = 0
         self.statustexts: list[str] = []
         self._stop = False
         self._next_hb = 0.0
@@ -119,6 +131,9 @@ class SitlServer:
             mid = m.get_msgId()
             if mid == M.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
                 if not count:
+                    continue
+                if self.can is not None:         # commands come over CAN
+                    self.mavlink_commands_ignored += 1
                     continue
                 self.commands_rx += 1
                 if self.mode == "lockstep":
@@ -159,15 +174,21 @@ class SitlServer:
                 before = self.link.rx_msgs
                 self._read(None, count=False)
                 if self.link.rx_msgs > before:
-                    return True
+                    # CAN: the daemon opens its bus before it sends its first frame; give the adapter
+                    # emulation the rest of the connect budget to see the channel opened
+                    return self.can is None or self.can.wait_open(max(0.0, t_end - self.clock()))
         return False
 
     def run(self) -> dict:
         if not self.wait_for_peer():
             raise TimeoutError(f"no MAVLink peer within {self.connect_timeout_s:g} s")
-        event(log, "sitl_start", mode=self.mode, rate_hz=self.rate, steps=self.steps, url=self.link.url)
+        event(log, "sitl_start", mode=self.mode, rate_hz=self.rate, steps=self.steps, url=self.link.url,
+              commands="can" if self.can is not None else "mavlink", **(self.can.info() if self.can else {}))
         wall0 = self.clock()
-        if self.mode == "lockstep":
+        if self.can is not None:
+            self.can.drain()                       # anything sent before the first step
+            self._run_lockstep_can() if self.mode == "lockstep" else self._run_realtime_can()
+        elif self.mode == "lockstep":
             self._run_lockstep()
         else:
             self._run_realtime()
@@ -269,6 +290,67 @@ class SitlServer:
             sched.advance(clock())
         self.overruns = sched.overruns
 
+    # ---- commands over CAN --------------------------------------------------------------------------------
+    def _apply_can(self, k: int, answered: bool, t_sent):
+        can = self.can
+        self.cmd = can.commands()
+        self.cmd_armed = bool(np.any(self.cmd != 0.0))   # RawCommand has no arm flag: non-neutral = live
+        if answered and t_sent is not None and can.t_cmd is not None:
+            self.rec_latency_us[k] = (can.t_cmd - t_sent) * 1e6
+        self.rec_u[k] = self.cmd
+        self.rec_armed[k] = self.cmd_armed
+        self.plant.advance(self.cmd, self.dt)
+        can.publish_status(self.plant.thrust)
+
+    def _run_lockstep_can(self):
+        clock, can = self.clock, self.can
+        for k in range(self.steps):
+            if self._stop:
+                break
+            can.drain()                               # decode first what arrived before this ODOMETRY
+            seq0 = can.seq
+            t_us, t_sent = self._begin_step(k)
+            answered = False
+            if t_sent is not None:
+                answered = can.wait_answer(seq0, self.timeout_s)
+                if not answered:
+                    self.missing += 1
+                    self.rec_status[k] = ST_MISSING
+                else:
+                    self.commands_rx += 1
+                    if can.seq > seq0 + 1:            # more than one transfer for one ODOMETRY
+                        self.late += can.seq - seq0 - 1
+            self._read(None)                          # STATUSTEXT etc. (non-blocking)
+            self._apply_can(k, answered, t_sent)
+            self.k = k + 1
+            self._heartbeat_if_due(clock())
+
+    def _run_realtime_can(self):
+        clock, can = self.clock, self.can
+        sched = DeadlineScheduler(self.dt, clock())
+        wait_max = min(self.timeout_s, 0.8 * self.dt)
+        for k in range(self.steps):
+            if self._stop:
+                break
+            self.late += can.wait_until(sched.deadline)   # answers after the previous step's wait: late
+            seq0 = can.seq
+            t_us, t_sent = self._begin_step(k)
+            answered = False
+            if t_sent is not None:
+                answered = can.wait_answer(seq0, wait_max)
+                if answered:
+                    self.commands_rx += 1
+            if not answered:
+                self.missing += 1
+                if self.rec_status[k] == ST_OK:
+                    self.rec_status[k] = ST_HELD
+            self._read(None)
+            self._apply_can(k, answered, t_sent)
+            self.k = k + 1
+            self._heartbeat_if_due(clock())
+            sched.advance(clock())
+        self.overruns = sched.overruns
+
     def _absorb(self, m):
         """realtime: a command that is not the answer to the current step: late, but it is the newest."""
         if m is not None:
@@ -289,6 +371,9 @@ class SitlServer:
             "latency_us_p99": round(float(np.percentile(lat, 99)), 1) if lat.size else math.nan,
             "latency_us_max": round(float(np.max(lat)), 1) if lat.size else math.nan,
             "rx_errors": dict(self.link.rx_errors),
+            "commands": "can" if self.can is not None else "mavlink",
+            "mavlink_commands_ignored": self.mavlink_commands_ignored,
+            "can": self.can.stats() if self.can is not None else {},
             "statustexts": self.statustexts[-20:],
         }
 
@@ -329,6 +414,18 @@ def add_parser(sub):
     p.add_argument("--ready", action="store_true",
                    help="print 'READY {json}' on stdout once bound, 'END {json}' when the scenario is over "
                         "and 'DONE {json}' (statistics) after the record is written")
+    p.add_argument("--commands", choices=("mavlink", "can"), default="mavlink",
+                   help="where thruster commands come from: HIL_ACTUATOR_CONTROLS or DroneCAN RawCommand")
+    p.add_argument("--can-transport", choices=("slcan", "socketcan"), default="slcan",
+                   help="--commands can: slcan adapter emulation on 127.0.0.1 (default) or a SocketCAN bus")
+    p.add_argument("--can-channel", default="vcan0", help="socketcan: the interface (e.g. vcan0)")
+    p.add_argument("--can-port", type=int, default=0, help="slcan: TCP port on 127.0.0.1 (0 = a free one)")
+    p.add_argument("--esc-status-rate", type=float, default=20.0, help="esc.Status per ESC, Hz (0 = off)")
+    p.add_argument("--esc-node-id", type=int, default=60, help="DroneCAN node id of the emulated ESCs")
+    p.add_argument("--can-accept-from", type=int, default=10,
+                   help="accept RawCommand only from this node id (rtd's can.node_id); 0 = any")
+    p.add_argument("--can-capture", type=Path, default=None,
+                   help="write every CAN frame received from the daemon to this .npz")
     p.set_defaults(func=cmd_serve)
 
 
@@ -343,12 +440,28 @@ def cmd_serve(args) -> int:
         link = Link(args.url, "sitl", 1, MAV_COMP_ID_VIO)
     except (LinkError, ValueError) as e:
         raise ConfigError(f"url: {e}") from None
+    can = None
+    if args.commands == "can":
+        from .can_commands import CanCommandPort
+        th = sc.vehicle.thrusters
+        try:
+            can = CanCommandPort(th.count, args.can_transport, args.can_channel, args.can_port,
+                                 esc_node_id=args.esc_node_id, accept_from=args.can_accept_from,
+                                 status_rate_hz=args.esc_status_rate,
+                                 max_thrust_n=float(np.max(th.max_forward_n)) * sc.thrust_scale,
+                                 capture=args.can_capture is not None)
+        except (OSError, ValueError) as e:
+            link.close()
+            raise ConfigError(f"can: {e}") from None
     srv = SitlServer(sc, link, args.mode, args.rate, args.timeout, args.connect_timeout,
-                     not args.no_sensor_errors, args.frame)
+                     not args.no_sensor_errors, args.frame, can=can)
     signal.signal(signal.SIGTERM, srv.stop)
     signal.signal(signal.SIGINT, srv.stop)
     if args.ready:
-        sys.stdout.write("READY " + json.dumps({"local": link.local_address, "url": args.url}) + "\n")
+        info = {"local": link.local_address, "url": args.url, "commands": args.commands}
+        if can is not None:
+            info.update(can.info())
+        sys.stdout.write("READY " + json.dumps(info) + "\n")
         sys.stdout.flush()
     code = 0
     try:
@@ -363,6 +476,11 @@ def cmd_serve(args) -> int:
     finally:
         if args.record is not None:
             srv.save(args.record, {"stats": {k: v for k, v in srv.stats().items() if k != "statustexts"}})
+        if can is not None:
+            if args.can_capture is not None:
+                can.drain()                    # frames that came after the last step (rtd's neutral at exit)
+                can.save_capture(args.can_capture)
+            can.close()
         link.close()
     if args.ready:
         sys.stdout.write("DONE " + json.dumps(st) + "\n")

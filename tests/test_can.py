@@ -28,6 +28,7 @@ from daemon.can_io import (
     NODE_STATUS_DTID,
     RAW_COMMAND_DTID,
     DroneCanOutput,
+    RawCommandEncoder,
     TransferReceiver,
     commands_to_raw,
     encode_node_status_frames,
@@ -211,6 +212,28 @@ def test_multiframe_toggle_transfer_id_and_crc():
     bad[1].data = d
     with pytest.raises(dronecan.transport.TransferError, match="Toggle"):
         dronecan_decode(bad)
+
+
+def test_fast_encoder_matches_dronecan_byte_for_byte():
+    """RawCommandEncoder (the daemon's hot path) == encode_raw_command_frames (dronecan's serialiser)."""
+    from daemon.can_io import sanitize_commands
+
+    rng = np.random.default_rng(11)
+    for _ in range(1500):
+        n = int(rng.integers(0, 21))
+        esc = [int(e) for e in rng.permutation(20)[:n]] if rng.random() < 0.5 else list(range(n))
+        node, prio, tid = int(rng.integers(1, 128)), int(rng.integers(0, 32)), int(rng.integers(0, 100))
+        u = rng.uniform(-1.5, 1.5, n)
+        if n:
+            u[rng.integers(0, n)] = rng.choice([math.nan, math.inf, -math.inf, 1.0, -1.0, 0.5 / 8191])
+        a = sanitize_commands(u)
+        fast = RawCommandEncoder(node, prio, esc).frames(a, tid)
+        ref = encode_raw_command_frames(a, node, prio, tid, esc)
+        assert [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in fast] == \
+            [(m.arbitration_id, m.is_extended_id, bytes(m.data)) for m in ref], (n, esc, tid)
+        if n:
+            (t,) = dronecan_decode(fast)
+            assert list(t.payload.cmd)[: max(esc) + 1] == commands_to_raw(a, esc)
 
 
 def test_esc_index_mapping_and_validation():
