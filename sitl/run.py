@@ -2,20 +2,16 @@
 from __future__ import annotations
 
 import json
-import logging
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
 
 from daemon.laws import make_controller
 from daemon.record import Log, row
 
 from .scenario import Scenario
 from .summary import summarize
-
-log = logging.getLogger("sitl.run")
 
 
 def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = False):

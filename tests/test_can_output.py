@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from daemon import mavlink_esc, telemetry
-from daemon.mavlink_io import M, new_mav
+from daemon.mavlink_io import new_mav
 from daemon.outputs import CanOutput
 
 

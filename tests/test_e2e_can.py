@@ -12,15 +12,10 @@ Every process runs in its own session and is killed (by pid) on teardown; every 
 from __future__ import annotations
 
 import json
-import os
-import queue
-import re
 import select
 import signal
 import socket
 import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
@@ -39,83 +34,12 @@ from sitl.can_esc import EmulatedEscs
 from sitl.demo import toml_dumps
 from sitl.slcan_server import SlcanServer
 from vehicle.params import ConfigError
+from procs import PY, ROOT, env
 
-ROOT = Path(__file__).resolve().parent.parent
-PY = sys.executable
 DEMO_S = 20.0
 OUR_NODE = 10
 
 
-def _env():
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
-class Proc:
-    """Child process in its own session; stdout / stderr lines collected by threads."""
-
-    def __init__(self, argv):
-        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-                                  env=_env(), start_new_session=True, cwd=str(ROOT))
-        self.out: queue.Queue = queue.Queue()
-        self.err: list[str] = []
-        self._lock = threading.Lock()
-        threading.Thread(target=self._pump, args=(self.p.stdout, True), daemon=True).start()
-        threading.Thread(target=self._pump, args=(self.p.stderr, False), daemon=True).start()
-
-    def _pump(self, f, is_out):
-        for raw in f:
-            line = raw.decode(errors="replace").rstrip("\n")
-            if is_out:
-                self.out.put(line)
-            else:
-                with self._lock:
-                    self.err.append(line)
-
-    def wait_out(self, prefix: str, timeout: float) -> str | None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            try:
-                line = self.out.get(timeout=0.1)
-            except queue.Empty:
-                if self.p.poll() is not None and self.out.empty():
-                    return None
-                continue
-            if line.startswith(prefix):
-                return line[len(prefix):]
-        return None
-
-    def err_match(self, pattern: str) -> str | None:
-        rx = re.compile(pattern)
-        with self._lock:
-            return next((ln for ln in self.err if rx.search(ln)), None)
-
-    def kill(self):
-        if self.p.poll() is None:
-            try:
-                os.killpg(self.p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            try:
-                self.p.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
-
-
-@pytest.fixture
-def procs():
-    started: list[Proc] = []
-
-    def start(argv):
-        pr = Proc(argv)
-        started.append(pr)
-        return pr
-
-    yield start
-    for pr in started:
-        pr.kill()
 
 
 def wait_for(pred, timeout: float, step=None, sleep_s: float = 0.005):
@@ -157,7 +81,7 @@ def slcan_line(m) -> bytes:
 
 def _demo(out: Path, *extra) -> dict:
     r = subprocess.run([PY, "-m", "sitl.cli", "demo", "--out", str(out), "--duration", str(DEMO_S), "--no-plot",
-                        *extra], capture_output=True, text=True, timeout=120, env=_env(), cwd=str(ROOT))
+                        *extra], capture_output=True, text=True, timeout=120, env=env(), cwd=str(ROOT))
     assert r.returncode == 0, r.stderr[-3000:]
     return json.loads((out / "summary.json").read_text())
 
@@ -463,7 +387,7 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         assert gcs.funnel["cmd_tx_errors"] > 0
         # rtctl, connected after the trip, tells why from the telemetry alone
         rc = subprocess.Popen([PY, "-m", "rtctl.cli", "status", "--json", "--connect", f"udpout:127.0.0.1:{gport}",
-                               "--timeout", "5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(),
+                               "--timeout", "5"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env(),
                               cwd=str(ROOT), start_new_session=True)
         try:
             assert wait_for(lambda: rc.poll() is not None, 20.0, step=service), "rtctl did not finish"
@@ -544,7 +468,7 @@ def test_can_config_ok_and_rtd_check_exit_2(tmp_path):
     bad = _cfg(channel="can0", priority=99)
     (tmp_path / "bad.toml").write_text(toml_dumps(bad))
     r = subprocess.run([PY, "-m", "daemon.main", "--config", str(tmp_path / "bad.toml"), "--check"],
-                       capture_output=True, text=True, timeout=60, env=_env(), cwd=str(ROOT))
+                       capture_output=True, text=True, timeout=60, env=env(), cwd=str(ROOT))
     assert r.returncode == 2 and "rtd: configuration error: can.priority:" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
 

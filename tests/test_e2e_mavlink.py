@@ -6,112 +6,26 @@ from __future__ import annotations
 import json
 import math
 import os
-import queue
 import re
 import select
 import signal
 import socket
 import subprocess
-import sys
-import threading
 import time
 from pathlib import Path
 
 import numpy as np
-import pytest
 
 from daemon import telemetry
 from daemon.events import parse_kv_line
 from daemon.mavlink_io import M, Link, command_long_arm, heartbeat, new_mav, odometry
 from sitl.demo import toml_dumps
+from procs import PY, ROOT, env
 
-ROOT = Path(__file__).resolve().parent.parent
-PY = sys.executable
 PERIOD = 0.01
 TIMEOUT = 0.2
 
 
-def _env():
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    env["PYTHONUNBUFFERED"] = "1"
-    return env
-
-
-class Proc:
-    """Child process; stdout and stderr lines collected by threads."""
-
-    def __init__(self, argv):
-        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-                                  env=_env(), start_new_session=True, cwd=str(ROOT))
-        self.out: queue.Queue = queue.Queue()
-        self.err_lines: list[str] = []
-        self._cond = threading.Condition()
-        threading.Thread(target=self._pump, args=(self.p.stdout, True), daemon=True).start()
-        threading.Thread(target=self._pump, args=(self.p.stderr, False), daemon=True).start()
-
-    def _pump(self, f, is_out):
-        for raw in f:
-            line = raw.decode(errors="replace").rstrip("\n")
-            if is_out:
-                self.out.put(line)
-            else:
-                with self._cond:
-                    self.err_lines.append(line)
-                    self._cond.notify_all()
-
-    def wait_err(self, pattern: str, timeout: float) -> str | None:
-        rx = re.compile(pattern)
-        end = time.monotonic() + timeout
-        seen = 0
-        with self._cond:
-            while True:
-                for line in self.err_lines[seen:]:
-                    if rx.search(line):
-                        return line
-                seen = len(self.err_lines)
-                rem = end - time.monotonic()
-                if rem <= 0 or (self.p.poll() is not None and seen == len(self.err_lines)):
-                    return None
-                self._cond.wait(min(rem, 0.1))
-
-    def wait_out(self, prefix: str, timeout: float) -> str | None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            try:
-                line = self.out.get(timeout=0.1)
-            except queue.Empty:
-                if self.p.poll() is not None:
-                    return None
-                continue
-            if line.startswith(prefix):
-                return line[len(prefix):]
-        return None
-
-    def kill(self):
-        if self.p.poll() is None:
-            try:
-                os.killpg(self.p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            try:
-                self.p.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
-
-
-@pytest.fixture
-def procs():
-    started: list[Proc] = []
-
-    def start(argv):
-        pr = Proc(argv)
-        started.append(pr)
-        return pr
-
-    yield start
-    for pr in started:
-        pr.kill()
 
 
 def daemon_cfg(vehicle_url: str, **sections) -> dict:
@@ -205,7 +119,7 @@ def test_demo_lockstep_matches_in_process(tmp_path):
 
     out = tmp_path / "demo"
     r = subprocess.run([PY, "-m", "sitl.cli", "demo", "--out", str(out), "--duration", str(DEMO_S), "--no-plot"],
-                       capture_output=True, text=True, timeout=120, env=_env(), cwd=str(ROOT))
+                       capture_output=True, text=True, timeout=120, env=env(), cwd=str(ROOT))
     assert r.returncode == 0, r.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["mode"] == "lockstep" and s["ticks"] == int(DEMO_S * 100)
@@ -539,7 +453,7 @@ def test_wall_clock_rate_stale_failsafe_and_sigterm(procs, tmp_path):
 def test_demo_realtime_short(tmp_path):
     out = tmp_path / "rt"
     r = subprocess.run([PY, "-m", "sitl.cli", "demo", "--out", str(out), "--duration", "3", "--realtime",
-                        "--no-plot"], capture_output=True, text=True, timeout=60, env=_env(), cwd=str(ROOT))
+                        "--no-plot"], capture_output=True, text=True, timeout=60, env=env(), cwd=str(ROOT))
     assert r.returncode == 0, r.stderr[-3000:]
     s = json.loads((out / "summary.json").read_text())
     assert s["mode"] == "realtime" and s["sitl_steps"] == 300

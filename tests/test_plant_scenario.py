@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from sitl.environment import Current, CurrentSpec
-from sitl.run import run_closed_loop, write_run
+from sitl.run import run_closed_loop
 from sitl.scenario import load_scenario, scenario_from_dict
 from vehicle.params import ConfigError
 

@@ -11,14 +11,12 @@ import json
 import math
 import os
 import pty
-import queue
 import re
 import select
 import signal
 import socket
 import struct
 import subprocess
-import sys
 import termios
 import threading
 import time
@@ -34,87 +32,10 @@ from daemon.mavlink_io import M, Link, heartbeat
 from daemon.record import load_log
 from daemon.telemetry import FIELDS, decode_funnel
 from sitl.demo import toml_dumps
+from procs import PY, ROOT, Proc, env
 
-ROOT = Path(__file__).resolve().parent.parent
-PY = sys.executable
 RTCTL = [PY, "-m", "rtctl.cli"]
 
-
-def _env():
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT) + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    env["PYTHONUNBUFFERED"] = "1"
-    env.pop("RTCTL_CONNECT", None)
-    return env
-
-
-class Proc:
-    """Child process in its own session; stdout lines queued, stderr lines kept."""
-
-    def __init__(self, argv):
-        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, stdin=subprocess.DEVNULL,
-                                  env=_env(), start_new_session=True, cwd=str(ROOT))
-        self.out: queue.Queue = queue.Queue()
-        self.err: list[str] = []
-        self._cond = threading.Condition()
-        threading.Thread(target=self._pump, args=(self.p.stdout, True), daemon=True).start()
-        threading.Thread(target=self._pump, args=(self.p.stderr, False), daemon=True).start()
-
-    def _pump(self, f, is_out):
-        for raw in f:
-            line = raw.decode(errors="replace").rstrip("\n")
-            if is_out:
-                self.out.put(line)
-            else:
-                with self._cond:
-                    self.err.append(line)
-                    self._cond.notify_all()
-
-    def wait_err(self, pattern: str, timeout: float) -> str | None:
-        rx = re.compile(pattern)
-        end = time.monotonic() + timeout
-        with self._cond:
-            while True:
-                for line in self.err:
-                    if rx.search(line):
-                        return line
-                rem = end - time.monotonic()
-                if rem <= 0 or self.p.poll() is not None:
-                    return None
-                self._cond.wait(min(rem, 0.1))
-
-    def wait_out(self, prefix: str, timeout: float) -> str | None:
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            try:
-                line = self.out.get(timeout=0.1)
-            except queue.Empty:
-                if self.p.poll() is not None:
-                    return None
-                continue
-            if line.startswith(prefix):
-                return line[len(prefix):]
-        return None
-
-    def terminate(self, timeout: float = 10.0) -> int | None:
-        if self.p.poll() is None:
-            self.p.send_signal(signal.SIGTERM)
-            try:
-                self.p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                pass
-        return self.p.poll()
-
-    def kill(self):
-        if self.p.poll() is None:
-            try:
-                os.killpg(self.p.pid, signal.SIGKILL)
-            except ProcessLookupError:
-                pass
-            try:
-                self.p.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
 
 
 class Collector:
@@ -218,7 +139,7 @@ def start_pair(start, tmp: Path, scenario: str = "paper", log_path: Path | None 
 def rtctl(*args, timeout: float = 20.0):
     t0 = time.monotonic()
     r = subprocess.run(RTCTL + [str(a) for a in args], capture_output=True, text=True, timeout=timeout,
-                       env=_env(), cwd=str(ROOT))
+                       env=env(), cwd=str(ROOT))
     assert "Traceback" not in r.stderr, r.stderr
     return r, time.monotonic() - t0
 
@@ -323,10 +244,10 @@ def _pty_run(argv, timeout: float, until=None, on_match=None):
     (called with the Popen) act once on the output; everything is bounded by `timeout`."""
     master, slave = pty.openpty()
     fcntl.ioctl(slave, termios.TIOCSWINSZ, struct.pack("HHHH", 40, 140, 0, 0))
-    env = _env()
-    env["TERM"] = "xterm-256color"
-    env.pop("NO_COLOR", None)
-    p = subprocess.Popen(argv, stdin=slave, stdout=slave, stderr=slave, env=env, cwd=str(ROOT),
+    child_env = env()
+    child_env["TERM"] = "xterm-256color"
+    child_env.pop("NO_COLOR", None)
+    p = subprocess.Popen(argv, stdin=slave, stdout=slave, stderr=slave, env=child_env, cwd=str(ROOT),
                          start_new_session=True)
     os.close(slave)
     buf = b""

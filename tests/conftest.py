@@ -1,0 +1,18 @@
+import pytest
+
+from procs import Proc
+
+
+@pytest.fixture
+def procs():
+    """start(argv) -> Proc; every process started is killed on teardown."""
+    started: list[Proc] = []
+
+    def start(argv):
+        pr = Proc(argv)
+        started.append(pr)
+        return pr
+
+    yield start
+    for pr in started:
+        pr.kill()
