@@ -207,11 +207,31 @@ def bench_can(transfers: int = 2000, rate_hz: float = 100.0, status_rate_hz: flo
     }
 
 
+def baseline_us(reps: int = 5, n: int = 2000) -> float:
+    """A fixed reference workload of the same kind as a tick (small numpy products and float math),
+    best of `reps`, in us per iteration. Ratios against it compare runs across machines and loads."""
+    import math
+
+    A = np.arange(9.0).reshape(3, 3) / 10.0
+    v = np.ones(3)
+    best = float("inf")
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        for i in range(n):
+            w = A @ v + 0.5 * v
+            x = float(w @ w)
+            for _k in range(20):
+                x = math.sqrt(x * 1.0001 + 0.1)
+        best = min(best, (time.perf_counter() - t0) / n * 1e6)
+    return round(best, 3)
+
+
 def run_bench(duration: float = 200.0, ticks: int = 3000, scenario: str = "paper", controller: str = "blf",
               out: Path | None = None, can: bool = True, can_duration: float = 50.0) -> dict:
     from .demo import run_demo
 
     res = {"scenario": scenario, "controller": controller}
+    base0 = baseline_us()
     res.update(bench_tick(scenario, controller, ticks))
     tmp = None
     if out is None:
@@ -250,6 +270,13 @@ def run_bench(duration: float = 200.0, ticks: int = 3000, scenario: str = "paper
             "can_demo_missing_commands": c.get("missing_commands"),
             "can_demo_dbcd_outside_s": c.get("dbcd_outside_s"),
         })
+    # the same reference workload before and after: its spread says how steady the machine was
+    base1 = baseline_us()
+    res["baseline_us"] = min(base0, base1)
+    res["baseline_drift"] = round(max(base0, base1) / min(base0, base1), 3)
+    for k in ("tick_us_p50", "tick_us_p99", "law_us_p50", "plant_us_p50", "latency_us_p50"):
+        if res.get(k) is not None:
+            res[f"{k}_per_baseline"] = round(res[k] / res["baseline_us"], 2)
     res["targets"] = TARGETS
     res["met"] = {k: (res.get(k) is not None and (res[k] >= v if k == "lockstep_rtf" else res[k] <= v))
                   for k, v in TARGETS.items()}
