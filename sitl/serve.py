@@ -304,11 +304,15 @@ class SitlServer:
 
     def _run_lockstep_can(self):
         clock, can = self.clock, self.can
+        seq_done = can.seq                            # transfers accounted for so far
         for k in range(self.steps):
             if self._stop:
                 break
             can.drain()                               # decode first what arrived before this ODOMETRY
             seq0 = can.seq
+            # transfers that arrived after the previous step's answer (extra ones, or the answer to a step
+            # that had already timed out) answer no ODOMETRY of this step: late, and never applied
+            self.late += seq0 - seq_done
             t_us, t_sent = self._begin_step(k)
             answered = False
             if t_sent is not None:
@@ -320,6 +324,7 @@ class SitlServer:
                     self.commands_rx += 1
                     if can.seq > seq0 + 1:            # more than one transfer for one ODOMETRY
                         self.late += can.seq - seq0 - 1
+            seq_done = can.seq
             self._read(None)                          # STATUSTEXT etc. (non-blocking)
             self._apply_can(k, answered, t_sent)
             self.k = k + 1

@@ -176,7 +176,7 @@ def test_kill_sitl_goes_neutral_within_one_tick(procs, tmp_path):
             text = txt(st)
             age = float(re.search(r"stale ([0-9.]+) s", text).group(1))
             # within one tick after the timeout (+ 5 ms for the OS scheduling the watchdog's wakeup)
-            assert TIMEOUT < age <= TIMEOUT + PERIOD + 0.005, text
+            assert TIMEOUT - 5e-4 <= age <= TIMEOUT + PERIOD + 0.005, text   # age is printed to 1 ms
             assert TIMEOUT - 0.02 <= t_st - t_kill <= TIMEOUT + 0.25
             # neutral from now on: on the vehicle link ...
             mav = new_mav(9, 9)
@@ -425,7 +425,7 @@ def test_wall_clock_rate_stale_failsafe_and_sigterm(procs, tmp_path):
         st = gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and "FAILSAFE" in txt(m), 3.0)
         assert st is not None and "stale" in txt(st)
         age = float(re.search(r"stale ([0-9.]+) s", txt(st)).group(1))
-        assert TIMEOUT < age <= TIMEOUT + PERIOD + 0.005
+        assert TIMEOUT - 5e-4 <= age <= TIMEOUT + PERIOD + 0.005   # age is printed to 1 ms
         veh.collect()                                # commands queued before the STATUSTEXT was read
         assert not any(veh.cmds[-1].controls)        # the fail-safe tick sent neutral before saying so
         veh.cmds.clear()
