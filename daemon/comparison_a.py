@@ -89,8 +89,10 @@ class ComparisonAGains:
             raise ValueError("rbf_layout: must be 'diagonal' or 'grid'")
         if not self.rbf_width > 0:
             raise ValueError("rbf_width: must be > 0")
-        if not (self.rbf_gamma >= 0 and self.rbf_sigma >= 0):
-            raise ValueError("rbf_gamma: rbf_gamma and rbf_sigma must be >= 0")
+        if not self.rbf_gamma >= 0:
+            raise ValueError("rbf_gamma: must be >= 0")
+        if not self.rbf_sigma >= 0:
+            raise ValueError("rbf_sigma: must be >= 0")
         if not self.adapt_max_dt_s > 0:
             raise ValueError("adapt_max_dt_s: must be > 0")
 

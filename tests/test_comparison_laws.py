@@ -302,7 +302,8 @@ def test_b_lyapunov_decreases_outside_regions(model, ref):
         for rho in (np.zeros((4, 4)), rng.uniform(0, 2, (4, 4))):
             ctrl.rho = rho
             vd, sig = _Vdot_b(model, ctrl, t, eta, nu)
-            # the bound of the backstepping argument (rho_hat terms only add negative terms)
+            # the bound of the backstepping argument; it needs M_c^-1 nearly diagonal (small roll and
+            # pitch): with |phi|, |theta| up to 0.5 rad and uneven rho_hat_3 it can fail (docs/comparisons.md)
             G1, d2 = sig["G1"], sig["d2"]
             bound = -g.g1 * G1 @ G1 - g.sigma * np.sum(np.abs(G1)) - g.g2 * d2 @ d2
             assert vd <= bound + 1e-6 * (1 + abs(bound))
