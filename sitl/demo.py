@@ -315,7 +315,10 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         if done is None:
             raise RuntimeError(f"rt-sitl serve did not write its record (see {out / 'sitl.log'})")
         sitl_stats = json.loads(done)
-        sitl.p.wait(30)
+        try:
+            sitl.p.wait(30)
+        except subprocess.TimeoutExpired:
+            pass                             # its record is in; the finally kills it
     finally:
         for p in (rtd, sitl):
             if p is not None:
