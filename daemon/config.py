@@ -74,6 +74,7 @@ class LoopConfig:
 class SafetyConfig:
     freshness_timeout_s: float = 0.2            # odometry older than this -> fail-safe
     recovery_s: float = 1.0                     # healthy this long (and armed) -> control resumes
+    max_time_jump_s: float = 1.0                # time_usec forward jump beyond this (+ wall time elapsed) -> rejected
     max_speed_m_s: float = 3.0                  # |(u, v, w)| above -> insane
     max_rate_rad_s: float = 3.0                 # |(p, q, r)| above -> insane
     max_position_m: float = 10000.0             # |(x, y, z)| above -> insane
@@ -83,12 +84,14 @@ class SafetyConfig:
 
     def validate(self):
         for k in ("freshness_timeout_s", "max_speed_m_s", "max_rate_rad_s", "max_position_m",
-                  "quaternion_tolerance"):
+                  "quaternion_tolerance", "max_time_jump_s"):
             v = getattr(self, k)
             if not (math.isfinite(v) and v > 0):
                 raise ValueError(f"{k}: must be a finite number > 0")
-        if not (math.isfinite(self.recovery_s) and self.recovery_s >= 0):
-            raise ValueError("recovery_s: must be >= 0")
+        if not (math.isfinite(self.recovery_s) and self.recovery_s > 0):
+            raise ValueError("recovery_s: must be > 0")
+        if self.freshness_timeout_s > 5.0:
+            raise ValueError("freshness_timeout_s: must be <= 5 s")
         if not self.frame_ids:
             raise ValueError("frame_ids: must not be empty")
         if not self.child_frame_ids:
@@ -135,8 +138,8 @@ class LogConfig:
             raise ValueError(f"format: expected 'kv' or 'json', got {self.format!r}")
         if self.level not in ("debug", "info", "warning", "error"):
             raise ValueError(f"level: expected debug, info, warning or error, got {self.level!r}")
-        if self.segment_rows < 0:
-            raise ValueError("segment_rows: must be >= 0")
+        if self.segment_rows < 0 or 0 < self.segment_rows < 1000:
+            raise ValueError("segment_rows: must be 0 (one file at exit) or >= 1000")
         if self.path and not self.path.endswith(".npz"):
             raise ValueError("path: must end in .npz")
 
@@ -186,9 +189,22 @@ def _table(d: dict, key: str) -> dict:
     return v
 
 
+def _check_finite(v, where: str) -> None:
+    """Every number anywhere in the configuration must be finite (TOML allows nan and inf)."""
+    if isinstance(v, float) and not math.isfinite(v):
+        raise ConfigError(f"{where}: must be a finite number, got {v!r}")
+    if isinstance(v, dict):
+        for k, x in v.items():
+            _check_finite(x, f"{where}.{k}" if where else str(k))
+    elif isinstance(v, list):
+        for i, x in enumerate(v):
+            _check_finite(x, f"{where}[{i}]")
+
+
 def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = None) -> DaemonConfig:
     if not isinstance(d, dict):
         raise ConfigError("config: expected a table")
+    _check_finite(d, "")
     for k in d:
         if k not in TOP_KEYS:
             raise ConfigError(f"{k}: unknown key (known: {', '.join(sorted(TOP_KEYS))})")
@@ -218,6 +234,8 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         if not isinstance(v, dict):
             raise ConfigError(f"controller.{k}: expected a table of gains")
         tables[k] = v
+    from .laws import validate_tables
+    validate_tables(tables)          # every gain table, also of the laws not selected (errors name the key)
     if "reference" not in d:
         raise ConfigError("reference: missing table (same keys as a scenario's [reference])")
     ref_table = d["reference"]

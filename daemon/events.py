@@ -1,5 +1,9 @@
 """Structured event log: one line per event on stderr (journald under systemd), key=value or JSON.
 
+`configure` puts the stream behind a bounded queue (`DroppingQueueHandler` -> `logging.handlers.
+QueueListener`, a thread): the control loop only enqueues (no formatting I/O, never blocks). When the
+queue is full (stderr blocked or too slow) the record is dropped and counted (`dropped()`).
+
     event(log, "failsafe", reason="odometry stale", age_s=0.21)
     -> ts=2024-05-01T12:00:00.123Z level=warning logger=rtd event=failsafe reason="odometry stale" age_s=0.21
 """
@@ -7,8 +11,11 @@ from __future__ import annotations
 
 import json
 import logging
+import logging.handlers
 import math
+import queue
 import sys
+import threading
 import time
 
 _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR}
@@ -62,15 +69,86 @@ class JsonFormatter(logging.Formatter):
         return json.dumps(d, default=str)
 
 
-def configure(fmt: str = "kv", level: str = "info", stream=None) -> None:
-    """Root logging for the daemon process: one handler, our formatter."""
-    h = logging.StreamHandler(stream or sys.stderr)
+QUEUE_SIZE = 1000          # pending event lines; beyond that they are dropped (and counted)
+
+
+class DroppingQueueHandler(logging.handlers.QueueHandler):
+    """QueueHandler that never blocks and never writes to stderr itself: a full queue drops the record
+    and counts it. Records are passed on unformatted (our formatters run in the listener thread)."""
+
+    def __init__(self, q):
+        super().__init__(q)
+        self.dropped = 0
+        self._lock_drop = threading.Lock()
+
+    def prepare(self, record):
+        record.msg = record.getMessage()
+        record.args = None
+        if record.exc_info:
+            record.kv = dict(getattr(record, "kv", {}), exc=logging.Formatter().formatException(record.exc_info))
+            record.exc_info = None
+            record.exc_text = None
+        return record
+
+    def enqueue(self, record):
+        try:
+            self.queue.put_nowait(record)
+        except queue.Full:
+            with self._lock_drop:
+                self.dropped += 1
+
+    def handleError(self, record):      # noqa: N802  (never print a traceback to a blocked stderr)
+        with self._lock_drop:
+            self.dropped += 1
+
+
+class _Stream(logging.StreamHandler):
+    def handleError(self, record):      # noqa: N802  (a broken stderr: nothing useful to do)
+        pass
+
+
+_listener: logging.handlers.QueueListener | None = None
+_qhandler: DroppingQueueHandler | None = None
+
+
+def configure(fmt: str = "kv", level: str = "info", stream=None, queue_size: int = QUEUE_SIZE) -> None:
+    """Root logging for the daemon process: a bounded queue in front of one stream handler (a thread)."""
+    global _listener, _qhandler
+    shutdown()
+    h = _Stream(stream or sys.stderr)
     h.setFormatter(JsonFormatter() if fmt == "json" else KeyValueFormatter())
+    q: queue.Queue = queue.Queue(maxsize=queue_size)
+    _qhandler = DroppingQueueHandler(q)
+    _listener = logging.handlers.QueueListener(q, h, respect_handler_level=False)
+    _listener.start()
     root = logging.getLogger()
     for old in list(root.handlers):
         root.removeHandler(old)
-    root.addHandler(h)
+    root.addHandler(_qhandler)
     root.setLevel(_LEVELS.get(level, logging.INFO))
+
+
+def dropped() -> int:
+    """Event lines dropped because the queue was full (stderr blocked or slow)."""
+    return _qhandler.dropped if _qhandler is not None else 0
+
+
+def shutdown(timeout: float = 2.0) -> None:
+    """Flush pending lines (waiting at most `timeout` s: a blocked stderr cannot hold the exit)."""
+    global _listener
+    lst, _listener = _listener, None
+    root = logging.getLogger()
+    if _qhandler is not None and _qhandler in root.handlers:
+        root.removeHandler(_qhandler)
+    if lst is None or lst._thread is None:
+        return
+    try:
+        lst.queue.put(lst._sentinel, timeout=timeout)
+    except queue.Full:
+        return
+    lst._thread.join(timeout)
+    if not lst._thread.is_alive():
+        lst._thread = None
 
 
 def parse_kv_line(line: str) -> dict:

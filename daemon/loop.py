@@ -24,14 +24,17 @@ from vehicle.params import ConfigError
 
 from . import telemetry
 from .config import DaemonConfig
-from .events import event
+from .events import dropped as events_dropped, event
 from .mavlink_io import M, Link, LinkError, statustexts, wait_readable
 from .outputs import build_outputs
-from .safety import INSANE, REJECT_REASONS, SEV_NOTICE, SEV_WARNING, OdometryLimits, SafetyMachine, check_odometry, \
-    odometry_state, reason_key
+from .safety import INSANE, REJ_TIME, REJECT_REASONS, SEV_NOTICE, SEV_WARNING, OdometryLimits, SafetyMachine, \
+    TimeBaseTracker, check_odometry, odometry_state, reason_key
 from .ticklog import TickLogger
 
 log = logging.getLogger("rtd")
+OFFSET_LEAK = 1e-3               # wall clock: the source-clock offset baseline may rise 1 ms per s (1000 ppm)
+OFFSET_REBASE_S = 1.0            # a constant extra delay that lasts this long is a clock offset change, not a backlog
+MAX_LOOP_ERRORS = 100            # consecutive internal errors of one part of the loop -> exit 1
 
 
 class DeadlineScheduler:
@@ -109,7 +112,9 @@ class Daemon:
             self.close_links()
             raise
         self.can_outputs = [o for o in self.outputs if o.name == "can"]
-        self._fs_links = [o for o in self.can_outputs if o.failsafe_on_link_loss]   # link loss -> fail-safe
+        # link loss -> fail-safe: always when CAN is the only output (nothing would reach the ESCs), with
+        # output = "both" only if can.failsafe_on_link_loss
+        self._fs_links = [o for o in self.can_outputs if o.failsafe_on_link_loss or cfg.output == "can"]
         self._esc_counter = 0
         self.tel_links = [lk for lk in (self.glink,) if lk is not None]
         if cfg.telemetry.on_vehicle_link or not self.tel_links:
@@ -127,12 +132,22 @@ class Daemon:
         self.exit_code = 0
         # odometry state
         self.last_odom = None
-        self.last_rx = -math.inf
+        self.last_rx = -math.inf                # receipt time of the last accepted ODOMETRY, backlog-corrected
+        self._last_rx_wall = -math.inf          # ... as received
+        self._off_min: float | None = None      # wall clock: min over messages of (rx - time_usec), leaky
+        self._excess_since: float | None = None
+        self._last_read = math.inf              # last read of the vehicle link (for the backlog evidence)
+        self.backlog_corrections = 0            # accepted ODOMETRY judged older than its receipt
+        self.offset_rebases = 0
         self.last_time_usec: int | None = None
         self.last_reset: int | None = None
         self.odom_insane: str | None = None
         self.odom_rx = 0
         self.rejected = {r: 0 for r in REJECT_REASONS}
+        self.max_jump_usec = int(cfg.safety.max_time_jump_s * 1e6)
+        self._timebase = TimeBaseTracker(self.max_jump_usec)
+        self.time_base_changes = 0
+        self._time_base_fault = False
         self._odom_rate = _Ema()
         self._state_cache = None
         # loop state
@@ -140,7 +155,10 @@ class Daemon:
         self.ticks = 0
         self.law_ticks = 0
         self.watchdog_ticks = 0
-        self.loop_errors = 0
+        self.loop_errors = 0                    # internal errors in total
+        self.loop_error_counts: dict[str, int] = {}   # ... by part (tick, service_links, periodic)
+        self._errors_in_a_row: dict[str, int] = {}
+        self._tick_sent = False
         self.tick_us = 0.0
         self.tick_us_max = 0.0
         self._tick_hist = np.zeros(4096)        # ring of recent tick durations (us)
@@ -179,7 +197,7 @@ class Daemon:
             kw = dict(st.bus_kwargs) if st is not None else {}
             event(log, "can_open", interface=kw.get("interface", ""), channel=kw.get("channel", ""),
                   node_id=getattr(o.dev, "node_id", 0), link_ok=o.link_ok, reason=o.link_reason,
-                  failsafe_on_link_loss=o.failsafe_on_link_loss)
+                  failsafe_on_link_loss=o in self._fs_links)
         self._heartbeat()
         # Everything built so far (modules, model, controller) lives as long as the process: move it out
         # of the cyclic collector's reach so its collections stay short and rare while we run.
@@ -196,17 +214,44 @@ class Daemon:
 
     # ---- loops --------------------------------------------------------------------------------------
     def _iteration_guard(self, fn, *a):
+        """Run a non-tick part of an iteration (link input, telemetry/heartbeat/output service).
+
+        An exception is counted and reported (first of a run: event `loop_error` + STATUSTEXT), but sends
+        no command: commands go out only from ticks, one per tick, so none is interleaved with live ones.
+        Ticks guard themselves (`_tick`: an exception there is a fail-safe)."""
+        where = getattr(fn, "__name__", "loop").lstrip("_")
         try:
             fn(*a)
-            self.loop_errors = 0
-        except Exception as e:       # never leave the loop with thrust on
-            self.loop_errors += 1
-            event(log, "loop_error", logging.ERROR, error=f"{type(e).__name__}: {e}", count=self.loop_errors)
-            self._send(self.neutral, self.last_time_usec or 0, False)
-            if self.loop_errors >= 100:
-                event(log, "giving_up", logging.ERROR, reason="100 consecutive loop errors")
-                self.exit_code = 1
-                self._stop = True
+        except Exception as e:
+            self._loop_error(where, e)
+        else:
+            self._errors_in_a_row[where] = 0
+
+    def _loop_error(self, where: str, e: Exception) -> int:
+        """Count an internal error of `where` (consecutive per part: a success of another part does not
+        reset it); report the first of a run; give up (exit 1) after MAX_LOOP_ERRORS in a row."""
+        n = self._errors_in_a_row.get(where, 0) + 1
+        self._errors_in_a_row[where] = n
+        self.loop_errors += 1
+        self.loop_error_counts[where] = self.loop_error_counts.get(where, 0) + 1
+        text = f"{type(e).__name__}: {e}"
+        if n == 1:
+            event(log, "loop_error", logging.ERROR, where=where, error=text, count=self.loop_errors)
+            if where != "tick":
+                self._safe(self._statustext, SEV_WARNING, f"rtd: internal error in {where}: {text}")
+        if n >= MAX_LOOP_ERRORS and not self._stop:
+            event(log, "giving_up", logging.ERROR, reason=f"{MAX_LOOP_ERRORS} consecutive loop errors",
+                  where=where, error=text)
+            self.exit_code = 1
+            self._stop = True
+        return n
+
+    @staticmethod
+    def _safe(fn, *a):
+        try:
+            fn(*a)
+        except Exception:
+            pass
 
     def _run_wall(self):
         clock = self.clock
@@ -252,10 +297,16 @@ class Daemon:
             if not msgs:
                 continue
             rx = self.clock()
+            backlog = False
+            if lk is self.vlink:
+                # evidence of a queue on our side: several ODOMETRY in one read, or a gap in our reading
+                backlog = (rx - self._last_read > self.timeout or
+                           sum(1 for m in msgs if m.get_msgId() == M.MAVLINK_MSG_ID_ODOMETRY) > 1)
+                self._last_read = rx
             for m in msgs:
                 mid = m.get_msgId()
                 if mid == M.MAVLINK_MSG_ID_ODOMETRY and lk is self.vlink:
-                    accepted, insane = self._on_odometry(m, rx)
+                    accepted, insane = self._on_odometry(m, rx, backlog)
                     if tick_on_odometry and (accepted or insane):
                         if accepted:
                             self._safety_now = m.time_usec * 1e-6
@@ -265,29 +316,78 @@ class Daemon:
                 elif mid == M.MAVLINK_MSG_ID_COMMAND_LONG:
                     self._on_command(lk, m)
 
-    def _on_odometry(self, m, rx: float) -> tuple[bool, bool]:
-        reason = check_odometry(m, self.last_time_usec, self.last_reset, self.limits)
+    def _on_odometry(self, m, rx: float, backlog: bool = False) -> tuple[bool, bool]:
+        jump = self.max_jump_usec             # wall clock: plus the wall time since the last accepted one
+        if not self.lockstep and self._last_rx_wall > -math.inf:
+            jump += int(max(0.0, rx - self._last_rx_wall) * 1e6)
+        reason = check_odometry(m, self.last_time_usec, self.last_reset, self.limits, jump)
+        new_base = self.last_reset is not None and reason is None and m.reset_counter != self.last_reset
         if reason is not None:
             key = reason_key(reason)
-            self.rejected[key] = self.rejected.get(key, 0) + 1
-            if key in INSANE:
-                if self.odom_insane is None:
-                    event(log, "odometry_rejected", logging.WARNING, reason=reason, time_usec=m.time_usec)
-                self.odom_insane = reason
-                return False, True
-            return False, False
-        if self.last_rx > -math.inf:
-            dt = rx - self.last_rx
+            if key == REJ_TIME and self._timebase.rejected(m.time_usec, m.reset_counter):
+                new_base = True               # CONFIRM self-consistent messages on another time base
+            else:
+                self.rejected[key] = self.rejected.get(key, 0) + 1
+                if key in INSANE:
+                    if self.odom_insane is None:
+                        event(log, "odometry_rejected", logging.WARNING, reason=reason, time_usec=m.time_usec)
+                    self.odom_insane = reason
+                    return False, True
+                return False, False
+        self._timebase.clear()
+        if new_base:
+            self.time_base_changes += 1
+            self._time_base_fault = True      # one tick of fault: fail-safe, recovery resets law + observer
+            self._reset_pending = True
+            event(log, "time_base_changed", logging.WARNING, time_usec=m.time_usec, previous=self.last_time_usec,
+                  reset_counter=m.reset_counter)
+        if self._last_rx_wall > -math.inf:
+            dt = rx - self._last_rx_wall
             if dt > 0:
                 self._odom_rate.add(1.0 / dt)
         self.odom_insane = None
         self.last_odom = m
         self._state_cache = None
-        self.last_rx = rx
+        self.last_rx = rx if self.lockstep else self._backlog_corrected(m.time_usec * 1e-6, rx, new_base, backlog)
+        self._last_rx_wall = rx
         self.last_time_usec = m.time_usec
         self.last_reset = m.reset_counter
         self.odom_rx += 1
         return True, False
+
+    def _backlog_corrected(self, src_s: float, rx: float, new_base: bool, backlog: bool) -> float:
+        """Wall clock: the time the message would have been received without queueing, for freshness.
+
+        off = rx - time_usec is the receipt delay plus the (unknown, constant) source clock offset; its
+        minimum over the run (leaky: it may rise OFFSET_LEAK s per s, for a source clock slower than ours)
+        is the undelayed baseline. A message with off above it that came with evidence of a queue on our
+        side (`backlog`: several ODOMETRY in one read, or a gap in our reading longer than the freshness
+        timeout, i.e. a stall) waited that long: its age counts from src + baseline, not from its receipt,
+        so a backlog is never fresh. (A source that merely runs late, one message at a time, is judged by
+        receipt as before.) An excess that stays for OFFSET_REBASE_S while messages keep coming is a
+        change of the source's clock offset, not a backlog: the baseline is reset to it."""
+        off = rx - src_s
+        base = self._off_min
+        if base is None or new_base:
+            base = off
+        else:
+            base = min(off, base + OFFSET_LEAK * max(0.0, rx - self._last_rx_wall))
+        excess = off - base
+        if excess > 0.5 * self.timeout:
+            if self._excess_since is None:
+                self._excess_since = rx
+            elif rx - self._excess_since >= OFFSET_REBASE_S:
+                base, excess, self._excess_since = off, 0.0, None
+                self.offset_rebases += 1
+                event(log, "odometry_clock_rebased", logging.WARNING, offset_s=round(off, 6))
+        else:
+            self._excess_since = None
+        self._off_min = base
+        if backlog and excess > 0.0:
+            if excess > 0.5 * self.timeout:
+                self.backlog_corrections += 1
+            return rx - excess
+        return rx
 
     def _on_command(self, lk: Link, m):
         L = self.cfg.links
@@ -311,6 +411,9 @@ class Daemon:
 
     # ---- tick ---------------------------------------------------------------------------------------
     def _odometry_fault(self, now: float) -> str | None:
+        if self._time_base_fault:
+            self._time_base_fault = False
+            return "odometry time base changed"
         if self.odom_insane is not None:
             return f"odometry rejected: {reason_key(self.odom_insane)}"
         if self.last_odom is None:
@@ -326,7 +429,36 @@ class Daemon:
         self._tick(deadline, deadline, self.last_time_usec or 0)
 
     def _tick(self, safety_now: float, t_ref: float | None, answer_usec: int):
-        """One control tick. t_ref None: an insane-odometry or watchdog tick (no law)."""
+        """One control tick. t_ref None: an insane-odometry or watchdog tick (no law).
+
+        Any exception in the tick is a fail-safe (reason `internal error: <type>`, fault code 7): neutral is
+        sent in this tick if its command has not gone out yet, otherwise from the next tick on (one command
+        per tick, never a live one followed by a neutral one)."""
+        self._tick_sent = False
+        try:
+            self._tick_body(safety_now, t_ref, answer_usec)
+        except Exception as e:
+            self._tick_error(safety_now, answer_usec, e)
+        else:
+            self._errors_in_a_row["tick"] = 0
+
+    def _tick_error(self, safety_now: float, answer_usec: int, e: Exception):
+        n = self._loop_error("tick", e)
+        events = []
+        try:
+            events = self.safety.observe(safety_now, f"internal error: {type(e).__name__}: {e}")
+            self._prepare(events)
+        except Exception:
+            pass
+        if not self._tick_sent:
+            self._safe(self._send, self.neutral, answer_usec, False)
+        self.ticks += 1
+        if events:
+            self._safe(self._announce, events)
+        elif n == 1:
+            self._safe(self._statustext, SEV_WARNING, f"rtd: internal error in tick: {type(e).__name__}: {e}")
+
+    def _tick_body(self, safety_now: float, t_ref: float | None, answer_usec: int):
         c0 = self.clock()
         sm = self.safety
         fault = self._odometry_fault(c0) if t_ref is not None else (
@@ -394,6 +526,7 @@ class Daemon:
 
     def _send(self, cmd, answer_usec: int, live: bool):
         self.last_cmd = cmd
+        self._tick_sent = True
         for o in self.outputs:
             o.send(cmd, answer_usec, live)
 
@@ -429,6 +562,7 @@ class Daemon:
             lk.send(hb)
 
     def _periodic(self):
+        self._maintain_links()
         now = self.clock()
         if now >= self._next_hb:
             self._heartbeat()
@@ -441,9 +575,30 @@ class Daemon:
         if self.can_outputs:
             self._check_links()
 
+    def _maintain_links(self):
+        """Reopen lost stream links (each at most every ~1 s) and report every change once."""
+        for lk in self.links:
+            lk.maintain()
+            ch = lk.link_change()
+            if ch is None:
+                continue
+            up, reason = ch
+            if up:
+                event(log, "link_restored", name=lk.name, url=lk.url, reopens=lk.reopens)
+                self._statustext(SEV_NOTICE, f"rtd: link {lk.name} restored")
+            else:
+                event(log, "link_lost", logging.WARNING, name=lk.name, url=lk.url, reason=reason,
+                      mode=self.safety.mode.name.lower())
+                self._statustext(SEV_WARNING, f"rtd: link {lk.name} lost: {reason}")
+
     def _check_links(self):
         """STATUSTEXT + event once per change of a CAN output's link state."""
         for o in self.can_outputs:
+            err = getattr(o, "send_error_pending", None)
+            if err is not None:
+                o.send_error_pending = None
+                event(log, "can_send_error", logging.ERROR, error=err, count=o.send_errors)
+                self._statustext(SEV_WARNING, f"rtd: CAN send error: {err}")
             ch = o.link_change()
             if ch is None:
                 continue
@@ -453,7 +608,7 @@ class Daemon:
                 self._statustext(SEV_NOTICE, "rtd: CAN link restored")
             else:
                 event(log, "can_link_lost", logging.WARNING, reason=reason, mode=self.safety.mode.name.lower(),
-                      failsafe=o.failsafe_on_link_loss)
+                      failsafe=o in self._fs_links)
                 self._statustext(SEV_WARNING, f"rtd: CAN link lost: {reason}")
 
     def telemetry_values(self, now: float) -> list:
@@ -535,11 +690,15 @@ class Daemon:
         return {
             "tick_us_p50": p50, "tick_us_p99": p99,
             "ticks": self.ticks, "law_ticks": self.law_ticks, "watchdog_ticks": self.watchdog_ticks,
-            "odom_rx": self.odom_rx, "rejected": dict(self.rejected),
+            "odom_rx": self.odom_rx, "rejected": dict(self.rejected), "time_base_changes": self.time_base_changes,
+            "backlog_corrections": self.backlog_corrections, "offset_rebases": self.offset_rebases,
             "bad_frames": {lk.name: dict(lk.rx_errors) for lk in self.links},
+            "links": {lk.name: {"up": lk.up, "losses": lk.losses, "reopens": lk.reopens} for lk in self.links},
             "overruns": self.sched.overruns if self.sched else 0,
             "skipped": self.sched.skipped if self.sched else 0,
             "failsafes": self.safety.failsafe_count, "violations": self.violations,
+            "loop_errors": self.loop_errors, "loop_errors_by": dict(self.loop_error_counts),
+            "log_dropped": events_dropped(),
             "time_in_bounds_s": round(self.time_in_bounds, 6),
             "outputs": {o.name: o.counters() for o in self.outputs},
         }

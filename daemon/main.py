@@ -29,6 +29,13 @@ def main(argv=None) -> int:
         return 2
     from . import events
     events.configure(cfg.log.format, cfg.log.level)
+    try:
+        return _run(args, cfg)
+    finally:
+        events.shutdown()        # flush the event queue (bounded wait: a blocked stderr cannot hold us)
+
+
+def _run(args, cfg) -> int:
     if args.check:
         sys.stderr.write(f"rtd: configuration ok: {args.config}\n")
         return 0

@@ -13,6 +13,10 @@ Protocol work (framing, CRC with CRC_EXTRA, MAVLink 2 payload truncation, field 
   ``client_timeout_s`` (pymavlink's own ``mavudp`` adds any sender, garbage or not).
 * ``udpout`` sockets are connected: the kernel drops datagrams from anyone but the peer.
 * Nothing here raises on a dead peer (ECONNREFUSED etc.): errors are counted (`Link.tx_errors`).
+* A stream link (``tcp:``, serial) whose peer is gone (EOF, a read error) is closed and marked down
+  (`up`, `down_reason`, `link_change()`); `maintain()` reopens it at most every ``reopen_interval_s``
+  (TCP: a non-blocking connect, so the caller never waits). A down link is left out of `wait_readable`:
+  no busy loop on a dead descriptor.
 
 No imports from `sitl`: this file ships with the daemon.
 """
@@ -125,6 +129,14 @@ class Link:
         self._sock = None
         self._serial = None
         self._stream = False
+        self.up = True
+        self.down_reason = ""
+        self.reopen_interval_s = 1.0
+        self.losses = 0                 # stream peer lost (EOF / read error)
+        self.reopens = 0                # successful reopens
+        self._connecting = False
+        self._next_reopen = -math.inf
+        self._reported_up = True
         self._open()
 
     # ---- open / close -------------------------------------------------------------------------------
@@ -167,10 +179,87 @@ class Link:
                     pass
         self._sock = self._serial = None
 
+    @property
+    def is_open(self) -> bool:
+        return self._sock is not None or self._serial is not None
+
     def fileno(self) -> int:
         if self._sock is not None:
             return self._sock.fileno()
-        return self._serial.fileno()
+        if self._serial is not None:
+            return self._serial.fileno()
+        raise ValueError(f"link {self.name} is down")
+
+    # ---- loss and reopen (stream links) ------------------------------------------------------------------
+    def _lost(self, reason: str):
+        self.close()
+        self._connecting = False
+        if self.up:
+            self.losses += 1
+        self.up = False
+        self.down_reason = reason
+        self._next_reopen = time.monotonic() + self.reopen_interval_s
+
+    def maintain(self, now: float | None = None) -> None:
+        """Reopen a lost stream link (at most every reopen_interval_s); finish a pending TCP connect.
+        Non-blocking; never raises."""
+        if not self._stream or self.up:
+            return
+        now = time.monotonic() if now is None else now
+        if self._connecting:
+            import select
+            try:
+                _, w, _ = select.select([], [self._sock], [], 0)
+                if not w:
+                    if now >= self._next_reopen + 5.0:        # connect pending too long: start again
+                        self._lost("connect timed out")
+                    return
+                err = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+            except (OSError, ValueError) as e:
+                err = getattr(e, "errno", None) or errno.EIO
+            if err:
+                self._lost(f"reconnect failed: {os.strerror(err)}")
+                return
+            self._connecting = False
+            self._up_again()
+            return
+        if now < self._next_reopen:
+            return
+        self._next_reopen = now + self.reopen_interval_s
+        s = self.spec
+        try:
+            if s.kind == "tcp":
+                sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+                sock.setblocking(False)
+                err = sock.connect_ex((s.host, s.port))
+                if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EALREADY):
+                    sock.close()
+                    self.down_reason = f"reconnect failed: {os.strerror(err)}"
+                    return
+                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self._sock = sock
+                self._connecting = err != 0
+                if not self._connecting:
+                    self._up_again()
+            else:
+                self._open()
+                self._up_again()
+        except (OSError, ValueError, LinkError) as e:
+            self.close()
+            self.down_reason = f"reopen failed: {getattr(e, 'strerror', None) or e}"
+
+    def _up_again(self):
+        self.up = True
+        self.down_reason = ""
+        self.reopens += 1
+        self.mav = new_mav(self.mav.srcSystem, self.mav.srcComponent)   # no half frame from the old peer
+
+    def link_change(self):
+        """(up, reason) when the link state changed since the last call, else None."""
+        if self.up == self._reported_up:
+            return None
+        self._reported_up = self.up
+        return self.up, self.down_reason
 
     @property
     def local_address(self) -> str:
@@ -217,25 +306,36 @@ class Link:
         self.rx_msgs += len(out)
         return out
 
-    def read(self, max_datagrams: int = 64) -> list:
-        """All valid messages pending now (non-blocking, bounded)."""
+    def read(self, max_datagrams: int = 4096, budget_s: float = 0.005) -> list:
+        """All valid messages pending now: the socket is drained (non-blocking), bounded by
+        `max_datagrams` reads and `budget_s` of time; what is left waits for the next call."""
         out: list = []
+        t_end = time.perf_counter() + budget_s
         if self._stream:
-            for _ in range(max_datagrams):
+            if not self.up or self._connecting or not self.is_open:
+                return out
+            for i in range(max_datagrams):
+                if i & 15 == 15 and time.perf_counter() > t_end:
+                    break
                 try:
                     data = self._sock.recv(4096) if self._sock is not None else self._serial.read(4096)
                 except BlockingIOError:
                     break
-                except OSError:
+                except (OSError, ValueError) as e:     # serial: SerialException (an OSError) when unplugged
                     self._count("socket_error")
+                    self._lost(f"read error: {getattr(e, 'strerror', None) or e}")
                     break
                 if not data:
-                    break
+                    if self._sock is not None:         # TCP: EOF, the peer closed
+                        self._lost("peer closed the connection")
+                    break                              # serial (timeout=0): no data now
                 out.extend(self._parse(data, per_datagram=False))
             return out
         sock = self._sock
         server = self.spec.kind == "udpin"
-        for _ in range(max_datagrams):
+        for i in range(max_datagrams):
+            if i & 15 == 15 and time.perf_counter() > t_end:
+                break
             try:
                 data, addr = sock.recvfrom(UDP_MAX)
             except BlockingIOError:
@@ -262,6 +362,9 @@ class Link:
 
     def write(self, buf: bytes) -> bool:
         ok = True
+        if not self.is_open or self._connecting:
+            self.tx_errors += 1
+            return False
         try:
             if self._serial is not None:
                 self._serial.write(buf)
@@ -347,6 +450,10 @@ def wait_readable(links, timeout: float) -> bool:
     import select
     if timeout < 0:
         timeout = 0.0
+    links = [lk for lk in links if getattr(lk, "is_open", True)]
+    if not links:                    # every link down: wait out the timeout, never spin
+        time.sleep(timeout)
+        return False
     try:
         r, _, _ = select.select(links, [], [], timeout)
     except InterruptedError:

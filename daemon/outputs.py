@@ -75,6 +75,9 @@ class CanOutput:
         self.sent = 0
         self.failed = 0
         self.service_errors = 0
+        self.send_errors = 0                # exceptions raised by the device's send (also in `failed`)
+        self.send_error_pending: str | None = None   # first of a run of send exceptions, for the loop to report
+        self._send_failing = False
         self._send_us = np.zeros(4096)
         self._service_us = np.zeros(4096)
         self._n_service = 0
@@ -94,8 +97,13 @@ class CanOutput:
         t0 = time.perf_counter()
         try:
             ok = bool(self.dev.send_commands(commands))
-        except Exception:    # the bus must never take the loop down
+            self._send_failing = False
+        except Exception as e:    # the bus must never take the loop down: counted, reported once per run
             ok = False
+            self.send_errors += 1
+            if not self._send_failing:
+                self._send_failing = True
+                self.send_error_pending = f"{type(e).__name__}: {e}"
         self._send_us[self.sent & 4095] = (time.perf_counter() - t0) * 1e6
         self.sent += 1
         if not ok:
@@ -166,7 +174,8 @@ class CanOutput:
         return out
 
     def counters(self) -> dict:
-        c = {"sent": self.sent, "failed": self.failed, "service_errors": self.service_errors,
+        c = {"sent": self.sent, "failed": self.failed, "send_errors": self.send_errors,
+             "service_errors": self.service_errors,
              "link_ok": self.link_ok}
         c.update(self.timing())
         extra = getattr(self.dev, "counters", None)

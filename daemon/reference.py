@@ -231,8 +231,8 @@ def reference_from_table(table: dict, where: str = "reference"):
         if frame not in ("paper", "ned"):
             raise ConfigError(f"{where}.frame: must be 'paper' (mapped to NED) or 'ned'")
         z_d = table.get("z_d", -2.0)
-        if isinstance(z_d, bool) or not isinstance(z_d, (int, float)):
-            raise ConfigError(f"{where}.z_d: expected a number")
+        if isinstance(z_d, bool) or not isinstance(z_d, (int, float)) or not math.isfinite(z_d):
+            raise ConfigError(f"{where}.z_d: expected a finite number")
         return PaperDubins(to_ned=frame == "paper", z_d=float(z_d))
     if kind == "waypoints":
         unknown = set(table) - {"type", "points", "speed", "turn_radius", "yaw", "start_time"}
@@ -242,6 +242,10 @@ def reference_from_table(table: dict, where: str = "reference"):
             if key not in table:
                 raise ConfigError(f"{where}.{key}: missing")
         yaw = table.get("yaw", "path")
+        for key in ("speed", "turn_radius", "start_time") + (() if yaw == "path" else ("yaw",)):
+            v = table.get(key, 0.0)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise ConfigError(f"{where}.{key}: expected a finite number, got {v!r}")
         try:
             return Waypoints(table["points"], float(table["speed"]), float(table.get("turn_radius", 0.0)),
                              yaw=yaw if yaw == "path" else float(yaw),

@@ -59,10 +59,11 @@ class OdometryLimits:
 
 
 def check_odometry(m, last_time_usec: int | None, last_reset: int | None,
-                   lim: OdometryLimits) -> str | None:
+                   lim: OdometryLimits, max_jump_usec: int | None = None) -> str | None:
     """None if ODOMETRY `m` is usable, else the rejection reason (see REJECT_REASONS, detail after ': ').
 
-    time_usec must increase strictly, except across a change of reset_counter (the source restarted)."""
+    time_usec must increase strictly, and by at most `max_jump_usec` (None: unbounded), except across a
+    change of reset_counter (the source restarted: a new time base)."""
     if lim.system_id and m.get_srcSystem() != lim.system_id:
         return f"{REJ_SYSTEM}: from system {m.get_srcSystem()}"
     if m.frame_id not in lim.frame_ids:
@@ -88,7 +89,41 @@ def check_odometry(m, last_time_usec: int | None, last_reset: int | None,
     if last_time_usec is not None and m.time_usec <= last_time_usec:
         if last_reset is None or m.reset_counter == last_reset:
             return f"{REJ_TIME}: time_usec {m.time_usec} <= {last_time_usec}"
+    if (max_jump_usec is not None and last_time_usec is not None and m.time_usec - last_time_usec > max_jump_usec
+            and (last_reset is None or m.reset_counter == last_reset)):
+        return f"{REJ_TIME}: time_usec jumps +{(m.time_usec - last_time_usec) * 1e-6:.6g} s"
     return None
+
+
+class TimeBaseTracker:
+    """Recognises a new time base of the odometry source among time-rejected messages.
+
+    A message rejected for its time_usec (older than the last accepted one, or an implausible forward
+    jump) is a *candidate*; CONFIRM candidates in a row (no accepted message between) that are
+    self-consistent (same reset_counter, time_usec strictly increasing by at most `max_step_usec` each)
+    confirm a new time base: `rejected` returns True for the last of them. A single wild time_usec is
+    therefore rejected and forgotten, while a source that really restarted its clock is followed after
+    CONFIRM messages (the loop then treats it like a reset_counter change: fail-safe, law reset)."""
+    CONFIRM = 5
+
+    def __init__(self, max_step_usec: int):
+        self.max_step_usec = int(max_step_usec)
+        self._cand: tuple | None = None     # (time_usec, reset_counter, count)
+
+    def rejected(self, time_usec: int, reset_counter: int) -> bool:
+        c = self._cand
+        if c is not None and reset_counter == c[1] and 0 < time_usec - c[0] <= self.max_step_usec:
+            n = c[2] + 1
+        else:
+            n = 1
+        if n >= self.CONFIRM:
+            self._cand = None
+            return True
+        self._cand = (time_usec, reset_counter, n)
+        return False
+
+    def clear(self) -> None:
+        self._cand = None
 
 
 def reason_key(reason: str) -> str:

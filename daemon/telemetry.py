@@ -92,7 +92,7 @@ FIELDS: tuple[Field, ...] = (
     Field("gcs_clients", "count", "GCS peers currently served (udpin GCS link)"),
     Field("fault", "code", "why the output is neutral: in fail-safe the fault that tripped it, else the fault "
           "now (0 none, 1 odometry missing, 2 odometry stale, 3 odometry rejected (insane), 4 law exception or "
-          "non-finite output, 5 CAN link lost, 6 forced arm: odometry not yet healthy, 9 other)", "fault"),
+          "non-finite output, 5 CAN link lost, 6 forced arm: odometry not yet healthy, 7 internal error in the tick, 9 other)", "fault"),
     Field("can_link", "0/1", "CAN adapter/bus link up (NaN: no CAN output)", "can_link"),
     Field("esc_fault_mask", "bits", "bit i: thruster i's ESC status is missing, stale (> can.status_timeout_s) "
           "or its error count rose within can.error_hold_s (NaN: no CAN output)", "esc_fault"),
@@ -102,15 +102,16 @@ FIELDS: tuple[Field, ...] = (
 # ---- fail-safe reason codes (`fault`) ------------------------------------------------------------------------
 
 FAULT_NONE, FAULT_ODOM_MISSING, FAULT_ODOM_STALE, FAULT_ODOM_INSANE, FAULT_LAW, FAULT_CAN_LINK, \
-    FAULT_NOT_HEALTHY, FAULT_OTHER = 0, 1, 2, 3, 4, 5, 6, 9
+    FAULT_NOT_HEALTHY, FAULT_INTERNAL, FAULT_OTHER = 0, 1, 2, 3, 4, 5, 6, 7, 9
 FAULT_NAMES = {FAULT_NONE: "none", FAULT_ODOM_MISSING: "odometry missing", FAULT_ODOM_STALE: "odometry stale",
                FAULT_ODOM_INSANE: "odometry rejected (insane)", FAULT_LAW: "law exception / non-finite output",
                FAULT_CAN_LINK: "CAN link lost", FAULT_NOT_HEALTHY: "forced arm, odometry not yet healthy",
-               FAULT_OTHER: "other"}
+               FAULT_INTERNAL: "internal error in the tick", FAULT_OTHER: "other"}
 # prefixes of the fault texts of daemon.loop / daemon.safety
 _FAULT_PREFIXES = (("odometry missing", FAULT_ODOM_MISSING), ("odometry stale", FAULT_ODOM_STALE),
                    ("odometry rejected", FAULT_ODOM_INSANE), ("law exception", FAULT_LAW),
-                   ("CAN link lost", FAULT_CAN_LINK), ("odometry not yet healthy", FAULT_NOT_HEALTHY))
+                   ("CAN link lost", FAULT_CAN_LINK), ("odometry not yet healthy", FAULT_NOT_HEALTHY),
+                   ("internal error", FAULT_INTERNAL), ("odometry time base", FAULT_ODOM_INSANE))
 _fault_cache: dict = {}
 
 

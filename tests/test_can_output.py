@@ -53,7 +53,8 @@ def test_fault_codes():
     assert fc(None) == 0 and fc("odometry missing") == 1 and fc("odometry stale 0.204 s") == 2
     assert fc("odometry rejected: nonfinite") == 3 and fc("law exception: FloatingPointError") == 4
     assert fc("CAN link lost") == 5 and fc("odometry not yet healthy") == 6 and fc("something else") == 9
-    assert set(telemetry.FAULT_NAMES) == {0, 1, 2, 3, 4, 5, 6, 9}
+    assert fc("internal error: OSError: disk") == 7
+    assert set(telemetry.FAULT_NAMES) == {0, 1, 2, 3, 4, 5, 6, 7, 9}
     assert {"fault", "can_link", "esc_fault_mask", "esc_status_rx"} <= set(telemetry.INDEX)
 
 
@@ -169,7 +170,7 @@ def test_daemon_both_outputs_link_loss(failsafe, tmp_path):
         "vehicle": "odin", "output": "both",
         "links": {"vehicle": "udpout:127.0.0.1:9", "gcs": ""},
         "loop": {"clock": "lockstep"}, "arming": {"auto_arm": True, "arm_healthy_s": 0.0},
-        "safety": {"freshness_timeout_s": 30.0, "recovery_s": 0.05},
+        "safety": {"freshness_timeout_s": 5.0, "recovery_s": 0.05},
         "reference": {"type": "paper_dubins", "frame": "paper", "z_d": -2.0},
         "can": {"interface": "virtual", "channel": f"rt-loop-{os.getpid()}-{failsafe}",
                 "failsafe_on_link_loss": failsafe, "reopen_interval_s": 60.0},

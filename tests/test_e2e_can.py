@@ -298,7 +298,7 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         "vehicle": "odin", "output": "both",
         "links": {"vehicle": f"udpout:127.0.0.1:{veh.port}", "gcs": "udpin:127.0.0.1:0"},
         "loop": {"rate_hz": 100.0, "clock": "lockstep"},
-        "safety": {"freshness_timeout_s": 30.0, "recovery_s": 0.05},   # the test pauses between steps
+        "safety": {"freshness_timeout_s": 5.0, "recovery_s": 0.05},   # the test pauses between steps
         "arming": {"auto_arm": True, "arm_healthy_s": 0.0},
         "telemetry": {"rate_hz": 20.0, "heartbeat_hz": 5.0},
         "log": {"format": "kv"},

@@ -1,0 +1,473 @@
+"""Unit tests of the daemon's safety fixes: internal errors in the tick, logging off the hot path, lost
+stream links, odometry time base, backlogs, CAN link loss, config gaps.
+
+Loopback sockets only, ephemeral ports, fake clocks, every loop bounded."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from daemon import telemetry
+from daemon.safety import Mode
+from tests.test_daemon_unit import ETA, FakeClock, feed, make_daemon
+
+
+class StatusCapture:
+    """Replaces Daemon._statustext: records (severity, text)."""
+
+    def __init__(self, dm):
+        self.texts = []
+        dm._statustext = lambda sev, text: self.texts.append((sev, text))
+
+
+def _active(dm, clock, k0=0, n=3):
+    for k in range(k0, k0 + n):
+        clock.t += 0.001
+        feed(dm, clock, k)
+    assert dm.safety.mode == Mode.ACTIVE
+
+
+# ---- 1: any exception in the tick is a fail-safe -------------------------------------------------------------
+
+@pytest.mark.parametrize("where", ["reset", "ticklog", "announce"])
+def test_tick_exception_anywhere_is_failsafe_once(where, tmp_path):
+    dm, clock, cap = make_daemon(log__path=str(tmp_path / "l.npz"))
+    st = StatusCapture(dm)
+    try:
+        _active(dm, clock)
+        n0 = len(cap.sent)
+        if where == "reset":
+            dm._reset_pending = True
+            dm.ctrl.reset = lambda: 1 / 0
+        elif where == "ticklog":
+            def boom(*a):
+                raise OSError("disk")
+            dm.ticklog.append = boom
+        else:
+            dm._announce = lambda ev: (_ for _ in ()).throw(RuntimeError("announce"))
+        for k in range(3, 8):
+            clock.t += 0.001
+            if where == "announce" and k == 3:
+                # a tick that produces an event (stale -> failsafe) and whose announce raises
+                clock.t += 1.0
+                dm._tick(dm._safety_now, None, dm.last_time_usec)
+                continue
+            feed(dm, clock, k)
+        sent = cap.sent[n0:]
+        # exactly one command per tick, never a live one after the failure
+        assert len(sent) == 5
+        assert dm.safety.mode == Mode.FAILSAFE
+        if where != "announce":
+            assert "internal error" in dm.safety.tripped
+            assert telemetry.fault_code(dm.safety.tripped) == telemetry.FAULT_INTERNAL
+        live = [armed for _, _, armed in sent]
+        first_fail = 0 if where in ("reset", "announce") else 1
+        assert not any(live[first_fail:])
+        assert all(not c.any() for c, _, _ in sent[first_fail:])
+        # reported once per episode (one fail-safe STATUSTEXT), counted
+        assert sum("FAILSAFE" in t for _, t in st.texts) <= 1
+        assert dm.loop_errors >= 1
+    finally:
+        dm.close_links()
+
+
+def test_consecutive_tick_errors_reach_exit_1_despite_other_successes():
+    dm, clock, cap = make_daemon()
+    try:
+        _active(dm, clock)
+        dm._odometry_fault = lambda now: 1 / 0
+        for k in range(3, 3 + 100):
+            clock.t += 0.001
+            dm._iteration_guard(dm._periodic)         # successes of another part do not reset the count
+            dm._tick(dm._safety_now, dm._safety_now, k)
+        assert dm._stop and dm.exit_code == 1
+        assert dm.loop_error_counts["tick"] == 100
+        assert all(not c.any() for c, _, _ in cap.sent[3:])
+    finally:
+        dm.close_links()
+
+
+def test_periodic_exception_counted_no_neutral_interleaved():
+    dm, clock, cap = make_daemon()
+    st = StatusCapture(dm)
+    try:
+        _active(dm, clock)
+
+        def bad():
+            raise ValueError("telemetry")
+        dm._send_telemetry = lambda now: bad()
+        n0 = len(cap.sent)
+        for k in range(3, 8):
+            clock.t += 0.2                           # telemetry due every time
+            dm._iteration_guard(dm._periodic)
+            clock.t += 0.001
+            feed(dm, clock, k)
+        # only the ticks' (live) commands went out
+        assert len(cap.sent) - n0 == 5 and all(a for _, _, a in cap.sent[n0:])
+        assert dm.loop_error_counts["periodic"] == 5 and dm.safety.mode == Mode.ACTIVE
+        assert sum("internal error in periodic" in t for _, t in st.texts) == 1
+    finally:
+        dm.close_links()
+
+
+# ---- 2: logging never blocks the loop ----------------------------------------------------------------------
+
+def test_blocked_stderr_never_blocks_event_and_drops_are_counted():
+    import logging
+    import os
+    import time
+
+    from daemon import events
+    root = logging.getLogger()
+    saved = (list(root.handlers), root.level)
+    r, w = os.pipe()                                   # nobody reads r: the pipe fills (64 KiB)
+    stream = os.fdopen(w, "w", buffering=1)
+    try:
+        events.configure("kv", "info", stream=stream, queue_size=100)
+        lst = events._listener
+        lg = logging.getLogger("rtd")
+        t0 = time.perf_counter()
+        for i in range(5000):                          # ~1 MB of lines: far beyond the pipe
+            events.event(lg, "failsafe", logging.WARNING, text="x" * 200, i=i)
+        elapsed = time.perf_counter() - t0
+        assert elapsed < 2.0                           # it would block forever when written synchronously
+        assert events.dropped() > 0
+        t1 = time.perf_counter()
+        events.shutdown(timeout=0.2)                   # bounded even with stderr blocked
+        assert time.perf_counter() - t1 < 1.0
+    finally:
+        os.close(r)                                    # unblocks the listener (EPIPE: ignored)
+        try:
+            lst.queue.put(None, timeout=2.0)
+            lst._thread.join(2.0)
+        except Exception:
+            pass
+        try:
+            stream.close()
+        except OSError:
+            pass
+        for h in list(root.handlers):
+            root.removeHandler(h)
+        for h in saved[0]:
+            root.addHandler(h)
+        root.setLevel(saved[1])
+
+
+# ---- 3: a lost TCP peer: detected, no spin, reopened -----------------------------------------------------------
+
+def test_tcp_peer_lost_detected_backoff_and_reopen():
+    import socket
+    import time
+
+    from daemon.mavlink_io import Link, wait_readable
+    srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    port = srv.getsockname()[1]
+    lk = Link(f"tcp:127.0.0.1:{port}", "t", 1, 191)
+    try:
+        peer, _ = srv.accept()
+        peer.close()                                   # the peer goes away: EOF
+        assert wait_readable([lk], 1.0)
+        assert lk.read() == [] and not lk.up and "closed" in lk.down_reason and lk.losses == 1
+        assert lk.link_change() == (False, lk.down_reason) and lk.link_change() is None
+        # down: not selected (no busy loop), reads and writes fail cleanly
+        t0 = time.perf_counter()
+        assert not wait_readable([lk], 0.05)
+        assert time.perf_counter() - t0 >= 0.04
+        assert lk.read() == [] and lk.write(b"x") is False
+        # reopen at most every reopen_interval_s
+        lk.maintain()
+        assert not lk.is_open                          # too early
+        lk._next_reopen = time.monotonic() - 0.001
+        for _ in range(50):                            # bounded: non-blocking connect completes on loopback
+            lk.maintain()
+            if lk.up:
+                break
+            time.sleep(0.01)
+        assert lk.up and lk.reopens == 1 and lk.link_change() == (True, "")
+        peer2, _ = srv.accept()
+        from daemon.mavlink_io import heartbeat
+        assert lk.send(heartbeat(12, 8, 0, 0, 3))
+        peer2.settimeout(1.0)
+        assert peer2.recv(100)
+        peer2.close()
+    finally:
+        lk.close()
+        srv.close()
+
+
+def test_daemon_reports_link_loss_once():
+    dm, clock, cap = make_daemon()
+    st = StatusCapture(dm)
+    try:
+        dm.vlink._stream = True                       # pretend it is a stream link that lost its peer
+        dm.vlink._lost("peer closed the connection")
+        dm.vlink._next_reopen = math.inf
+        for _ in range(3):
+            dm._maintain_links()
+        assert sum("link vehicle lost" in t for _, t in st.texts) == 1
+        assert dm.counters()["links"]["vehicle"]["up"] is False
+    finally:
+        dm.close_links()
+
+
+# ---- 4: time_usec jumps and time base changes ----------------------------------------------------------------
+
+def test_single_forward_time_jump_rejected_then_normal():
+    dm, clock, cap = make_daemon()
+    try:
+        _active(dm, clock)
+        from tests.test_daemon_unit import odo
+        m = odo(int(1e12))                               # one wild time_usec
+        acc, ins = dm._on_odometry(m, clock())
+        assert not acc and not ins and dm.rejected["time"] == 1 and dm.last_time_usec == 20000
+        for k in range(3, 10):                           # later good messages are still accepted
+            clock.t += 0.001
+            assert feed(dm, clock, k)[0]
+        assert dm.safety.mode == Mode.ACTIVE and dm.time_base_changes == 0
+    finally:
+        dm.close_links()
+
+
+@pytest.mark.parametrize("offset_s", [-50.0, 1e6])      # source clock restarted backwards / jumped forwards
+def test_new_time_base_followed_after_confirm_with_failsafe_and_recovery(offset_s):
+    from daemon.safety import TimeBaseTracker
+    dm, clock, cap = make_daemon(safety__recovery_s=0.05)
+    try:
+        _active(dm, clock, k0=10000, n=10)
+        base = 10010 + offset_s / 0.01
+        got = []
+        for j in range(TimeBaseTracker.CONFIRM):
+            clock.t += 0.001
+            got.append(feed(dm, clock, base + j)[0])
+        assert got == [False] * (TimeBaseTracker.CONFIRM - 1) + [True]
+        assert dm.time_base_changes == 1 and dm.safety.mode == Mode.FAILSAFE
+        assert "time base" in dm.safety.tripped
+        for j in range(TimeBaseTracker.CONFIRM, TimeBaseTracker.CONFIRM + 10):
+            clock.t += 0.001
+            assert feed(dm, clock, base + j)[0]
+        assert dm.safety.mode == Mode.ACTIVE             # recovered after recovery_s, law reset
+    finally:
+        dm.close_links()
+
+
+def test_reset_counter_change_is_a_new_time_base():
+    dm, clock, cap = make_daemon()
+    try:
+        _active(dm, clock)
+        clock.t += 0.001
+        assert feed(dm, clock, 0, reset_counter=1)[0]
+        assert dm.time_base_changes == 1 and dm.safety.mode == Mode.FAILSAFE
+    finally:
+        dm.close_links()
+
+
+def test_wall_clock_jump_allowance_grows_with_elapsed_wall_time():
+    dm, clock, cap = make_daemon(loop__clock="wall")
+    try:
+        from tests.test_daemon_unit import odo
+        assert dm._on_odometry(odo(1_000_000), clock())[0]
+        clock.t += 5.0                                   # a 5 s outage of the source: its clock moved on too
+        assert dm._on_odometry(odo(6_000_000), clock())[0]
+        assert not dm._on_odometry(odo(8_000_000), clock() + 0.01)[0]   # +2 s in 10 ms: implausible
+    finally:
+        dm.close_links()
+
+
+# ---- 5: a backlog is drained and never fresh ------------------------------------------------------------------
+
+def test_link_read_drains_more_than_64_datagrams():
+    import socket
+
+    from daemon.mavlink_io import Link, heartbeat, new_mav
+    lk = Link("udpin:127.0.0.1:0", "t", 1, 191)
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        mav = new_mav(1, 197)
+        port = int(lk.local_address.rsplit(":", 1)[1])
+        for _ in range(300):
+            tx.sendto(heartbeat(12, 8, 0, 0, 3).pack(mav), ("127.0.0.1", port))
+        import time
+        time.sleep(0.05)
+        first = lk.read()                              # default: bounded by 5 ms of time, not by 64 datagrams
+        assert len(first) > 64
+        assert len(first) + len(lk.read(budget_s=1.0)) == 300
+    finally:
+        tx.close()
+        lk.close()
+
+
+def _wall_feed(dm, clock, k, rx=None, backlog=False):
+    from tests.test_daemon_unit import odo
+    acc, _ = dm._on_odometry(odo(int(round(k * 1e4))), clock() if rx is None else rx, backlog)
+    return acc
+
+
+def test_backlog_after_a_stall_is_stale_not_fresh():
+    dm, clock, cap = make_daemon(loop__clock="wall", arming__auto_arm=True, arming__arm_healthy_s=0.0)
+    try:
+        for k in range(60):                            # 10 ms odometry, 10 ms ticks
+            clock.t += 0.01
+            assert _wall_feed(dm, clock, k)
+            dm._tick_wall(clock())
+        assert dm.safety.mode == Mode.ACTIVE and cap.sent[-1][2]
+        clock.t += 1.5                                 # the daemon stalled 1.5 s: 150 messages queued
+        for k in range(60, 210):
+            assert _wall_feed(dm, clock, k, backlog=True)   # all received in one read; the source kept sending
+        dm._tick_wall(clock())
+        assert dm.safety.mode == Mode.ACTIVE           # the newest of them is ~0 s old: fresh
+        # now a stall where the queue holds only old messages (the source stopped 1 s before the end)
+        clock.t += 1.5
+        for k in range(210, 260):                      # 0.5 s of source time, all > 1 s old at receipt
+            assert _wall_feed(dm, clock, k, backlog=True)
+        dm._tick_wall(clock())
+        assert dm.safety.mode == Mode.FAILSAFE and "stale" in dm.safety.tripped
+        assert dm.backlog_corrections > 0 and not cap.sent[-1][2]
+    finally:
+        dm.close_links()
+
+
+def test_constant_offset_change_is_rebased_not_stale_forever():
+    dm, clock, cap = make_daemon(loop__clock="wall")
+    try:
+        for k in range(20):
+            clock.t += 0.01
+            assert _wall_feed(dm, clock, k)
+        clock.t += 0.5                                 # from now on every message arrives 0.5 s "late"
+        for k in range(20, 20 + 200):
+            clock.t += 0.01
+            assert _wall_feed(dm, clock, k, backlog=True)
+        assert dm.offset_rebases == 1
+        assert clock() - dm.last_rx < 0.01 + 1e-9      # fresh again after the rebase
+    finally:
+        dm.close_links()
+
+
+# ---- 6: output = "can" alone: link loss is always a fail-safe; send exceptions counted and reported ------------
+
+def test_can_only_output_link_loss_is_failsafe_and_recovery_waits(monkeypatch):
+    import os
+
+    from daemon.config import config_from_dict
+    from daemon.loop import Daemon
+    from daemon.mavlink_io import odometry
+    pytest.importorskip("can")
+    cfg = config_from_dict({
+        "vehicle": "odin", "output": "can",
+        "links": {"vehicle": "udpout:127.0.0.1:9", "gcs": ""},
+        "loop": {"clock": "lockstep"}, "arming": {"auto_arm": True, "arm_healthy_s": 0.0},
+        "safety": {"freshness_timeout_s": 5.0, "recovery_s": 0.05},
+        "reference": {"type": "paper_dubins", "frame": "paper", "z_d": -2.0},
+        "can": {"interface": "virtual", "channel": f"rt-safety-{os.getpid()}",
+                "failsafe_on_link_loss": False, "reopen_interval_s": 60.0},
+    })
+    d = Daemon(cfg)
+    (can_out,) = d.outputs
+    texts = []
+    d._statustext = lambda sev, text: texts.append(text)
+    eta, nu = np.array([1.0, 1.0, 1.4, 0.17, 0.17, -0.35]), np.zeros(6)
+    k = [0]
+
+    def tick():
+        t_us = k[0] * 10000
+        k[0] += 1
+        assert d._on_odometry(odometry(t_us, eta, nu), d.clock())[0]
+        d._safety_now = t_us * 1e-6
+        d._tick(d._safety_now, d._safety_now, t_us)
+        d._periodic()
+
+    try:
+        for _ in range(3):
+            tick()
+        assert d.safety.mode == Mode.ACTIVE
+        can_out.dev._bus.shutdown()
+        tick()
+        tick()
+        assert not can_out.link_ok and d.safety.mode == Mode.FAILSAFE and d.safety.tripped == "CAN link lost"
+        # the link comes back: the law waits recovery_s of health (0.05 s = 5 ticks), not at once
+        monkeypatch.setattr(type(can_out), "link_ok", property(lambda self: True))
+        modes = []
+        for _ in range(8):
+            tick()
+            modes.append(d.safety.mode)
+        assert modes[0] == Mode.FAILSAFE and modes[-1] == Mode.ACTIVE
+    finally:
+        for o in d.outputs:
+            o.close()
+
+
+def test_can_send_exception_counted_and_reported_once():
+    from daemon.outputs import CanOutput
+    from tests.test_can_output import FakeDev
+    dm, clock, cap = make_daemon()
+    st = StatusCapture(dm)
+    try:
+        dev = FakeDev()
+        o = CanOutput(dev)
+        dm.can_outputs = [o]
+        dev.raise_on_send = True
+        for _ in range(3):
+            assert o.send(np.zeros(3), 0, False) is False
+            dm._check_links()
+        assert o.send_errors == 3 and o.counters()["send_errors"] == 3
+        assert sum("CAN send error" in t for _, t in st.texts) == 1
+    finally:
+        dm.close_links()
+
+
+# ---- 7: configuration gaps --------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("key, value, named", [
+    ("reference.z_d", math.nan, "reference.z_d"),
+    ("boundaries.rho_01", math.inf, "boundaries.rho_01"),
+    ("safety.max_speed_m_s", math.nan, "safety.max_speed_m_s"),
+    ("safety.freshness_timeout_s", 6.0, "safety.freshness_timeout_s"),
+    ("safety.recovery_s", 0.0, "safety.recovery_s"),
+    ("safety.max_time_jump_s", 0.0, "safety.max_time_jump_s"),
+    ("log.segment_rows", 1, "log.segment_rows"),
+    ("controller.a.no_such_gain", 1.0, "controller.a.no_such_gain"),     # a table of a law not selected
+])
+def test_config_rejects_gaps(key, value, named):
+    from daemon.config import config_from_dict
+    from tests.test_daemon_unit import base_config, with_key
+    from vehicle.params import ConfigError
+    with pytest.raises(ConfigError) as ei:
+        config_from_dict(with_key(base_config(), key, value))
+    assert str(ei.value).startswith(named), str(ei.value)
+
+
+def test_reference_string_number_rejected():
+    from daemon.config import config_from_dict
+    from tests.test_daemon_unit import base_config
+    from vehicle.params import ConfigError
+    d = base_config()
+    d["reference"] = {"type": "waypoints", "points": [[0, 0, 1], [10, 0, 1]], "speed": "0.5"}
+    with pytest.raises(ConfigError, match=r"^reference\.speed"):
+        config_from_dict(d)
+
+
+def test_service_links_flags_a_batch_as_backlog():
+    import socket
+    import time
+
+    from tests.test_daemon_unit import odometry, ETA as E, NU
+    from daemon.mavlink_io import new_mav
+    dm, clock, cap = make_daemon(loop__clock="wall")
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    seen = []
+    real = dm._on_odometry
+    dm._on_odometry = lambda m, rx, backlog=False: (seen.append(backlog), real(m, rx, backlog))[1]
+    try:
+        mav = new_mav(1, 197)
+        port = int(dm.vlink.local_address.rsplit(":", 1)[1])
+        for k in range(3):
+            tx.sendto(odometry(k * 10000, E, NU).pack(mav), ("127.0.0.1", port))
+        time.sleep(0.05)
+        dm._service_links(False)
+        assert seen == [True, True, True]
+    finally:
+        tx.close()
+        dm.close_links()
