@@ -267,6 +267,22 @@ class RawCommandEncoder:
 # --------------------------------------------------------------------------
 
 
+class ReceiverCounters:
+    """The frame counters of a `TransferReceiver` held as `self._rx`, as attributes of the owner."""
+
+    @property
+    def frames_rx(self) -> int:
+        return self._rx.frames_rx
+
+    @property
+    def garbage_rx(self) -> int:
+        return self._rx.garbage_rx
+
+    @property
+    def other_rx(self) -> int:
+        return self._rx.other_rx
+
+
 class TransferReceiver:
     """Feeds ``can.Message`` frames into dronecan's transfer reassembly.
 
@@ -407,7 +423,7 @@ _STATUS_FIELDS = (
 )
 
 
-class DroneCanOutput:
+class DroneCanOutput(ReceiverCounters):
     """Thruster command output + ESC telemetry over a DroneCAN bus.
 
     Parameters
@@ -817,18 +833,6 @@ class DroneCanOutput:
             "reopen_attempts": self.reopen_attempts,
             "reopens": self.reopens,
         }
-
-    @property
-    def frames_rx(self) -> int:
-        return self._rx.frames_rx
-
-    @property
-    def garbage_rx(self) -> int:
-        return self._rx.garbage_rx
-
-    @property
-    def other_rx(self) -> int:
-        return self._rx.other_rx
 
     def close(self) -> None:
         """Shut the bus down (only if we opened it); idempotent."""

@@ -30,6 +30,7 @@ from daemon.can_io import (
     NODE_STATUS_DTID,
     PRIORITY_MEDIUM,
     RAW_COMMAND_DTID,
+    ReceiverCounters,
     TransferReceiver,
     _check_esc_indices,
     _check_ids,
@@ -41,7 +42,7 @@ from daemon.can_io import (
 CurrentModel = Callable[[int, float, Optional[float]], float]
 
 
-class EmulatedEscs:
+class EmulatedEscs(ReceiverCounters):
     """``n`` ESCs answering on DroneCAN.
 
     Parameters
@@ -137,18 +138,6 @@ class EmulatedEscs:
         self.status_sent = 0
 
     # ----------------------------------------------------------- counters
-    @property
-    def frames_rx(self) -> int:
-        return self._rx.frames_rx
-
-    @property
-    def garbage_rx(self) -> int:
-        return self._rx.garbage_rx
-
-    @property
-    def other_rx(self) -> int:
-        return self._rx.other_rx
-
     def counters(self) -> dict:
         return {
             "frames_rx": self._rx.frames_rx,
