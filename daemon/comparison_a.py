@@ -36,7 +36,7 @@ import numpy as np
 from vehicle.dynamics import _cross
 from vehicle.kinematics import rotation, wrap_angle
 
-from .controller import Boundaries, Controller
+from .controller import AdaptiveController, Boundaries
 
 CONTROLLED = (0, 1, 2, 5)     # x/u, y/v, z/w, yaw/r
 
@@ -118,7 +118,7 @@ def _sign(x: np.ndarray, layer: float) -> np.ndarray:
     return np.sign(x)
 
 
-class ComparisonA(Controller):
+class ComparisonA(AdaptiveController):
     """Comparison A (reconstruction of eq. (34)); holds the RBF weights as its adaptive state."""
 
     name = "a"
@@ -134,14 +134,10 @@ class ComparisonA(Controller):
         self.K_p = np.asarray(gains.K_p, dtype=float)
         self.centres = rbf_centres(gains.rbf_levels, 4, gains.rbf_layout)
         self.W_hat = np.zeros((len(self.centres), 4))
-        self._t_adapt = None
-        self._saturated = False       # did the last tick's allocation saturate?
 
     def reset(self):
         super().reset()
-        self._saturated = False
         self.W_hat = np.zeros_like(self.W_hat)
-        self._t_adapt = None
 
     # ---- pure part: every signal of (34) at one state, no state change ----------------------------
     def signals(self, t, eta, nu, ref) -> dict:
@@ -217,10 +213,7 @@ class ComparisonA(Controller):
         sig = self.signals(t, eta, nu, ref)
         # adaptation over the tick interval (right-endpoint rule; the leakage implicit, so any sigma
         # Gamma h is stable); nothing is integrated on the first call
-        h = 0.0 if self._t_adapt is None else min(max(t - self._t_adapt, 0.0), g.adapt_max_dt_s)
-        self._t_adapt = t
-        if self._saturated and not g.adapt_when_saturated:
-            h = 0.0
+        h = self.adaptation_interval(t, g.adapt_max_dt_s, g.adapt_when_saturated)
         if h > 0 and g.rbf_gamma > 0:
             Phi = rbf_features(sig["nu_c"], self.centres, g.rbf_width)
             gh = g.rbf_gamma * h
@@ -231,7 +224,3 @@ class ComparisonA(Controller):
                  "W_norm": float(np.linalg.norm(self.W_hat)), "guard": 0.0}
         return wrench, extra
 
-    def step(self, t, eta, nu):
-        out = super().step(t, eta, nu)
-        self._saturated = bool(out.saturated)
-        return out

@@ -31,7 +31,7 @@ import numpy as np
 
 from vehicle.kinematics import rotation, skew, wrap_angle
 
-from .controller import Boundaries, Controller
+from .controller import AdaptiveController, Boundaries
 
 CONTROLLED = (0, 1, 2, 5)
 _S3_6 = math.sqrt(3.0) / 6.0
@@ -153,7 +153,7 @@ def earth_frame_terms(model, eta, nu):
     return M_eta, bias, J_inv
 
 
-class ComparisonB(Controller):
+class ComparisonB(AdaptiveController):
     """Comparison B (reconstruction of eq. (35)); holds rho_hat_0..3 (per DOF) as its adaptive state."""
 
     name = "b"
@@ -167,14 +167,10 @@ class ComparisonB(Controller):
         self.eps2 = np.asarray(gains.eps_2, dtype=float)
         self.Gam = np.array([gains.Gamma_0, gains.Gamma_1, gains.Gamma_2, gains.Gamma_3], dtype=float)
         self.rho = np.full((4, 4), gains.rho_init)     # rows rho_hat_0..3, columns x, y, z, yaw
-        self._t_adapt = None
-        self._saturated = False       # did the last tick's allocation saturate?
 
     def reset(self):
         super().reset()
-        self._saturated = False
         self.rho = np.full((4, 4), self.gains.rho_init)
-        self._t_adapt = None
 
     # ---- pure part -----------------------------------------------------------------------------
     def signals(self, t, eta, nu, ref) -> dict:
@@ -252,10 +248,7 @@ class ComparisonB(Controller):
     def law(self, t, eta, nu, ref):
         g = self.gains
         sig = self.signals(t, eta, nu, ref)
-        h = 0.0 if self._t_adapt is None else min(max(t - self._t_adapt, 0.0), g.adapt_max_dt_s)
-        self._t_adapt = t
-        if self._saturated and not g.adapt_when_saturated:
-            h = 0.0
+        h = self.adaptation_interval(t, g.adapt_max_dt_s, g.adapt_when_saturated)
         if h > 0:
             # right-endpoint rule over the tick interval; leakage (if any) implicit
             self.rho = (self.rho + h * self.rho_dot(sig)) / (1.0 + h * g.rho_leakage)
@@ -264,7 +257,3 @@ class ComparisonB(Controller):
                  "alpha1": sig["alpha1"], "rho_hat": self.rho.copy(), "guard": 0.0}
         return wrench, extra
 
-    def step(self, t, eta, nu):
-        out = super().step(t, eta, nu)
-        self._saturated = bool(out.saturated)
-        return out

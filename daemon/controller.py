@@ -167,3 +167,33 @@ class Controller:
             z_a1=z, distance=dist, r_inner=r_in, r_outer=r_out, yaw_error=yaw_err, yaw_bound=yaw_bound,
             boundary_breach=not (r_in < dist < r_out), yaw_breach=not abs(yaw_err) < yaw_bound,
         )
+
+
+class AdaptiveController(Controller):
+    """Base of laws whose adaptive states integrate over the tick interval (comparison laws A, B).
+
+    `adaptation_interval(t, ...)` is the step h to integrate over: 0 on the first call, at most `max_dt`
+    after a stall, and 0 after a tick whose allocation saturated when adaptation is held then
+    (conditional integration against windup)."""
+
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        self._t_adapt = None
+        self._saturated = False       # did the last tick's allocation saturate?
+
+    def reset(self):
+        super().reset()
+        self._t_adapt = None
+        self._saturated = False
+
+    def adaptation_interval(self, t: float, max_dt: float, adapt_when_saturated: bool) -> float:
+        h = 0.0 if self._t_adapt is None else min(max(t - self._t_adapt, 0.0), max_dt)
+        self._t_adapt = t
+        if self._saturated and not adapt_when_saturated:
+            return 0.0
+        return h
+
+    def step(self, t, eta, nu):
+        out = super().step(t, eta, nu)
+        self._saturated = bool(out.saturated)
+        return out
