@@ -14,10 +14,10 @@ from pathlib import Path
 
 from vehicle.params import ConfigError, VehicleParams, load_vehicle
 
-from .config_util import dataclass_from_table
-from .controller import Boundaries
-from .mavlink_io import parse_url
-from .reference import reference_from_table
+from tracking.tables import dataclass_from_table
+from tracking.controller import Boundaries
+from wire.mavlink import parse_url
+from tracking.reference import reference_from_table
 
 OUTPUTS = ("mavlink", "can", "both")
 CLOCKS = ("wall", "lockstep")
@@ -128,7 +128,7 @@ class TelemetryConfig:
 
 @dataclass(frozen=True)
 class LogConfig:
-    path: str = ""                              # per-tick log (daemon.record schema, .npz); "" = off
+    path: str = ""                              # per-tick log (tracking.record schema, .npz); "" = off
     segment_rows: int = 0                       # > 0: write path-NNNN.npz every this many rows
     format: str = "kv"                          # event lines: "kv" (key=value) | "json"
     level: str = "info"                         # debug | info | warning | error
@@ -174,7 +174,7 @@ class DaemonConfig:
         return reference_from_table(self.reference_table, "reference")
 
     def make_controller(self):
-        from .laws import make_controller
+        from tracking.laws import make_controller
         try:
             return make_controller(self.controller_type, self.vehicle, self.reference(), self.boundaries,
                                    self.controller_tables, "controller", period=self.period_s)
@@ -222,7 +222,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         raise ConfigError(f"output: expected one of {', '.join(OUTPUTS)}, got {output!r}")
     ctrl = _table(d, "controller")
     kind = ctrl.get("type", "blf")
-    from .laws import CONTROLLERS
+    from tracking.laws import CONTROLLERS
     if kind not in CONTROLLERS:
         raise ConfigError(f"controller.type: expected one of {', '.join(CONTROLLERS)}, got {kind!r}")
     tables = {}
@@ -234,7 +234,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         if not isinstance(v, dict):
             raise ConfigError(f"controller.{k}: expected a table of gains")
         tables[k] = v
-    from .laws import validate_tables
+    from tracking.laws import validate_tables
     validate_tables(tables)          # every gain table, also of the laws not selected (errors name the key)
     if "reference" not in d:
         raise ConfigError("reference: missing table (same keys as a scenario's [reference])")
@@ -261,7 +261,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
     if output == "mavlink" and cfg.can:
         raise ConfigError("can: a [can] table needs output = \"can\" or \"both\"")
     if output in ("can", "both"):
-        from .can_io import parse_can_table    # validates every can.<key> (opens nothing)
+        from wire.dronecan import parse_can_table    # validates every can.<key> (opens nothing)
         parse_can_table(cfg.can, cfg.vehicle.thrusters.count)
     if cfg.vehicle.thrusters.count > 16:
         raise ConfigError("vehicle: HIL_ACTUATOR_CONTROLS carries at most 16 thruster commands")

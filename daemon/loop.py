@@ -22,50 +22,20 @@ import numpy as np
 
 from vehicle.params import ConfigError
 
-from . import telemetry
-from .config import DaemonConfig
-from .events import dropped as events_dropped, event
-from .mavlink_io import M, Link, LinkError, statustexts, wait_readable
-from .outputs import build_outputs
-from .safety import INSANE, REJ_TIME, REJECT_REASONS, SEV_NOTICE, SEV_WARNING, OdometryLimits, SafetyMachine, \
-    TimeBaseTracker, check_odometry, odometry_state, reason_key
-from .ticklog import TickLogger
+from wire import telemetry
+from daemon.config import DaemonConfig
+from runtime.events import dropped as events_dropped, event
+from wire.mavlink import M, Link, LinkError, statustexts, wait_readable
+from daemon.outputs import build_outputs
+from daemon.safety import SEV_NOTICE, SEV_WARNING, SafetyMachine, TimeBaseTracker
+from wire.odometry import INSANE, REJ_TIME, REJECT_REASONS, OdometryLimits, check_odometry, odometry_state, reason_key
+from daemon.ticklog import TickLogger
+from runtime.scheduler import DeadlineScheduler
 
 log = logging.getLogger("rtd")
 OFFSET_LEAK = 1e-3               # wall clock: the source-clock offset baseline may rise 1 ms per s (1000 ppm)
 OFFSET_REBASE_S = 1.0            # a constant extra delay that lasts this long is a clock offset change, not a backlog
 MAX_LOOP_ERRORS = 100            # consecutive internal errors of one part of the loop -> exit 1
-
-
-class DeadlineScheduler:
-    """Fixed-rate deadlines on an absolute grid t0 + k * period (no accumulation, so no drift).
-
-    `deadline` is the time the current tick is due; `advance(now)` moves to the next tick after one has
-    run: if `now` is already past that next deadline the tick overran: `overruns` += 1, the missed grid
-    points are skipped (`skipped`), and the schedule continues on the same grid."""
-
-    def __init__(self, period: float, start: float):
-        if not period > 0:
-            raise ValueError("period must be > 0")
-        self.period = float(period)
-        self.t0 = float(start)
-        self.k = 0
-        self.overruns = 0
-        self.skipped = 0
-
-    @property
-    def deadline(self) -> float:
-        return self.t0 + self.k * self.period
-
-    def advance(self, now: float) -> float:
-        k_next = self.k + 1
-        if now > self.t0 + k_next * self.period:
-            self.overruns += 1
-            k_new = math.floor((now - self.t0) / self.period) + 1
-            self.skipped += k_new - k_next
-            k_next = k_new
-        self.k = k_next
-        return self.deadline
 
 
 class _Ema:

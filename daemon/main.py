@@ -21,13 +21,13 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
-    from .config import load_config
+    from daemon.config import load_config
     try:
         cfg = load_config(args.config)
     except ConfigError as e:
         sys.stderr.write(f"rtd: configuration error: {e}\n")
         return 2
-    from . import events
+    from runtime import events
     events.configure(cfg.log.format, cfg.log.level)
     try:
         return _run(args, cfg)
@@ -39,7 +39,7 @@ def _run(args, cfg) -> int:
     if args.check:
         sys.stderr.write(f"rtd: configuration ok: {args.config}\n")
         return 0
-    from .loop import Daemon
+    from daemon.loop import Daemon
     try:
         d = Daemon(cfg)
     except ConfigError as e:

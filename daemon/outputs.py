@@ -8,7 +8,7 @@ Every output has the same small interface, called from the control thread once p
     counters() -> dict
 
 The MAVLink output sends HIL_ACTUATOR_CONTROLS on the vehicle link. The CAN output sends DroneCAN
-RawCommand: `make_can_output(table, n_thrusters)` calls ``daemon.can_io.make_output(table, n_thrusters)``
+RawCommand: `make_can_output(table, n_thrusters)` calls ``wire.dronecan.make_output(table, n_thrusters)``
 (the raw ``[can]`` table of the config; it validates it and raises ConfigError naming ``can.<key>``) and
 adapts the returned `DroneCanOutput` (`send_commands(u)`, `tick()`, `poll()`, `status_report()`,
 `close()`); `CanOutput` adds link-change reporting, ESC status for telemetry and timing.
@@ -22,7 +22,7 @@ import numpy as np
 
 from vehicle.params import ConfigError
 
-from .mavlink_io import Link, actuator_controls
+from wire.mavlink import Link, actuator_controls
 
 
 class MavlinkOutput:
@@ -55,7 +55,7 @@ class MavlinkOutput:
 
 
 class CanOutput:
-    """Adapter around the object returned by daemon.can_io.make_output (a DroneCanOutput).
+    """Adapter around the object returned by wire.dronecan.make_output (a DroneCanOutput).
 
     `send` is the hot path: one RawCommand transfer per tick (the device sanitises, encodes and writes the
     frames; it never raises on bus trouble). `service` polls the ESC Status frames, sends the 1 Hz
@@ -189,12 +189,12 @@ class CanOutput:
 
 def make_can_output(table: dict, n_thrusters: int) -> CanOutput:
     try:
-        from . import can_io
+        from wire import dronecan as can_io
     except ImportError as e:
-        raise ConfigError(f"output: 'can' needs daemon.can_io ({e})") from None
+        raise ConfigError(f"output: 'can' needs wire.dronecan ({e})") from None
     factory = getattr(can_io, "make_output", None)
     if factory is None:
-        raise ConfigError("output: 'can' is not wired yet (daemon.can_io.make_output(table, n) is missing)")
+        raise ConfigError("output: 'can' is not wired yet (wire.dronecan.make_output(table, n) is missing)")
     try:
         dev = factory(table, n_thrusters)
     except ImportError as e:

@@ -1,4 +1,4 @@
-"""Odometry sanity checks and the arming / fail-safe state machine. Pure logic: no I/O, no clocks.
+"""The arming / fail-safe state machine (odometry sanity checks: `wire.odometry`). Pure logic: no I/O, no clocks.
 
 State machine (one `SafetyMachine.observe(now, fault)` per tick; `now` is the loop clock):
 
@@ -18,81 +18,12 @@ import math
 from dataclasses import dataclass
 from enum import IntEnum
 
-import numpy as np
-
-from vehicle.kinematics import quaternion_to_euler
 
 
 class Mode(IntEnum):
     DISARMED = 0
     ACTIVE = 1
     FAILSAFE = 2
-
-
-# rejection reasons (also telemetry counters)
-REJ_NONFINITE = "nonfinite"
-REJ_QUATERNION = "quaternion"
-REJ_FRAME = "frame"
-REJ_LIMITS = "limits"
-REJ_TIME = "time"           # time_usec not increasing (duplicate / out of order)
-REJ_QUALITY = "quality"     # quality == -1: the source says its odometry failed
-REJ_SYSTEM = "system"       # not from links.odometry_system
-REJECT_REASONS = (REJ_NONFINITE, REJ_QUATERNION, REJ_FRAME, REJ_LIMITS, REJ_TIME, REJ_QUALITY, REJ_SYSTEM)
-INSANE = frozenset({REJ_NONFINITE, REJ_QUATERNION, REJ_FRAME, REJ_LIMITS, REJ_QUALITY})
-
-
-@dataclass(frozen=True)
-class OdometryLimits:
-    max_speed_m_s: float = 3.0
-    max_rate_rad_s: float = 3.0
-    max_position_m: float = 10000.0
-    quaternion_tolerance: float = 0.01
-    frame_ids: tuple = (1, 20)
-    child_frame_ids: tuple = (12,)
-    system_id: int = 0
-
-    @classmethod
-    def from_config(cls, safety, system_id: int = 0) -> "OdometryLimits":
-        return cls(safety.max_speed_m_s, safety.max_rate_rad_s, safety.max_position_m,
-                   safety.quaternion_tolerance, tuple(safety.frame_ids), tuple(safety.child_frame_ids),
-                   system_id)
-
-
-def check_odometry(m, last_time_usec: int | None, last_reset: int | None,
-                   lim: OdometryLimits, max_jump_usec: int | None = None) -> str | None:
-    """None if ODOMETRY `m` is usable, else the rejection reason (see REJECT_REASONS, detail after ': ').
-
-    time_usec must increase strictly, and by at most `max_jump_usec` (None: unbounded), except across a
-    change of reset_counter (the source restarted: a new time base)."""
-    if lim.system_id and m.get_srcSystem() != lim.system_id:
-        return f"{REJ_SYSTEM}: from system {m.get_srcSystem()}"
-    if m.frame_id not in lim.frame_ids:
-        return f"{REJ_FRAME}: frame_id {m.frame_id}"
-    if m.child_frame_id not in lim.child_frame_ids:
-        return f"{REJ_FRAME}: child_frame_id {m.child_frame_id}"
-    q = m.q
-    vals = (m.x, m.y, m.z, q[0], q[1], q[2], q[3], m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed)
-    for v in vals:
-        if not math.isfinite(v):
-            return f"{REJ_NONFINITE}: field not finite"
-    if getattr(m, "quality", 0) == -1:
-        return f"{REJ_QUALITY}: source reports failure"
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    if abs(n - 1.0) > lim.quaternion_tolerance:
-        return f"{REJ_QUATERNION}: |q| = {n:.4g}"
-    if math.sqrt(m.vx * m.vx + m.vy * m.vy + m.vz * m.vz) > lim.max_speed_m_s:
-        return f"{REJ_LIMITS}: speed"
-    if math.sqrt(m.rollspeed ** 2 + m.pitchspeed ** 2 + m.yawspeed ** 2) > lim.max_rate_rad_s:
-        return f"{REJ_LIMITS}: angular rate"
-    if math.sqrt(m.x * m.x + m.y * m.y + m.z * m.z) > lim.max_position_m:
-        return f"{REJ_LIMITS}: position"
-    if last_time_usec is not None and m.time_usec <= last_time_usec:
-        if last_reset is None or m.reset_counter == last_reset:
-            return f"{REJ_TIME}: time_usec {m.time_usec} <= {last_time_usec}"
-    if (max_jump_usec is not None and last_time_usec is not None and m.time_usec - last_time_usec > max_jump_usec
-            and (last_reset is None or m.reset_counter == last_reset)):
-        return f"{REJ_TIME}: time_usec jumps +{(m.time_usec - last_time_usec) * 1e-6:.6g} s"
-    return None
 
 
 class TimeBaseTracker:
@@ -124,20 +55,6 @@ class TimeBaseTracker:
 
     def clear(self) -> None:
         self._cand = None
-
-
-def reason_key(reason: str) -> str:
-    return reason.split(":", 1)[0]
-
-
-def odometry_state(m) -> tuple[np.ndarray, np.ndarray]:
-    """(eta, nu) from a checked ODOMETRY: NED position + ZYX Euler angles, body velocities and rates."""
-    q = m.q
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    phi, theta, psi = quaternion_to_euler(q[0] / n, q[1] / n, q[2] / n, q[3] / n)
-    eta = np.array((m.x, m.y, m.z, phi, theta, psi))
-    nu = np.array((m.vx, m.vy, m.vz, m.rollspeed, m.pitchspeed, m.yawspeed))
-    return eta, nu
 
 
 @dataclass(frozen=True)

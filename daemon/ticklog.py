@@ -1,4 +1,4 @@
-"""Per-tick log of the daemon in the one record schema (`daemon.record`), written as .npz.
+"""Per-tick log of the daemon in the one record schema (`tracking.record`), written as .npz.
 
 One row per tick that ran the law (same rows as the in-process run). With ``segment_rows = 0`` the
 whole run is kept in memory (fixed 4096-row chunks: no doubling, no copy while running) and written
@@ -14,8 +14,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .events import event
-from .record import Log, row
+from runtime.events import event
+from tracking.record import Log, row
 
 log = logging.getLogger("rtd.ticklog")
 
@@ -55,7 +55,7 @@ class TickLogger:
         self._threads = [th for th in self._threads if th.is_alive()] + [t]
 
     def _save(self, data: np.ndarray, dest: Path):
-        """Same file format as `daemon.record.Log.save` (read by `load_log`)."""
+        """Same file format as `tracking.record.Log.save` (read by `load_log`)."""
         try:
             np.savez_compressed(dest, data=data, columns=np.array(self._log.columns))
             event(log, "log_written", path=str(dest), rows=int(data.shape[0]))

@@ -21,7 +21,7 @@ import json
 import sys
 from pathlib import Path
 
-from .client import DEFAULT_URL, ENV_URL, Unreachable, arm_disarm, default_url, fetch_snapshot, url_from_config
+from rtctl.client import DEFAULT_URL, ENV_URL, Unreachable, arm_disarm, default_url, fetch_snapshot, url_from_config
 
 
 def _json_default(o):
@@ -86,7 +86,7 @@ def _target(args) -> dict:
 
 
 def cmd_status(args) -> int:
-    from .status import build_status, status_text, unreachable_status
+    from rtctl.status import build_status, status_text, unreachable_status
     url = _url(args)
     try:
         snap = fetch_snapshot(url, args.timeout, **_target(args))
@@ -104,7 +104,7 @@ def cmd_status(args) -> int:
 
 
 def cmd_watch(args) -> int:
-    from .watch import watch
+    from rtctl.watch import watch
     if args.interval <= 0:
         _err("--interval must be > 0")
         return 2
@@ -129,7 +129,7 @@ def cmd_arm(args) -> int:
     if o.heartbeat is not None:
         hb = o.heartbeat
         armed = bool(hb.base_mode & 128)
-        from .status import MAV_STATES, MODES
+        from rtctl.status import MAV_STATES, MODES
         print(f"  now: {'armed' if armed else 'disarmed'}, mode {MODES.get(hb.custom_mode, hb.custom_mode)}, "
               f"system_status {MAV_STATES.get(hb.system_status, hb.system_status)}")
     if not ok:
@@ -165,7 +165,7 @@ def cmd_plot(args) -> int:
              f"or an rtd per-tick log file .npz)")
         return 1
     try:
-        from sitl.plot import plot_run     # lazily: matplotlib only when plotting
+        from analysis.plot import plot_run     # lazily: matplotlib only when plotting
     except ImportError as e:
         _err(f"plot: needs matplotlib (pip install 'region-tracking[plot]'): {e}")
         return 1

@@ -5,13 +5,13 @@ is served (telemetry, HEARTBEAT, STATUSTEXT, COMMAND_ACK) once rtd has received 
 ``client_timeout_s`` after the last one. `DaemonClient` therefore sends a GCS HEARTBEAT every 0.5 s while it
 is open, and collects what rtd sends:
 
-* ``DEBUG_FLOAT_ARRAY`` RT_FUNNEL, decoded by `daemon.telemetry.decode_funnel` (keys: `daemon.telemetry.FIELDS`),
+* ``DEBUG_FLOAT_ARRAY`` RT_FUNNEL, decoded by `wire.telemetry.decode_funnel` (keys: `wire.telemetry.FIELDS`),
 * ``ACTUATOR_OUTPUT_STATUS`` (thruster commands), ``HEARTBEAT`` (armed flag, custom_mode, system_status),
 * ``STATUSTEXT`` (events; MAVLink 2 chunks reassembled), ``COMMAND_ACK``,
 * ``ESC_STATUS`` / ``ESC_INFO`` (rtd sends them when it drives the thrusters over CAN: the DroneCAN
-  ``esc.Status`` of each ESC; decoded through `daemon.mavlink_esc`, pymavlink's common dialect lacks them).
+  ``esc.Status`` of each ESC; decoded through `wire.mavlink_esc`, pymavlink's common dialect lacks them).
 
-Links, URL parsing and framing are `daemon.mavlink_io.Link` (pymavlink underneath): one implementation.
+Links, URL parsing and framing are `wire.mavlink.Link` (pymavlink underneath): one implementation.
 """
 from __future__ import annotations
 
@@ -22,8 +22,8 @@ import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from daemon.mavlink_io import M, MAV_COMP_ID_ONBOARD_COMPUTER, Link, LinkError, heartbeat, parse_url, wait_readable
-from daemon.telemetry import decode_funnel
+from wire.mavlink import M, MAV_COMP_ID_ONBOARD_COMPUTER, Link, LinkError, heartbeat, parse_url, wait_readable
+from wire.telemetry import decode_funnel
 
 DEFAULT_PORT = 14551
 # rtd's documented GCS endpoint (daemon/config/sitl.toml: gcs = "udpin:127.0.0.1:14551"; the field example

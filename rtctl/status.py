@@ -15,9 +15,9 @@ from __future__ import annotations
 import math
 import time
 
-from daemon.telemetry import FAULT_CAN_LINK, FAULT_NAMES, FAULT_NONE, FIELDS
+from wire.telemetry import FAULT_CAN_LINK, FAULT_NAMES, FAULT_NONE, FIELDS
 
-from .client import Snapshot
+from rtctl.client import Snapshot
 
 SCHEMA = "rtctl.status/1"
 MODES = {0: "disarmed", 1: "active", 2: "failsafe"}

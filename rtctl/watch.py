@@ -5,8 +5,8 @@ from __future__ import annotations
 import time
 from collections import deque
 
-from .client import DaemonClient, Unreachable
-from .status import build_status, status_lines
+from rtctl.client import DaemonClient, Unreachable
+from rtctl.status import build_status, status_lines
 
 SPARK = "▁▂▃▄▅▆▇█"
 

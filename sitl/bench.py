@@ -11,7 +11,7 @@ lockstep_rtf        simulated seconds per wall second of the lockstep demo loop 
 rss_mb              peak resident set size of the rtd process (ru_maxrss at its exit).
 plant_us_p50        one plant period (sitl.plant advance over 1/rate) in process: what bounds lockstep_rtf.
 can_latency_us_p50/p99   DroneCAN: RawCommand (8 thrusters, 3 frames) encoded by the daemon's CAN output
-                    (`daemon.outputs.CanOutput` from `daemon.can_io.make_output`, slcan over TCP) -> its last
+                    (`wire.dronecan.make_output`, slcan over TCP) -> its last
                     frame received by the SITL's slcan adapter emulation in another process (time.monotonic
                     of both processes); can_decode_us_*: -> decoded by the emulated ESCs. 100 Hz, with the ESCs
                     sending esc.Status at 20 Hz each back to the daemon, as in the SITL.
@@ -44,12 +44,12 @@ def _pct(a, q):
 
 def bench_tick(scenario: str = "paper", controller: str = "blf", ticks: int = 3000) -> dict:
     """In-process timing of the daemon's per-tick work on realistic states."""
-    from daemon.laws import make_controller
-    from daemon.mavlink_io import actuator_controls, new_mav, odometry
-    from daemon.safety import OdometryLimits, check_odometry, odometry_state
+    from tracking.laws import make_controller
+    from wire.mavlink import actuator_controls, new_mav, odometry
+    from wire.odometry import OdometryLimits, check_odometry, odometry_state
     from vehicle.kinematics import euler_to_quaternion
 
-    from .scenario import load_scenario
+    from sitl.scenario import load_scenario
 
     sc = load_scenario(scenario).with_overrides(duration_s=max(ticks, 10) / 100.0)
     ctrl = make_controller(controller, sc.vehicle, sc.reference(), sc.boundaries, sc.controller_tables,
@@ -103,10 +103,10 @@ def bench_tick(scenario: str = "paper", controller: str = "blf", ticks: int = 30
 def _can_sink(n_transfers: int, timeout_s: float, status_rate_hz: float) -> int:
     """Child process of `bench_can`: the SITL's receiving side (SlcanServer + EmulatedEscs, as in
     `rt-sitl serve --commands can`). Prints READY <port>, then DONE {t_frame, t_decoded} per RawCommand."""
-    from daemon.can_io import RAW_COMMAND_DTID
+    from wire.dronecan import RAW_COMMAND_DTID
 
-    from .can_esc import EmulatedEscs
-    from .slcan_server import SlcanServer
+    from sitl.can_esc import EmulatedEscs
+    from sitl.slcan_server import SlcanServer
 
     server = SlcanServer(port=0).start()
     escs = EmulatedEscs(8, node_id=60, accept_from={10}, status_rate_hz=status_rate_hz)
@@ -132,8 +132,7 @@ def _can_sink(n_transfers: int, timeout_s: float, status_rate_hz: float) -> int:
 
 def bench_can(transfers: int = 2000, rate_hz: float = 100.0, status_rate_hz: float = 20.0) -> dict:
     """The daemon's CAN output against the SITL's slcan adapter emulation in a child process."""
-    from daemon.can_io import RawCommandEncoder, encode_raw_command_frames, make_output, sanitize_commands
-    from daemon.outputs import CanOutput
+    from wire.dronecan import RawCommandEncoder, encode_raw_command_frames, make_output, sanitize_commands
 
     rng = np.random.default_rng(0)
     U = np.clip(rng.normal(0.0, 0.4, (transfers, 8)), -1.0, 1.0)
@@ -160,22 +159,31 @@ def bench_can(transfers: int = 2000, rate_hz: float = 100.0, status_rate_hz: flo
         if not line.startswith("READY "):
             raise RuntimeError(f"CAN sink did not start: {line!r}")
         port = int(line.split()[1])
-        out = CanOutput(make_output({"interface": "slcan", "channel": f"socket://127.0.0.1:{port}",
-                                     "bitrate": 1000000, "sleep_after_open": 0.0}, 8))
+        out = make_output({"interface": "slcan", "channel": f"socket://127.0.0.1:{port}",
+                                     "bitrate": 1000000, "sleep_after_open": 0.0}, 8)
         if not out.link_ok:
             raise RuntimeError(f"CAN output could not open the bus: {out.link_reason}")
         time.sleep(0.2)
-        t_enc = []
+        t_enc, t_send, t_service = [], [], []
         period = 1.0 / rate_hz
         t_next = time.monotonic()
+
+        def service():
+            t0 = pc()
+            out.poll()
+            out.tick()
+            t_service.append((pc() - t0) * 1e6)
+
         for u in U:
             while time.monotonic() < t_next:       # pace at rate_hz, serving the bus meanwhile
-                out.service(0.0)
+                service()
                 time.sleep(min(0.002, max(0.0, t_next - time.monotonic())))
             t_next += period
             t_enc.append(time.monotonic())
-            out.send(u, 0, True)
-            out.service(0.0)
+            t0 = pc()
+            out.send_commands(u)
+            t_send.append((pc() - t0) * 1e6)
+            service()
         done = None
         for _ in range(100000):
             line = child.stdout.readline()
@@ -186,7 +194,6 @@ def bench_can(transfers: int = 2000, rate_hz: float = 100.0, status_rate_hz: flo
             raise RuntimeError("CAN sink gave no result")
         res = json.loads(done[5:])
         status_rx = out.status_rx
-        timing = out.timing()
     finally:
         if out is not None:
             out.close()
@@ -199,8 +206,8 @@ def bench_can(transfers: int = 2000, rate_hz: float = 100.0, status_rate_hz: flo
     return {
         "can_latency_us_p50": _pct(lat, 50) if n else None, "can_latency_us_p99": _pct(lat, 99) if n else None,
         "can_decode_us_p50": _pct(dec, 50) if n else None, "can_decode_us_p99": _pct(dec, 99) if n else None,
-        "can_send_us_p50": timing.get("send_us_p50"), "can_send_us_p99": timing.get("send_us_p99"),
-        "can_service_us_p50": timing.get("service_us_p50"), "can_service_us_p99": timing.get("service_us_p99"),
+        "can_send_us_p50": _pct(t_send, 50), "can_send_us_p99": _pct(t_send, 99),
+        "can_service_us_p50": _pct(t_service, 50), "can_service_us_p99": _pct(t_service, 99),
         "can_encode_us_p50": _pct(e_fast, 50), "can_encode_us_p99": _pct(e_fast, 99),
         "can_encode_dronecan_us_p50": _pct(e_ref, 50), "can_encode_dronecan_us_p99": _pct(e_ref, 99),
         "can_transfers": n, "can_transfers_sent": len(t_enc), "can_status_rx": status_rx,
@@ -228,7 +235,7 @@ def baseline_us(reps: int = 5, n: int = 2000) -> float:
 
 def run_bench(duration: float = 200.0, ticks: int = 3000, scenario: str = "paper", controller: str = "blf",
               out: Path | None = None, can: bool = True, can_duration: float = 50.0) -> dict:
-    from .demo import run_demo
+    from sitl.demo import run_demo
 
     res = {"scenario": scenario, "controller": controller}
     base0 = baseline_us()

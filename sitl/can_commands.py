@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from .can_esc import EmulatedEscs
+from sitl.can_esc import EmulatedEscs
 
 TRANSPORTS = ("slcan", "socketcan")
 
@@ -38,7 +38,7 @@ class CanCommandPort:
         self.server = None
         self.bus = None
         if transport == "slcan":
-            from .slcan_server import SlcanServer
+            from sitl.slcan_server import SlcanServer
             self.server = SlcanServer(port=port).start()
             self._recv_raw, self._send_raw = self.server.recv, self.server.send
         else:

@@ -4,7 +4,7 @@
 frames the daemon transmitted (from :class:`sitl.slcan_server.SlcanServer`,
 or from any python-can bus such as socketcan ``vcan0``), reassembles the
 DroneCAN transfers with the ``dronecan`` package (via
-``daemon.can_io.TransferReceiver``), turns ``uavcan.equipment.esc.RawCommand``
+``wire.dronecan.TransferReceiver``), turns ``uavcan.equipment.esc.RawCommand``
 into normalised commands ``u = cmd / 8191`` per thruster and produces
 ``uavcan.equipment.esc.Status`` frames for each ESC at a configurable rate.
 
@@ -25,7 +25,7 @@ from typing import Callable, Iterable, Optional, Sequence, Union
 
 import numpy as np
 
-from daemon.can_io import (
+from wire.dronecan import (
     CMD_SCALE,
     NODE_STATUS_DTID,
     PRIORITY_MEDIUM,

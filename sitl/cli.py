@@ -31,21 +31,21 @@ def _add_run(sub):
 
 
 def cmd_run(args) -> int:
-    from .run import run_closed_loop, write_run
-    from .scenario import load_scenario
+    from sitl.run import run_closed_loop, write_run
+    from sitl.scenario import load_scenario
 
     sc = load_scenario(args.scenario).with_overrides(seed=args.seed, duration_s=args.duration)
     rec, summary = run_closed_loop(sc, args.controller, progress=not args.quiet)
     write_run(args.out, rec, summary)
     if args.plot:
-        from .plot import plot_run
+        from analysis.plot import plot_run
         plot_run(args.out)
     print(json.dumps(summary, indent=2))
     return 0
 
 
 def cmd_plot(args) -> int:
-    from .plot import plot_run
+    from analysis.plot import plot_run
     for path in plot_run(args.dir):
         print(path)
     return 0

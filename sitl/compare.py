@@ -4,7 +4,7 @@ eq. (34) and (35)) on the same seeded conditions, in parallel, with one table of
     rt-sitl compare --scenario paper|PATH --seeds N --out DIR [--duration S] [--jobs J]
 
 Writes DIR/<controller>/seed-<k>/{log.npz,summary.json} (one `write_run` per run), DIR/comparison.json,
-DIR/comparison.md and, when `sitl.plot.plot_comparison` is available, the side-by-side figures (the
+DIR/comparison.md and, when `analysis.plot.plot_comparison` is available, the side-by-side figures (the
 paper's Figs. 4, 6, 8). Seed k seeds the model error, current, disturbances and sensors identically for
 every controller.
 """
@@ -22,11 +22,11 @@ from pathlib import Path
 
 import numpy as np
 
-from daemon.laws import CONTROLLERS
+from tracking.laws import CONTROLLERS
 
 log = logging.getLogger("sitl.compare")
 
-# the metrics of the table (from sitl.summary), each reported as <metric>_mean and <metric>_max
+# the metrics of the table (from analysis.summary), each reported as <metric>_mean and <metric>_max
 METRICS = ("dbcd_outside_s", "yaw_outside_s", "steady_dbcd_max_m", "thrust_rms_n", "thrust_tv_n_per_s")
 # further columns kept in comparison.json (the first two computed here from the log, see _extra_metrics)
 EXTRA_METRICS = ("dbcd_above_outer_s", "dbcd_below_inner_s", "dbcd_max_excess_m", "yaw_max_excess_rad",
@@ -36,7 +36,7 @@ LABELS = {"blf": "blf (this paper)", "a": "a (eq. 34, reconstruction)", "b": "b 
 
 
 def _load(scenario):
-    from .scenario import Scenario, load_scenario
+    from sitl.scenario import Scenario, load_scenario
     return scenario if isinstance(scenario, Scenario) else load_scenario(str(scenario))
 
 
@@ -51,7 +51,7 @@ def _extra_metrics(rec, dt: float) -> dict:
 
 def _run_one(task):
     """One closed-loop run in a worker: (scenario, controller, seed, duration, run_dir) -> metrics."""
-    from .run import run_closed_loop, write_run
+    from sitl.run import run_closed_loop, write_run
 
     scenario, controller, seed, duration, run_dir = task
     sc = _load(scenario).with_overrides(seed=seed, duration_s=duration)
@@ -228,7 +228,7 @@ def run_comparison(scenario, seeds, out_dir, duration=None, jobs=None, progress=
     (out_dir / "comparison.md").write_text(markdown(result))
     if plot:
         try:
-            from .plot import plot_comparison
+            from analysis.plot import plot_comparison
         except (ImportError, AttributeError) as e:      # matplotlib or the plot module missing
             log.info("comparison figures skipped: %s", e)
         else:

@@ -9,8 +9,8 @@
    link on ``udpin:127.0.0.1:<gcs-port or free>`` (``rtctl status`` can watch the run there),
 3. waits for the SITL to finish the scenario, stops rtd with SIGTERM (it sends neutral thrust first),
 4. merges the daemon's per-tick log with the SITL's true state (the summary is judged on the *true*
-   state, so sensor noise cannot flatter it) into DIR/log.npz (the `daemon.record` schema) and writes
-   DIR/summary.json with `sitl.summary.summarize` (the in-process keys + demo keys), and the figures.
+   state, so sensor noise cannot flatter it) into DIR/log.npz (the `tracking.record` schema) and writes
+   DIR/summary.json with `analysis.summary.summarize` (the in-process keys + demo keys), and the figures.
 
 Also in DIR: truth.npz (SITL record), daemon-log.npz (rtd's own log), rtd.log and sitl.log (events).
 
@@ -37,12 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
-from daemon.events import parse_kv_line
-from daemon.record import columns, load_log
+from runtime.events import parse_kv_line
+from tracking.record import columns, load_log
 from vehicle.params import ConfigError
 
-from .scenario import load_scenario
-from .summary import summarize
+from sitl.scenario import load_scenario
+from analysis.summary import summarize
 
 
 # ---- small TOML writer (stdlib has only a reader) ----------------------------------------------------------
@@ -191,7 +191,7 @@ def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: f
     at each SITL step, with the state, errors and funnel columns recomputed from the *true* state by the
     same `Controller.report` the in-process run uses. Steps without a daemon row hold the previous row
     (the command was held). Returns (data array, columns, rows matched)."""
-    from daemon.laws import make_controller
+    from tracking.laws import make_controller
 
     ctrl = make_controller(controller, sc.vehicle, sc.reference(), sc.boundaries, sc.controller_tables,
                            period=sc.dt)
@@ -327,7 +327,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     if rtd_rc != 0:
         raise RuntimeError(f"rtd exited with status {rtd_rc} (see {out / 'rtd.log'})")
 
-    from .serve import load_truth
+    from sitl.serve import load_truth
     truth = load_truth(truth_path)
     dlog = load_log(dlog_path) if dlog_path.exists() else None
     t_offset = 0.0
@@ -391,7 +391,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     summary["_figures"] = []
     if plot:
         try:
-            from .plot import plot_run
+            from analysis.plot import plot_run
             summary["_figures"] = [str(p) for p in (plot_run(out) or [])]
         except Exception as e:      # matplotlib missing, plot module not there yet, ...
             summary["_plot_error"] = f"{type(e).__name__}: {e}"

@@ -17,7 +17,7 @@ from allocation import command_to_thrust, effectiveness
 from vehicle.dynamics import FastModel
 from vehicle.params import VehicleParams
 
-from .environment import Current, Disturbance
+from sitl.environment import Current, Disturbance
 
 
 class Plant:

@@ -7,11 +7,11 @@ import time
 from pathlib import Path
 
 
-from daemon.laws import make_controller
-from daemon.record import Log, row
+from tracking.laws import make_controller
+from tracking.record import Log, row
 
-from .scenario import Scenario
-from .summary import summarize
+from sitl.scenario import Scenario
+from analysis.summary import summarize
 
 
 def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = False):

@@ -9,15 +9,15 @@ from pathlib import Path
 
 import numpy as np
 
-from daemon.config_util import dataclass_from_table
-from daemon.controller import Boundaries
-from daemon.laws import CONTROLLERS, validate_tables
-from daemon.reference import paper_eta_to_ned, reference_from_table
+from tracking.tables import dataclass_from_table
+from tracking.controller import Boundaries
+from tracking.laws import CONTROLLERS, validate_tables
+from tracking.reference import paper_eta_to_ned, reference_from_table
 from vehicle.kinematics import nu_from_eta_dot
 from vehicle.params import ConfigError, VehicleParams, load_vehicle, perturb
 
-from .environment import Current, CurrentSpec, Disturbance, DisturbanceSpec
-from .plant import Plant
+from sitl.environment import Current, CurrentSpec, Disturbance, DisturbanceSpec
+from sitl.plant import Plant
 
 BUILTIN = ("paper",)
 _TOP_KEYS = {"name", "description", "duration_s", "seed", "vehicle", "control_rate_hz", "plant_step_s",

@@ -41,9 +41,9 @@ from pathlib import Path
 
 import numpy as np
 
-from daemon.events import event
-from daemon.loop import DeadlineScheduler
-from daemon.mavlink_io import M, MAV_COMP_ID_VIO, Link, LinkError, heartbeat, odometry, wait_readable
+from runtime.events import event
+from runtime.scheduler import DeadlineScheduler
+from wire.mavlink import M, MAV_COMP_ID_VIO, Link, LinkError, heartbeat, odometry, wait_readable
 from vehicle.kinematics import euler_to_quaternion
 from vehicle.params import ConfigError
 
@@ -435,9 +435,9 @@ def add_parser(sub):
 
 
 def cmd_serve(args) -> int:
-    from .scenario import load_scenario
+    from sitl.scenario import load_scenario
 
-    from daemon.events import KeyValueFormatter
+    from runtime.events import KeyValueFormatter
     for h in logging.getLogger().handlers:     # one event per line, key=value, as rtd
         h.setFormatter(KeyValueFormatter())
     sc = load_scenario(args.scenario).with_overrides(seed=args.seed, duration_s=args.duration)
@@ -447,7 +447,7 @@ def cmd_serve(args) -> int:
         raise ConfigError(f"url: {e}") from None
     can = None
     if args.commands == "can":
-        from .can_commands import CanCommandPort
+        from sitl.can_commands import CanCommandPort
         th = sc.vehicle.thrusters
         try:
             can = CanCommandPort(th.count, args.can_transport, args.can_channel, args.can_port,

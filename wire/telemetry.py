@@ -22,7 +22,7 @@ import math
 from dataclasses import dataclass
 
 from .mavlink_esc import ESC_CONNECTION_TYPE_CAN, ESC_FAILURE_GENERIC, ESC_FAILURE_NONE, INT16_MAX
-from .mavlink_io import M
+from .mavlink import M
 
 ARRAY_NAME = "RT_FUNNEL"
 ARRAY_ID = 1
@@ -218,6 +218,6 @@ def markdown_table() -> str:
     return "\n".join(rows)
 
 
-if __name__ == "__main__":    # python -m daemon.telemetry > table.md
+if __name__ == "__main__":    # python -m wire.telemetry > table.md
     import sys
     sys.stdout.write(markdown_table() + "\n")

@@ -5,12 +5,12 @@ shipped with pymavlink (2.4.x) leaves WIP messages out: `pymavlink.dialects.v20.
 pack nor parse them. PX4 streams them and QGroundControl shows them, so rtd sends them for its ESC
 telemetry. The two classes below are what pymavlink's own generator (``mavgen --lang=Python3
 --wire-protocol=2.0``) emits for the common.xml definitions; `register` adds them to the common
-dialect's ``mavlink_map`` so that ``MAVLink.decode`` (every `daemon.mavlink_io.Link`, rtctl, the tests)
+dialect's ``mavlink_map`` so that ``MAVLink.decode`` (every `wire.mavlink.Link`, rtctl, the tests)
 parses them like any other message. CRC_EXTRA 251 / 10 and payload lengths 46 / 57 bytes agree with
 the C headers generated from common.xml (``MAVLINK_MSG_ID_ESC_INFO_CRC 251``,
 ``MAVLINK_MSG_ID_ESC_STATUS_CRC 10``), so ground stations that know the messages decode ours.
 
-Imported (and registered) by `daemon.mavlink_io`; no imports from `sitl`.
+Imported (and registered) by `wire.mavlink`; no imports from `sitl`.
 """
 from __future__ import annotations
 

@@ -110,7 +110,7 @@ def test_cli_run_writes_summary_with_required_keys(tmp_path):
               "thrust_tv_n_per_s", "wall_s"):
         assert k in s
     assert s["seed"] == 2 and s["duration_s"] == pytest.approx(2.0)
-    from daemon.record import load_log
+    from tracking.record import load_log
     log = load_log(out / "log.npz")
     assert len(log["t"]) == 200 and "dist" in log and "u8" in log
 
@@ -118,7 +118,7 @@ def test_cli_run_writes_summary_with_required_keys(tmp_path):
 def test_user_waypoint_scenario_holds_its_funnels():
     """The shipped example of a user reference (waypoints, arcs, NED current) through the first turn."""
     from pathlib import Path
-    path = Path(__file__).resolve().parents[1] / "sitl" / "scenarios" / "pipeline.toml"
+    path = Path(__file__).resolve().parents[2] / "sitl" / "scenarios" / "pipeline.toml"
     sc = load_scenario(str(path)).with_overrides(duration_s=60.0)
     _, s = run_closed_loop(sc)
     assert s["dbcd_outside_s"] == 0.0 and s["yaw_outside_s"] == 0.0 and s["nonfinite_ticks"] == 0

@@ -8,12 +8,12 @@ import math
 import numpy as np
 import pytest
 
-from daemon.comparison_a import CONTROLLED, ComparisonA, ComparisonAGains, rbf_centres, rbf_features
-from daemon.comparison_b import (ComparisonB, ComparisonBGains, V_z1, V_z2, earth_frame_terms,
+from tracking.comparison_a import CONTROLLED, ComparisonA, ComparisonAGains, rbf_centres, rbf_features
+from tracking.comparison_b import (ComparisonB, ComparisonBGains, V_z1, V_z2, earth_frame_terms,
                                  grad_V_z1, grad_V_z2)
-from daemon.controller import Boundaries
-from daemon.laws import make_controller
-from daemon.reference import PaperDubins
+from tracking.controller import Boundaries
+from tracking.laws import make_controller
+from tracking.reference import PaperDubins
 from vehicle.dynamics import Model
 from vehicle.kinematics import eta_dot, euler_rate_matrix, rotation
 from vehicle.params import ConfigError, load_vehicle

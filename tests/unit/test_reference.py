@@ -3,7 +3,7 @@ import math
 import numpy as np
 import pytest
 
-from daemon.reference import PaperDubins, Waypoints, paper_eta_to_ned, reference_from_table
+from tracking.reference import PaperDubins, Waypoints, paper_eta_to_ned, reference_from_table
 from vehicle.params import ConfigError
 
 

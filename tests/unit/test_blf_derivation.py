@@ -11,10 +11,10 @@ import numpy as np
 import pytest
 import sympy as sp
 
-from daemon import blf
-from daemon.blf import BlfController, BlfGains
-from daemon.controller import Boundaries
-from daemon.reference import PaperDubins, RefSample
+from tracking import blf
+from tracking.blf import BlfController, BlfGains
+from tracking.controller import Boundaries
+from tracking.reference import PaperDubins, RefSample
 from vehicle.dynamics import FastModel
 from vehicle.kinematics import euler_rate_matrix, rotation, wrap_angle
 from vehicle.params import load_vehicle

@@ -1,7 +1,7 @@
 """Figures of a run directory (the paper's Figs. 3-5, and a README funnel figure) and of a comparison
 directory (the paper's Figs. 4, 6, 8 side by side, plus a metrics bar chart).
 
-A run directory holds `log.npz` (schema: `daemon.record.columns`) and `summary.json`.
+A run directory holds `log.npz` (schema: `tracking.record.columns`) and `summary.json`.
 A comparison directory is laid out as `DIR/<controller>/seed-<k>/{log.npz,summary.json}`.
 
 matplotlib is imported here only, and only the object-oriented API is used (`Figure` rendered by the Agg
@@ -24,7 +24,7 @@ from matplotlib.patches import Patch
 from matplotlib.ticker import FixedLocator, FormatStrFormatter, NullFormatter
 from matplotlib.transforms import blended_transform_factory
 
-from daemon.record import load_log
+from tracking.record import load_log
 
 DPI = 110
 

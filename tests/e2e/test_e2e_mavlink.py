@@ -16,9 +16,9 @@ from pathlib import Path
 
 import numpy as np
 
-from daemon import telemetry
-from daemon.events import parse_kv_line
-from daemon.mavlink_io import M, Link, command_long_arm, heartbeat, new_mav, odometry
+from wire import telemetry
+from runtime.events import parse_kv_line
+from wire.mavlink import M, Link, command_long_arm, heartbeat, new_mav, odometry
 from sitl.demo import toml_dumps
 from procs import PY, ROOT, env
 

@@ -2,7 +2,7 @@ import math
 
 import numpy as np
 
-from daemon.observer import SuperTwistingObserver
+from tracking.observer import SuperTwistingObserver
 
 
 def _run(obs, d_fun, T=40.0, h=0.01, explicit=False):

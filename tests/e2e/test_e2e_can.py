@@ -23,12 +23,12 @@ import dronecan
 import numpy as np
 import pytest
 
-from daemon import telemetry
-from daemon.can_io import NODE_STATUS_DTID, RAW_COMMAND_DTID, encode_message_frames, encode_raw_command_frames
+from wire import telemetry
+from wire.dronecan import NODE_STATUS_DTID, RAW_COMMAND_DTID, encode_message_frames, encode_raw_command_frames
 from daemon.config import config_from_dict
-from daemon.events import parse_kv_line
-from daemon.mavlink_io import M, Link, heartbeat, new_mav, odometry
-from daemon.record import load_log
+from runtime.events import parse_kv_line
+from wire.mavlink import M, Link, heartbeat, new_mav, odometry
+from tracking.record import load_log
 from sitl.can_commands import load_capture
 from sitl.can_esc import EmulatedEscs
 from sitl.demo import toml_dumps

@@ -13,8 +13,8 @@ import pytest
 
 pytest.importorskip("matplotlib")
 
-from daemon.record import load_log  # noqa: E402
-from sitl.plot import plot_comparison, plot_run  # noqa: E402
+from tracking.record import load_log  # noqa: E402
+from analysis.plot import plot_comparison, plot_run  # noqa: E402
 from sitl.run import run_closed_loop, write_run  # noqa: E402
 from sitl.scenario import load_scenario  # noqa: E402
 
@@ -100,8 +100,8 @@ def test_plot_comparison_empty_dir(tmp_path):
 
 
 def test_matplotlib_not_imported_by_other_packages():
-    code = ("import sys, daemon.record, sitl.run, sitl.cli, sitl.summary; "
+    code = ("import sys, tracking.record, sitl.run, sitl.cli, analysis.summary; "
             "sys.exit(1 if 'matplotlib' in sys.modules else 0)")
-    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1],
+    r = subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[2],
                        capture_output=True, text=True)
     assert r.returncode == 0, r.stderr or "matplotlib imported at import time"

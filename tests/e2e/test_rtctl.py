@@ -27,10 +27,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon.events import parse_kv_line
-from daemon.mavlink_io import M, Link, heartbeat
-from daemon.record import load_log
-from daemon.telemetry import FIELDS, decode_funnel
+from runtime.events import parse_kv_line
+from wire.mavlink import M, Link, heartbeat
+from tracking.record import load_log
+from wire.telemetry import FIELDS, decode_funnel
 from sitl.demo import toml_dumps
 from procs import PY, ROOT, Proc, env
 
@@ -431,8 +431,8 @@ def test_arm_refused_without_odometry(tmp_path):
 # ---- in process: a fake rtd on a loopback socket (fail-safe reason, chunked STATUSTEXT, URL mapping) --------
 
 def test_failsafe_reason_from_chunked_statustext_and_url_mapping():
-    from daemon import telemetry
-    from daemon.mavlink_io import statustexts
+    from wire import telemetry
+    from wire.mavlink import statustexts
     from rtctl.client import DaemonClient, client_url_for, fetch_snapshot
     from rtctl.status import build_status, status_text
 

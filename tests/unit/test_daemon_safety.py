@@ -9,9 +9,9 @@ import math
 import numpy as np
 import pytest
 
-from daemon import telemetry
+from wire import telemetry
 from daemon.safety import Mode
-from tests.test_daemon_unit import ETA, FakeClock, feed, make_daemon
+from tests.unit.test_daemon_unit import ETA, FakeClock, feed, make_daemon
 
 
 class StatusCapture:
@@ -119,7 +119,7 @@ def test_blocked_stderr_never_blocks_event_and_drops_are_counted():
     import os
     import time
 
-    from daemon import events
+    from runtime import events
     root = logging.getLogger()
     saved = (list(root.handlers), root.level)
     r, w = os.pipe()                                   # nobody reads r: the pipe fills (64 KiB)
@@ -161,7 +161,7 @@ def test_tcp_peer_lost_detected_backoff_and_reopen():
     import socket
     import time
 
-    from daemon.mavlink_io import Link, wait_readable
+    from wire.mavlink import Link, wait_readable
     srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     srv.bind(("127.0.0.1", 0))
     srv.listen(4)
@@ -189,7 +189,7 @@ def test_tcp_peer_lost_detected_backoff_and_reopen():
             time.sleep(0.01)
         assert lk.up and lk.reopens == 1 and lk.link_change() == (True, "")
         peer2, _ = srv.accept()
-        from daemon.mavlink_io import heartbeat
+        from wire.mavlink import heartbeat
         assert lk.send(heartbeat(12, 8, 0, 0, 3))
         peer2.settimeout(1.0)
         assert peer2.recv(100)
@@ -220,7 +220,7 @@ def test_single_forward_time_jump_rejected_then_normal():
     dm, clock, cap = make_daemon()
     try:
         _active(dm, clock)
-        from tests.test_daemon_unit import odo
+        from tests.unit.test_daemon_unit import odo
         m = odo(int(1e12))                               # one wild time_usec
         acc, ins = dm._on_odometry(m, clock())
         assert not acc and not ins and dm.rejected["time"] == 1 and dm.last_time_usec == 20000
@@ -268,7 +268,7 @@ def test_reset_counter_change_is_a_new_time_base():
 def test_wall_clock_jump_allowance_grows_with_elapsed_wall_time():
     dm, clock, cap = make_daemon(loop__clock="wall")
     try:
-        from tests.test_daemon_unit import odo
+        from tests.unit.test_daemon_unit import odo
         assert dm._on_odometry(odo(1_000_000), clock())[0]
         clock.t += 5.0                                   # a 5 s outage of the source: its clock moved on too
         assert dm._on_odometry(odo(6_000_000), clock())[0]
@@ -282,7 +282,7 @@ def test_wall_clock_jump_allowance_grows_with_elapsed_wall_time():
 def test_link_read_drains_more_than_64_datagrams():
     import socket
 
-    from daemon.mavlink_io import Link, heartbeat, new_mav
+    from wire.mavlink import Link, heartbeat, new_mav
     lk = Link("udpin:127.0.0.1:0", "t", 1, 191)
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -301,7 +301,7 @@ def test_link_read_drains_more_than_64_datagrams():
 
 
 def _wall_feed(dm, clock, k, rx=None, backlog=False):
-    from tests.test_daemon_unit import odo
+    from tests.unit.test_daemon_unit import odo
     acc, _ = dm._on_odometry(odo(int(round(k * 1e4))), clock() if rx is None else rx, backlog)
     return acc
 
@@ -353,7 +353,7 @@ def test_can_only_output_link_loss_is_failsafe_and_recovery_waits(monkeypatch):
 
     from daemon.config import config_from_dict
     from daemon.loop import Daemon
-    from daemon.mavlink_io import odometry
+    from wire.mavlink import odometry
     pytest.importorskip("can")
     cfg = config_from_dict({
         "vehicle": "odin", "output": "can",
@@ -401,7 +401,7 @@ def test_can_only_output_link_loss_is_failsafe_and_recovery_waits(monkeypatch):
 
 def test_can_send_exception_counted_and_reported_once():
     from daemon.outputs import CanOutput
-    from tests.test_can_output import FakeDev
+    from tests.unit.test_can_output import FakeDev
     dm, clock, cap = make_daemon()
     st = StatusCapture(dm)
     try:
@@ -432,7 +432,7 @@ def test_can_send_exception_counted_and_reported_once():
 ])
 def test_config_rejects_gaps(key, value, named):
     from daemon.config import config_from_dict
-    from tests.test_daemon_unit import base_config, with_key
+    from tests.unit.test_daemon_unit import base_config, with_key
     from vehicle.params import ConfigError
     with pytest.raises(ConfigError) as ei:
         config_from_dict(with_key(base_config(), key, value))
@@ -441,7 +441,7 @@ def test_config_rejects_gaps(key, value, named):
 
 def test_reference_string_number_rejected():
     from daemon.config import config_from_dict
-    from tests.test_daemon_unit import base_config
+    from tests.unit.test_daemon_unit import base_config
     from vehicle.params import ConfigError
     d = base_config()
     d["reference"] = {"type": "waypoints", "points": [[0, 0, 1], [10, 0, 1]], "speed": "0.5"}
@@ -453,8 +453,8 @@ def test_service_links_flags_a_batch_as_backlog():
     import socket
     import time
 
-    from tests.test_daemon_unit import odometry, ETA as E, NU
-    from daemon.mavlink_io import new_mav
+    from tests.unit.test_daemon_unit import odometry, ETA as E, NU
+    from wire.mavlink import new_mav
     dm, clock, cap = make_daemon(loop__clock="wall")
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     seen = []

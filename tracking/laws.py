@@ -4,7 +4,7 @@ from __future__ import annotations
 from vehicle.dynamics import FastModel
 from vehicle.params import ConfigError, VehicleParams
 
-from .config_util import dataclass_from_table
+from .tables import dataclass_from_table
 from .controller import Boundaries
 
 CONTROLLERS = ("blf", "a", "b")

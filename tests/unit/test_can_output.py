@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from daemon import mavlink_esc, telemetry
-from daemon.mavlink_io import new_mav
+from wire import mavlink_esc, telemetry
+from wire.mavlink import new_mav
 from daemon.outputs import CanOutput
 
 
@@ -130,7 +130,7 @@ def test_can_output_reports_a_link_down_at_start():
 def test_make_output_opens_virtual_bus_and_sends_one_transfer_per_call():
     import can
 
-    from daemon.can_io import make_output
+    from wire.dronecan import make_output
 
     bus = can.Bus(interface="virtual", channel="rt-can-output-test")
     o = CanOutput(make_output({"interface": "virtual", "channel": "rt-can-output-test", "node_id": 12,
@@ -149,7 +149,7 @@ def test_make_output_opens_virtual_bus_and_sends_one_transfer_per_call():
 
 @pytest.mark.parametrize("bad", [{"interface": "virtual"}, {"interface": "virtual", "channel": "x", "foo": 1}])
 def test_make_output_validates(bad):
-    from daemon.can_io import make_output
+    from wire.dronecan import make_output
     from vehicle.params import ConfigError
 
     with pytest.raises(ConfigError, match=r"^can\."):
@@ -164,7 +164,7 @@ def test_daemon_both_outputs_link_loss(failsafe, tmp_path):
 
     from daemon.config import config_from_dict
     from daemon.loop import Daemon
-    from daemon.mavlink_io import odometry
+    from wire.mavlink import odometry
 
     cfg = config_from_dict({
         "vehicle": "odin", "output": "both",

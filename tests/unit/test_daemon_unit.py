@@ -13,16 +13,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from daemon import telemetry
+from wire import telemetry
 from daemon.config import config_from_dict, load_config
-from daemon.loop import Daemon, DeadlineScheduler
+from daemon.loop import Daemon
+from runtime.scheduler import DeadlineScheduler
 from daemon.main import main as rtd_main
-from daemon.mavlink_io import M, Link, new_mav, odometry, parse_url, statustexts
-from daemon.safety import Mode, OdometryLimits, SafetyMachine, check_odometry, odometry_state, reason_key
+from wire.mavlink import M, Link, new_mav, odometry, parse_url, statustexts
+from daemon.safety import Mode, SafetyMachine
+from wire.odometry import OdometryLimits, check_odometry, odometry_state, reason_key
 from vehicle.kinematics import euler_to_quaternion
 from vehicle.params import ConfigError
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 SITL_TOML = ROOT / "daemon" / "config" / "sitl.toml"
 FIELD_TOML = ROOT / "daemon" / "config" / "field-example.toml"
 
@@ -531,7 +533,7 @@ def test_quaternion_convention_matches_kinematics():
 
 @pytest.mark.parametrize("segment_rows", [0, 5])
 def test_ticklog_same_schema_as_in_process(tmp_path, segment_rows):
-    from daemon.record import columns, load_log, row
+    from tracking.record import columns, load_log, row
     from daemon.ticklog import TickLogger
     cfg = load_config(SITL_TOML)
     ctrl = cfg.make_controller()
