@@ -6,7 +6,6 @@ daemon/config/sitl.toml, daemon/config/field-example.toml for complete examples.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -159,8 +158,9 @@ class DaemonConfig:
     controller_tables: dict
     boundaries: Boundaries
     reference_table: dict
-    can: dict = field(default_factory=dict)     # raw [can] table, validated by the CAN output factory
+    can: dict = field(default_factory=dict)     # raw [can] table (as written)
     source: str = ""
+    can_settings: object = None                 # wire.dronecan.CanSettings parsed from `can` (CAN outputs only)
 
     @property
     def period_s(self) -> float:
@@ -262,7 +262,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         raise ConfigError("can: a [can] table needs output = \"can\" or \"both\"")
     if output in ("can", "both"):
         from wire.dronecan import parse_can_table    # validates every can.<key> (opens nothing)
-        parse_can_table(cfg.can, cfg.vehicle.thrusters.count)
+        cfg.can_settings = parse_can_table(cfg.can, cfg.vehicle.thrusters.count)
     if cfg.vehicle.thrusters.count > 16:
         raise ConfigError("vehicle: HIL_ACTUATOR_CONTROLS carries at most 16 thruster commands")
     cfg.make_controller()     # gains validated now (errors name controller.<type>.<key>)
@@ -280,11 +280,3 @@ def load_config(path: str | Path) -> DaemonConfig:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"config {p}: not valid TOML: {e}") from None
     return config_from_dict(d, str(p), p.parent)
-
-
-def as_dict(cfg: DaemonConfig) -> dict:
-    """The effective configuration as plain data (for the start-up log line)."""
-    out = {"vehicle": cfg.vehicle_file, "output": cfg.output, "controller": cfg.controller_type}
-    for k in ("links", "loop", "safety", "arming", "telemetry", "log"):
-        out[k] = dataclasses.asdict(getattr(cfg, k))
-    return out

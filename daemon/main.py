@@ -1,13 +1,22 @@
-"""`rtd --config FILE.toml`: the region-tracking control daemon.
+"""`rtd --config FILE.toml [--stats FILE.json]`: the region-tracking control daemon.
 
 Exit status: 0 after a clean stop (SIGTERM/SIGINT: neutral thrust sent first), 2 for a configuration
 error (message names the key, no traceback), 1 if the loop gave up after repeated internal errors.
+
+At exit the end-of-run statistics (`Daemon.counters()` + maxrss_mb; keys in docs/daemon.md) are written
+as JSON to ``--stats FILE`` and, when ``log.path`` is set, to ``rtd-stats.json`` next to the log.
 """
 from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
 import signal
 import sys
+from pathlib import Path
+
+STATS_NAME = "rtd-stats.json"
 
 from vehicle.params import ConfigError
 
@@ -16,7 +25,26 @@ def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="rtd", description="region-tracking control daemon (MAVLink)")
     ap.add_argument("--config", required=True, help="daemon configuration (TOML)")
     ap.add_argument("--check", action="store_true", help="validate the configuration and exit")
+    ap.add_argument("--stats", metavar="FILE", default=None,
+                    help="write the end-of-run statistics as JSON to FILE at exit (atomic)")
     return ap
+
+
+def _finite(v):
+    """JSON without NaN/inf: non-finite numbers become null."""
+    if isinstance(v, dict):
+        return {k: _finite(x) for k, x in v.items()}
+    if isinstance(v, float) and not math.isfinite(v):
+        return None
+    return v
+
+
+def write_stats(path: str | Path, stats: dict) -> None:
+    """`stats` as JSON at `path`: written to a temporary file in the same folder, then renamed."""
+    p = Path(path)
+    tmp = p.with_name(f".{p.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(_finite(stats), indent=2, sort_keys=True, allow_nan=False) + "\n")
+    os.replace(tmp, p)
 
 
 def main(argv=None) -> int:
@@ -41,7 +69,7 @@ def _run(args, cfg) -> int:
         return 0
     from daemon.loop import Daemon
     try:
-        d = Daemon(cfg)
+        d = Daemon.from_config(cfg)
     except ConfigError as e:
         sys.stderr.write(f"rtd: configuration error: {e}\n")
         return 2
@@ -51,7 +79,14 @@ def _run(args, cfg) -> int:
         signal.signal(signal.SIGHUP, d.stop)
     except (AttributeError, ValueError):
         pass
-    return d.run()
+    rc = d.run()
+    targets = ([args.stats] if args.stats else []) + ([Path(cfg.log.path).parent / STATS_NAME] if cfg.log.path else [])
+    for t in targets:
+        try:
+            write_stats(t, d.final_stats or d.counters())
+        except OSError as e:
+            sys.stderr.write(f"rtd: cannot write statistics {t}: {e.strerror or e}\n")   # exit status unchanged
+    return rc
 
 
 if __name__ == "__main__":

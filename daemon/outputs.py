@@ -8,8 +8,9 @@ Every output has the same small interface, called from the control thread once p
     counters() -> dict
 
 The MAVLink output sends HIL_ACTUATOR_CONTROLS on the vehicle link. The CAN output sends DroneCAN
-RawCommand: `make_can_output(table, n_thrusters)` calls ``wire.dronecan.make_output(table, n_thrusters)``
-(the raw ``[can]`` table of the config; it validates it and raises ConfigError naming ``can.<key>``) and
+RawCommand: `make_can_output(settings, n_thrusters)` calls ``wire.dronecan.make_output(settings, n_thrusters)``
+(the ``CanSettings`` parsed once by daemon.config, or a raw ``[can]`` table, which it validates: ConfigError
+naming ``can.<key>``) and
 adapts the returned `DroneCanOutput` (`send_commands(u)`, `tick()`, `poll()`, `status_report()`,
 `close()`); `CanOutput` adds link-change reporting, ESC status for telemetry and timing.
 """
@@ -187,7 +188,7 @@ class CanOutput:
         return c
 
 
-def make_can_output(table: dict, n_thrusters: int) -> CanOutput:
+def make_can_output(settings, n_thrusters: int) -> CanOutput:
     try:
         from wire import dronecan as can_io
     except ImportError as e:
@@ -196,18 +197,18 @@ def make_can_output(table: dict, n_thrusters: int) -> CanOutput:
     if factory is None:
         raise ConfigError("output: 'can' is not wired yet (wire.dronecan.make_output(table, n) is missing)")
     try:
-        dev = factory(table, n_thrusters)
+        dev = factory(settings, n_thrusters)
     except ImportError as e:
         raise ConfigError(f"output: 'can' needs python-can and dronecan installed ({e})") from None
     return CanOutput(dev)
 
 
-def build_outputs(kind: str, vehicle_link: Link, lockstep: bool, can_table: dict, n_thrusters: int) -> list:
+def build_outputs(kind: str, vehicle_link: Link, lockstep: bool, can_settings, n_thrusters: int) -> list:
     outs = []
     if kind in ("mavlink", "both"):
         outs.append(MavlinkOutput(vehicle_link, lockstep))
     if kind in ("can", "both"):
-        outs.append(make_can_output(can_table, n_thrusters))
+        outs.append(make_can_output(can_settings, n_thrusters))
     return outs
 
 

@@ -18,6 +18,7 @@ import math
 from dataclasses import dataclass
 from enum import IntEnum
 
+from wire.telemetry import Fault
 
 
 class Mode(IntEnum):
@@ -58,6 +59,20 @@ class TimeBaseTracker:
 
 
 @dataclass(frozen=True)
+class FaultReport:
+    """A fault seen by a tick: its telemetry code and the operator text (STATUSTEXT, events)."""
+    code: Fault
+    text: str
+
+    def __str__(self) -> str:
+        return self.text
+
+
+ODOMETRY_MISSING = FaultReport(Fault.ODOM_MISSING, "odometry missing")
+NOT_YET_HEALTHY = FaultReport(Fault.NOT_HEALTHY, "odometry not yet healthy")
+
+
+@dataclass(frozen=True)
 class Event:
     kind: str        # armed | disarmed | failsafe | recovered | arm_rejected
     text: str        # operator-readable (STATUSTEXT)
@@ -76,8 +91,8 @@ class SafetyMachine:
         self.failsafe_disarms = bool(failsafe_disarms)
         self._auto_arm_pending = bool(auto_arm)
         self.armed = False
-        self.tripped: str | None = None
-        self.fault: str | None = "odometry missing"
+        self.tripped: FaultReport | None = None
+        self.fault: FaultReport | None = ODOMETRY_MISSING
         self.healthy_since: float | None = None
         self.failsafe_count = 0
         self.now = -math.inf
@@ -99,7 +114,13 @@ class SafetyMachine:
     def healthy_for(self, now: float) -> float:
         return -math.inf if self.healthy_since is None else now - self.healthy_since
 
-    def observe(self, now: float, fault: str | None) -> list[Event]:
+    @property
+    def fault_code(self) -> Fault:
+        """The telemetry `fault`: in fail-safe the fault that tripped it, else the fault now."""
+        f = self.tripped if self.tripped is not None else self.fault
+        return Fault.NONE if f is None else f.code
+
+    def observe(self, now: float, fault: FaultReport | None) -> list[Event]:
         """One tick: `fault` is None when odometry is fresh and sane (and the law behaved)."""
         self.now = now
         self.fault = fault
@@ -113,7 +134,7 @@ class SafetyMachine:
             if fault is not None and self.tripped is None:
                 self.failsafe_count += 1
                 self.tripped = fault
-                ev.append(Event("failsafe", f"FAILSAFE {fault}; neutral", SEV_CRITICAL))
+                ev.append(Event("failsafe", f"FAILSAFE {fault.text}; neutral", SEV_CRITICAL))
                 if self.failsafe_disarms:
                     self.armed = False
                     self.tripped = None
@@ -136,11 +157,11 @@ class SafetyMachine:
         self._auto_arm_pending = False
         healthy = self.fault is None and self.healthy_for(now) >= self.arm_healthy_s - 1e-9
         if not healthy and not force:
-            why = self.fault or f"odometry healthy < {self.arm_healthy_s:g} s"
+            why = self.fault.text if self.fault is not None else f"odometry healthy < {self.arm_healthy_s:g} s"
             return False, [Event("arm_rejected", f"arm rejected: {why}", SEV_WARNING)]
         self.armed = True
-        self.tripped = None if healthy else (self.fault or "odometry not yet healthy")
-        text = "armed" if healthy else f"armed (forced), neutral until healthy: {self.tripped}"
+        self.tripped = None if healthy else (self.fault or NOT_YET_HEALTHY)
+        text = "armed" if healthy else f"armed (forced), neutral until healthy: {self.tripped.text}"
         return True, [Event("armed", text, SEV_INFO, reset=True)]
 
     def disarm(self) -> tuple[bool, list[Event]]:

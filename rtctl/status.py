@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import time
 
-from wire.telemetry import FAULT_CAN_LINK, FAULT_NAMES, FAULT_NONE, FIELDS
+from wire.telemetry import FIELDS, Fault
 
 from rtctl.client import Snapshot
 
@@ -59,7 +59,10 @@ def fault_name(code) -> str | None:
     """Text of a telemetry `fault` code (None: the daemon does not send the field)."""
     if code is None:
         return None
-    return FAULT_NAMES.get(code, f"fault code {code}")
+    try:
+        return Fault(code).label
+    except ValueError:
+        return f"fault code {code}"
 
 
 def failsafe_reason(snap: Snapshot, f: dict) -> tuple[str | None, str]:
@@ -79,7 +82,7 @@ def failsafe_reason(snap: Snapshot, f: dict) -> tuple[str | None, str]:
         hints.append(f"odometry age {age:.3f} s")
     if (f.get("rej_total") or 0) > 0:
         hints.append(f"{_int(f['rej_total'])} odometry rejected")
-    if code is not None and code != FAULT_NONE:
+    if code is not None and code != Fault.NONE:
         return f"{fault_name(code)} (telemetry fault code {code}); " + ", ".join(hints), "telemetry"
     return ("reason not seen (tripped before rtctl connected); " + ", ".join(hints)), "telemetry"
 
@@ -120,7 +123,7 @@ def build_status(snap: Snapshot, now: float | None = None) -> dict:
     can_link = _int(f.get("can_link"))
     esc_mask = _int(f.get("esc_fault_mask"))
     if can_link == 0:
-        problems.append("CAN link to the ESCs down" + (" (fail-safe)" if _int(f.get("fault")) == FAULT_CAN_LINK
+        problems.append("CAN link to the ESCs down" + (" (fail-safe)" if _int(f.get("fault")) == Fault.CAN_LINK
                                                        else ""))
     if esc_mask:
         bad = [i + 1 for i in range(esc_mask.bit_length()) if esc_mask >> i & 1]

@@ -1122,7 +1122,7 @@ def parse_can_table(table: dict, n_thrusters: int) -> CanSettings:
     )
 
 
-def make_output(table: dict, n_thrusters: int) -> DroneCanOutput:
+def make_output(table: "dict | CanSettings", n_thrusters: int) -> DroneCanOutput:
     """The daemon's CAN output from its ``[can]`` table (``daemon.outputs`` wraps it).
 
     Validates the table (``ConfigError`` naming ``can.<key>``) and opens the
@@ -1131,7 +1131,8 @@ def make_output(table: dict, n_thrusters: int) -> DroneCanOutput:
     ``reopen_interval_s`` (the daemon reports the link as down). The settings
     are on the returned object as ``.settings``.
     """
-    settings = parse_can_table(table, n_thrusters)
+    # a CanSettings is the already validated table (daemon.config parses [can] once)
+    settings = table if isinstance(table, CanSettings) else parse_can_table(table, n_thrusters)
     out = DroneCanOutput(
         settings.bus_kwargs,
         node_id=settings.node_id,

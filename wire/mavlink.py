@@ -461,15 +461,3 @@ def wait_readable(links, timeout: float) -> bool:
     except (OSError, ValueError):
         return False
     return bool(r)
-
-
-def pid_rss_mb(pid: int | None = None) -> float:
-    """Resident set size (MB) of a process from /proc (Linux), NaN if unknown."""
-    try:
-        with open(f"/proc/{pid or os.getpid()}/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    return int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return math.nan

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from enum import IntEnum
 
 from .mavlink_esc import ESC_CONNECTION_TYPE_CAN, ESC_FAILURE_GENERIC, ESC_FAILURE_NONE, INT16_MAX
 from .mavlink import M
@@ -101,30 +102,27 @@ FIELDS: tuple[Field, ...] = (
 
 # ---- fail-safe reason codes (`fault`) ------------------------------------------------------------------------
 
-FAULT_NONE, FAULT_ODOM_MISSING, FAULT_ODOM_STALE, FAULT_ODOM_INSANE, FAULT_LAW, FAULT_CAN_LINK, \
-    FAULT_NOT_HEALTHY, FAULT_INTERNAL, FAULT_OTHER = 0, 1, 2, 3, 4, 5, 6, 7, 9
-FAULT_NAMES = {FAULT_NONE: "none", FAULT_ODOM_MISSING: "odometry missing", FAULT_ODOM_STALE: "odometry stale",
-               FAULT_ODOM_INSANE: "odometry rejected (insane)", FAULT_LAW: "law exception / non-finite output",
-               FAULT_CAN_LINK: "CAN link lost", FAULT_NOT_HEALTHY: "forced arm, odometry not yet healthy",
-               FAULT_INTERNAL: "internal error in the tick", FAULT_OTHER: "other"}
-# prefixes of the fault texts of daemon.loop / daemon.safety
-_FAULT_PREFIXES = (("odometry missing", FAULT_ODOM_MISSING), ("odometry stale", FAULT_ODOM_STALE),
-                   ("odometry rejected", FAULT_ODOM_INSANE), ("law exception", FAULT_LAW),
-                   ("CAN link lost", FAULT_CAN_LINK), ("odometry not yet healthy", FAULT_NOT_HEALTHY),
-                   ("internal error", FAULT_INTERNAL), ("odometry time base", FAULT_ODOM_INSANE))
-_fault_cache: dict = {}
+class Fault(IntEnum):
+    """The telemetry `fault` code: why the output is neutral. rtd sends its int, clients decode it here."""
+    NONE = 0
+    ODOM_MISSING = 1
+    ODOM_STALE = 2
+    ODOM_INSANE = 3          # also: the odometry time base changed
+    LAW = 4                  # law exception or non-finite law output
+    CAN_LINK = 5
+    NOT_HEALTHY = 6          # forced arm, odometry not yet healthy
+    INTERNAL = 7             # internal error in the tick
+    OTHER = 9
+
+    @property
+    def label(self) -> str:
+        return FAULT_NAMES[self]
 
 
-def fault_code(text: str | None) -> int:
-    """`fault` code of a fault text (None: 0)."""
-    if text is None:
-        return FAULT_NONE
-    code = _fault_cache.get(text)
-    if code is None:
-        code = next((c for p, c in _FAULT_PREFIXES if text.startswith(p)), FAULT_OTHER)
-        if len(_fault_cache) < 256:
-            _fault_cache[text] = code
-    return code
+FAULT_NAMES = {Fault.NONE: "none", Fault.ODOM_MISSING: "odometry missing", Fault.ODOM_STALE: "odometry stale",
+               Fault.ODOM_INSANE: "odometry rejected (insane)", Fault.LAW: "law exception / non-finite output",
+               Fault.CAN_LINK: "CAN link lost", Fault.NOT_HEALTHY: "forced arm, odometry not yet healthy",
+               Fault.INTERNAL: "internal error in the tick", Fault.OTHER: "other"}
 
 
 INDEX = {f.key: i for i, f in enumerate(FIELDS)}

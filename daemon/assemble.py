@@ -1,0 +1,38 @@
+"""Opens what a `Daemon` runs on from its configuration: the MAVLink links and the thruster outputs.
+
+Errors are `ConfigError`s naming the key (``links.vehicle: cannot open: ...``); whatever was opened before
+the error is closed again. `Daemon.from_config(cfg)` uses these; tests pass their own links and outputs.
+"""
+from __future__ import annotations
+
+from vehicle.params import ConfigError
+
+from daemon.config import DaemonConfig
+from daemon.link_set import LinkSet
+from daemon.outputs import build_outputs
+from wire.mavlink import Link, LinkError
+
+
+def open_link(cfg: DaemonConfig, key: str) -> Link:
+    L = cfg.links
+    try:
+        return Link(getattr(L, key), key, L.source_system, L.source_component, L.client_timeout_s, L.baud)
+    except LinkError as e:
+        raise ConfigError(f"links.{key}: cannot open: {e}") from None
+
+
+def open_links(cfg: DaemonConfig) -> LinkSet:
+    vlink = open_link(cfg, "vehicle")
+    glink = None
+    if cfg.links.gcs:
+        try:
+            glink = open_link(cfg, "gcs")
+        except ConfigError:
+            vlink.close()
+            raise
+    return LinkSet(vlink, glink, cfg.telemetry.on_vehicle_link)
+
+
+def open_outputs(cfg: DaemonConfig, vehicle_link: Link) -> list:
+    """The outputs of ``output`` (mavlink: HIL_ACTUATOR_CONTROLS on `vehicle_link`; can: DroneCAN)."""
+    return build_outputs(cfg.output, vehicle_link, cfg.lockstep, cfg.can_settings, cfg.vehicle.thrusters.count)

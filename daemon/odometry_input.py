@@ -1,0 +1,181 @@
+"""rtd's odometry input: sanity (`wire.odometry.check_odometry`), time base, backlog correction, freshness.
+
+`OdometryInput.on_message(m, rx, backlog)` judges one received ODOMETRY; `fault(now)` is the odometry part
+of a tick's fault (None when fresh and sane); `state()` the accepted (eta, nu). No I/O besides events.
+
+Clocks: in lockstep the receipt time is the freshness base as received; on the wall clock it is
+backlog-corrected (`_backlog_corrected`), so messages that waited in a queue on our side are never fresh.
+"""
+from __future__ import annotations
+
+import logging
+import math
+
+from daemon.safety import FaultReport, TimeBaseTracker
+from runtime.events import event
+from wire.odometry import INSANE, REJ_TIME, REJECT_REASONS, OdometryLimits, check_odometry, odometry_state, reason_key
+from wire.telemetry import Fault
+
+log = logging.getLogger("rtd")
+OFFSET_LEAK = 1e-3               # wall clock: the source-clock offset baseline may rise 1 ms per s (1000 ppm)
+OFFSET_REBASE_S = 1.0            # a constant extra delay that lasts this long is a clock offset change, not a backlog
+TIME_BASE_CHANGED = FaultReport(Fault.ODOM_INSANE, "odometry time base changed")
+MISSING = FaultReport(Fault.ODOM_MISSING, "odometry missing")
+INSANE_TICK = FaultReport(Fault.ODOM_INSANE, "odometry rejected: insane")
+
+
+class Ema:
+    """Exponential moving average (NaN until the first sample)."""
+
+    def __init__(self, alpha: float = 0.05):
+        self.alpha = alpha
+        self.value = math.nan
+
+    def add(self, x: float):
+        self.value = x if math.isnan(self.value) else self.value + self.alpha * (x - self.value)
+
+
+class OdometryInput:
+    def __init__(self, limits: OdometryLimits, timeout_s: float, max_jump_usec: int, lockstep: bool):
+        self.limits = limits
+        self.timeout = float(timeout_s)
+        self.max_jump_usec = int(max_jump_usec)
+        self.lockstep = bool(lockstep)
+        self.last = None                        # last accepted ODOMETRY message
+        self.last_rx = -math.inf                # its receipt time, backlog-corrected
+        self._last_rx_wall = -math.inf          # ... as received
+        self._off_min: float | None = None      # wall clock: min over messages of (rx - time_usec), leaky
+        self._excess_since: float | None = None
+        self.last_time_usec: int | None = None
+        self.last_reset: int | None = None
+        self.insane: str | None = None          # reason of the last message if it was insane
+        self.rx = 0                             # accepted
+        self.rejected = {r: 0 for r in REJECT_REASONS}
+        self.backlog_corrections = 0            # accepted ODOMETRY judged older than its receipt
+        self.offset_rebases = 0
+        self.time_base_changes = 0
+        self.last_age = math.inf
+        self.rate = Ema()
+        self._timebase = TimeBaseTracker(self.max_jump_usec)
+        self._time_base_fault = False
+        self._reset_request = False
+        self._state = None
+
+    @classmethod
+    def from_config(cls, cfg) -> "OdometryInput":
+        return cls(OdometryLimits.from_config(cfg.safety, cfg.links.odometry_system), cfg.safety.freshness_timeout_s,
+                   int(cfg.safety.max_time_jump_s * 1e6), cfg.lockstep)
+
+    # ---- input ----------------------------------------------------------------------------------------
+    def on_message(self, m, rx: float, backlog: bool = False) -> tuple[bool, bool]:
+        """Judge one ODOMETRY received at `rx` (`backlog`: evidence of a queue on our side).
+        Returns (accepted, insane); a message that is neither (duplicate, out of order) is ignored."""
+        jump = self.max_jump_usec             # wall clock: plus the wall time since the last accepted one
+        if not self.lockstep and self._last_rx_wall > -math.inf:
+            jump += int(max(0.0, rx - self._last_rx_wall) * 1e6)
+        reason = check_odometry(m, self.last_time_usec, self.last_reset, self.limits, jump)
+        new_base = self.last_reset is not None and reason is None and m.reset_counter != self.last_reset
+        if reason is not None:
+            key = reason_key(reason)
+            if key == REJ_TIME and self._timebase.rejected(m.time_usec, m.reset_counter):
+                new_base = True               # CONFIRM self-consistent messages on another time base
+            else:
+                self.rejected[key] = self.rejected.get(key, 0) + 1
+                if key in INSANE:
+                    if self.insane is None:
+                        event(log, "odometry_rejected", logging.WARNING, reason=reason, time_usec=m.time_usec)
+                    self.insane = reason
+                    return False, True
+                return False, False
+        self._timebase.clear()
+        if new_base:
+            self.time_base_changes += 1
+            self._time_base_fault = True      # one tick of fault: fail-safe, recovery resets law + observer
+            self._reset_request = True
+            event(log, "time_base_changed", logging.WARNING, time_usec=m.time_usec, previous=self.last_time_usec,
+                  reset_counter=m.reset_counter)
+        if self._last_rx_wall > -math.inf:
+            dt = rx - self._last_rx_wall
+            if dt > 0:
+                self.rate.add(1.0 / dt)
+        self.insane = None
+        self.last = m
+        self._state = None
+        self.last_rx = rx if self.lockstep else self._backlog_corrected(m.time_usec * 1e-6, rx, new_base, backlog)
+        self._last_rx_wall = rx
+        self.last_time_usec = m.time_usec
+        self.last_reset = m.reset_counter
+        self.rx += 1
+        return True, False
+
+    def _backlog_corrected(self, src_s: float, rx: float, new_base: bool, backlog: bool) -> float:
+        """Wall clock: the time the message would have been received without queueing, for freshness.
+
+        off = rx - time_usec is the receipt delay plus the (unknown, constant) source clock offset; its
+        minimum over the run (leaky: it may rise OFFSET_LEAK s per s, for a source clock slower than ours)
+        is the undelayed baseline. A message with off above it that came with evidence of a queue on our
+        side (`backlog`: several ODOMETRY in one read, or a gap in our reading longer than the freshness
+        timeout, i.e. a stall) waited that long: its age counts from src + baseline, not from its receipt,
+        so a backlog is never fresh. (A source that merely runs late, one message at a time, is judged by
+        receipt as before.) An excess that stays for OFFSET_REBASE_S while messages keep coming is a
+        change of the source's clock offset, not a backlog: the baseline is reset to it."""
+        off = rx - src_s
+        base = self._off_min
+        if base is None or new_base:
+            base = off
+        else:
+            base = min(off, base + OFFSET_LEAK * max(0.0, rx - self._last_rx_wall))
+        excess = off - base
+        if excess > 0.5 * self.timeout:
+            if self._excess_since is None:
+                self._excess_since = rx
+            elif rx - self._excess_since >= OFFSET_REBASE_S:
+                base, excess, self._excess_since = off, 0.0, None
+                self.offset_rebases += 1
+                event(log, "odometry_clock_rebased", logging.WARNING, offset_s=round(off, 6))
+        else:
+            self._excess_since = None
+        self._off_min = base
+        if backlog and excess > 0.0:
+            if excess > 0.5 * self.timeout:
+                self.backlog_corrections += 1
+            return rx - excess
+        return rx
+
+    # ---- for the tick -----------------------------------------------------------------------------------
+    def take_reset_request(self) -> bool:
+        """True once after a time base change: the law must be reset before its next step."""
+        r, self._reset_request = self._reset_request, False
+        return r
+
+    def fault(self, now: float) -> FaultReport | None:
+        """The odometry fault at `now` (a time base change is a fault for one tick)."""
+        if self._time_base_fault:
+            self._time_base_fault = False
+            return TIME_BASE_CHANGED
+        if self.insane is not None:
+            return FaultReport(Fault.ODOM_INSANE, f"odometry rejected: {reason_key(self.insane)}")
+        if self.last is None:
+            return MISSING
+        age = now - self.last_rx
+        self.last_age = age
+        if age > self.timeout:
+            return FaultReport(Fault.ODOM_STALE, f"odometry stale {age:.3f} s")
+        return None
+
+    def stale(self, now: float) -> bool:
+        """Something was received once and nothing since for longer than the timeout (lockstep watchdog)."""
+        return self.last is not None and now - self.last_rx > self.timeout
+
+    def age(self, now: float) -> float:
+        return (now - self.last_rx) if self.last is not None else math.inf
+
+    def state(self):
+        """(eta, nu) of the last accepted message (cached until the next one)."""
+        if self._state is None:
+            self._state = odometry_state(self.last)
+        return self._state
+
+    def counters(self) -> dict:
+        return {"odom_rx": self.rx, "rejected": dict(self.rejected), "time_base_changes": self.time_base_changes,
+                "backlog_corrections": self.backlog_corrections, "offset_rebases": self.offset_rebases}

@@ -1,0 +1,54 @@
+"""Statistics of rtd's control ticks: counts, durations (last 4096), rate, time in bounds, violations."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from daemon.odometry_input import Ema
+
+HIST = 4096
+
+
+class TickStats:
+    def __init__(self, period_s: float):
+        self.period = float(period_s)
+        self.ticks = 0
+        self.law_ticks = 0
+        self.watchdog_ticks = 0
+        self.tick_us = 0.0
+        self.tick_us_max = 0.0                  # since the previous telemetry message (the feed resets it)
+        self.rate = Ema()
+        self.time_in_bounds = 0.0
+        self.violations = 0
+        self.last_out = None                    # the law output of the last tick that ran the law
+        self._hist = np.zeros(HIST)             # ring of recent tick durations (us)
+        self._prev: float | None = None
+        self._in_bounds = True
+
+    def law_tick(self, out) -> None:
+        """Bookkeeping of a tick whose (live) law output went out."""
+        self.law_ticks += 1
+        self.last_out = out
+        inside = not (out.boundary_breach or out.yaw_breach)
+        if inside:
+            self.time_in_bounds += self.period
+        elif self._in_bounds:
+            self.violations += 1
+        self._in_bounds = inside
+
+    def timed(self, c0: float, c1: float) -> None:
+        """Duration of the tick that started at c0 (up to its send at c1) and the tick rate."""
+        self.tick_us = (c1 - c0) * 1e6
+        self._hist[(self.ticks - 1) & (HIST - 1)] = self.tick_us
+        self.tick_us_max = max(self.tick_us_max, self.tick_us)
+        if self._prev is not None and c0 > self._prev:
+            self.rate.add(1.0 / (c0 - self._prev))
+        self._prev = c0
+
+    def percentiles(self) -> tuple[float, float]:
+        h = self._hist[: min(self.ticks, HIST)]
+        if not h.size:
+            return math.nan, math.nan
+        p50, p99 = np.percentile(h, (50, 99))
+        return round(float(p50), 1), round(float(p99), 1)
