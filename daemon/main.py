@@ -80,8 +80,8 @@ def _run(args, cfg) -> int:
     except (AttributeError, ValueError):
         pass
     rc = d.run()
-    targets = ([args.stats] if args.stats else []) + ([Path(cfg.log.path).parent / STATS_NAME] if cfg.log.path else [])
-    for t in targets:
+    targets = ([Path(args.stats)] if args.stats else []) + ([Path(cfg.log.path).parent / STATS_NAME] if cfg.log.path else [])
+    for t in dict.fromkeys(p.resolve() for p in targets):
         try:
             write_stats(t, d.final_stats or d.counters())
         except OSError as e:

@@ -12,7 +12,8 @@
    state, so sensor noise cannot flatter it) into DIR/log.npz (the `tracking.record` schema) and writes
    DIR/summary.json with `analysis.summary.summarize` (the in-process keys + demo keys), and the figures.
 
-Also in DIR: truth.npz (SITL record), daemon-log.npz (rtd's own log), rtd.log and sitl.log (events).
+Also in DIR: truth.npz (SITL record), daemon-log.npz (rtd's own log), rtd-stats.json (rtd's end-of-run
+statistics, `rtd --stats`), rtd.log and sitl.log (events).
 
 ``--output can`` (or ``both``): the SITL takes the thruster commands as DroneCAN RawCommand from emulated
 ESCs behind an slcan adapter emulation on 127.0.0.1 (``rt-sitl serve --commands can``), rtd gets
@@ -246,15 +247,13 @@ def _events(log_path: Path, name: str) -> list[dict]:
     return [parse_kv_line(ln) for ln in lines if f"event={name} " in ln or ln.endswith(f"event={name}")]
 
 
-def _daemon_stopped(log_path: Path) -> dict:
+def _daemon_stats(path: Path) -> dict:
+    """rtd's end-of-run statistics (`rtd --stats`, keys in docs/daemon.md); {} if it wrote none."""
     try:
-        lines = log_path.read_text(errors="replace").splitlines()
-    except OSError:
+        d = json.loads(path.read_text())
+    except (OSError, ValueError):
         return {}
-    for line in reversed(lines):
-        if "event=stopped" in line:
-            return parse_kv_line(line)
-    return {}
+    return d if isinstance(d, dict) else {}
 
 
 def _num(s, default=math.nan):
@@ -275,7 +274,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         raise ConfigError(f"output: expected mavlink, can or both, got {output!r}")
     use_can = output in ("can", "both")
     truth_path, dlog_path, cap_path = out / "truth.npz", out / "daemon-log.npz", out / "can-frames.npz"
-    for p in (truth_path, dlog_path, cap_path):
+    stats_path = out / "rtd-stats.json"
+    for p in (truth_path, dlog_path, cap_path, stats_path):
         if p.exists():
             p.unlink()
     env = _child_env()
@@ -301,7 +301,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         cfg = daemon_config_for(sc, scenario, controller, port, gport, dlog_path, realtime, output,
                                 ready_info.get("can_url", ""))
         (out / "rtd.toml").write_text("# written by rt-sitl demo\n" + toml_dumps(cfg))
-        rtd = _Proc([py, "-m", "daemon.main", "--config", str(out / "rtd.toml")], out / "rtd.log", env)
+        rtd = _Proc([py, "-m", "daemon.main", "--config", str(out / "rtd.toml"), "--stats", str(stats_path)],
+                    out / "rtd.log", env)
         if on_ready is not None:
             on_ready({"sitl_port": port, "gcs_url": f"udpout:127.0.0.1:{gport}", "rtd_pid": rtd.p.pid,
                       "sitl_pid": sitl.p.pid, "can_url": ready_info.get("can_url")})
@@ -337,7 +338,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     data, cols, matched = merge_truth(sc, controller, truth, dlog, t_offset)
     np.savez_compressed(out / "log.npz", data=data, columns=np.array(cols))
     logd = {c: data[:, i] for i, c in enumerate(cols)}
-    stopped = _daemon_stopped(out / "rtd.log")
+    stats = _daemon_stats(stats_path)
+    can_stats = stats.get("outputs", {}).get("can", {})
     done_ts = [e.get("ts", "") for e in _events(out / "sitl.log", "sitl_done")]
     fs_all = _events(out / "rtd.log", "failsafe")
     # a fail-safe after the SITL's last step (odometry stopped at the end of the scenario) is no failure
@@ -361,13 +363,12 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         "latency_us_p50": sitl_stats.get("latency_us_p50"),
         "latency_us_p99": sitl_stats.get("latency_us_p99"),
         "daemon_rows_matched": matched,
-        "daemon_ticks": int(_num(stopped.get("ticks"), -1)),
-        "daemon_law_ticks": int(_num(stopped.get("law_ticks"), -1)),
+        "daemon_ticks": int(_num(stats.get("ticks"), -1)),
+        "daemon_law_ticks": int(_num(stats.get("law_ticks"), -1)),
         "daemon_failsafes": len(fs_run),
         "daemon_failsafe_reasons": [e.get("text", "") for e in fs_run][:10],
-        "daemon_odometry_rejected": int(sum(_num(v, 0) for k, v in stopped.items()
-                                            if k.startswith("rejected."))),
-        "daemon_maxrss_mb": _num(stopped.get("maxrss_mb")),
+        "daemon_odometry_rejected": int(sum(_num(v, 0) for v in stats.get("rejected", {}).values())),
+        "daemon_maxrss_mb": _num(stats.get("maxrss_mb")),
         "reference_time_offset_s": t_offset,
         "demo_wall_s": round(demo_wall, 3),
     })
@@ -380,12 +381,12 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             "can_rejected_source": cs.get("rejected_source"),
             "can_status_sent": cs.get("status_sent"),
             "mavlink_commands_ignored": sitl_stats.get("mavlink_commands_ignored"),
-            "daemon_can_send_us_p50": _num(stopped.get("outputs.can.send_us_p50")),
-            "daemon_can_send_us_p99": _num(stopped.get("outputs.can.send_us_p99")),
-            "daemon_can_service_us_p50": _num(stopped.get("outputs.can.service_us_p50")),
-            "daemon_can_service_us_p99": _num(stopped.get("outputs.can.service_us_p99")),
-            "daemon_can_status_rx": int(_num(stopped.get("outputs.can.dev_status_rx"), -1)),
-            "daemon_can_bus_errors": int(_num(stopped.get("outputs.can.dev_bus_errors"), -1)),
+            "daemon_can_send_us_p50": _num(can_stats.get("send_us_p50")),
+            "daemon_can_send_us_p99": _num(can_stats.get("send_us_p99")),
+            "daemon_can_service_us_p50": _num(can_stats.get("service_us_p50")),
+            "daemon_can_service_us_p99": _num(can_stats.get("service_us_p99")),
+            "daemon_can_status_rx": int(_num(can_stats.get("dev_status_rx"), -1)),
+            "daemon_can_bus_errors": int(_num(can_stats.get("dev_bus_errors"), -1)),
         })
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     summary["_figures"] = []

@@ -381,7 +381,7 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         for _ in range(20):
             m = veh.step(ETA0, NU0, service)
             assert not any(m.controls) and not m.mode & M.MAV_MODE_FLAG_SAFETY_ARMED
-        assert wait_for(lambda: gcs.funnel["mode"] == 2 and gcs.funnel["fault"] == telemetry.FAULT_CAN_LINK
+        assert wait_for(lambda: gcs.funnel["mode"] == 2 and gcs.funnel["fault"] == telemetry.Fault.CAN_LINK
                         and gcs.funnel["can_link"] == 0 and gcs.funnel["esc_fault_mask"] == 0xFF, 3.0,
                         step=service), gcs.funnel
         assert gcs.funnel["cmd_tx_errors"] > 0

@@ -45,10 +45,16 @@ def daemon_cfg(vehicle_url: str, **sections) -> dict:
     return d
 
 
-def start_daemon(procs, tmp_path: Path, cfg: dict, name="rtd.toml"):
+STATS_KEYS = {"tick_us_p50", "tick_us_p99", "ticks", "law_ticks", "watchdog_ticks", "odom_rx", "rejected",
+              "time_base_changes", "backlog_corrections", "offset_rebases", "bad_frames", "links", "overruns",
+              "skipped", "failsafes", "violations", "loop_errors", "loop_errors_by", "log_dropped",
+              "time_in_bounds_s", "outputs", "maxrss_mb"}       # docs/daemon.md, `rtd --stats`
+
+
+def start_daemon(procs, tmp_path: Path, cfg: dict, name="rtd.toml", args=()):
     p = tmp_path / name
     p.write_text(toml_dumps(cfg))
-    pr = procs([PY, "-m", "daemon.main", "--config", str(p)])
+    pr = procs([PY, "-m", "daemon.main", "--config", str(p), *args])
     line = pr.wait_err(r"event=link_open name=gcs", 20.0)
     assert line, "rtd did not start:\n" + "\n".join(pr.err_lines[-20:])
     gport = int(parse_kv_line(line)["local"].rsplit(":", 1)[1])
@@ -126,6 +132,9 @@ def test_demo_lockstep_matches_in_process(tmp_path):
     assert s["dbcd_outside_s"] == 0.0 and s["yaw_outside_s"] == 0.0
     assert s["late_commands"] == 0 and s["missing_commands"] == 0 and s["daemon_failsafes"] == 0
     assert s["daemon_rows_matched"] == s["ticks"]
+    # rtd's statistics (rtd --stats JSON, read by the demo)
+    assert s["daemon_law_ticks"] == s["ticks"] <= s["daemon_ticks"] and s["daemon_maxrss_mb"] > 0
+    assert s["daemon_odometry_rejected"] == 0 and (out / "rtd-stats.json").exists()
     assert (out / "log.npz").exists()
 
     _, ref = run_closed_loop(load_scenario("paper").with_overrides(duration_s=DEMO_S), "blf")
@@ -148,7 +157,10 @@ def test_kill_sitl_goes_neutral_within_one_tick(procs, tmp_path):
     ready = sitl.wait_out("READY ", 20.0)
     assert ready, "SITL did not start"
     sport = int(json.loads(ready)["local"].rsplit(":", 1)[1])
-    rtd, gport = start_daemon(procs, tmp_path, daemon_cfg(f"udpout:127.0.0.1:{sport}"))
+    stats_path = tmp_path / "stats" / "rtd-stats.json"
+    stats_path.parent.mkdir()
+    rtd, gport = start_daemon(procs, tmp_path, daemon_cfg(f"udpout:127.0.0.1:{sport}"),
+                              args=("--stats", str(stats_path)))
     gcs = Gcs(gport)
     try:
         hb = gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == 1
@@ -207,7 +219,17 @@ def test_kill_sitl_goes_neutral_within_one_tick(procs, tmp_path):
         # SIGTERM: clean stop, neutral, exit 0
         rtd.p.send_signal(signal.SIGTERM)
         assert rtd.p.wait(10) == 0
-        assert rtd.wait_err(r"event=stopped neutral_sent=true", 5.0)
+        line = rtd.wait_err(r"event=stopped neutral_sent=true", 5.0)
+        assert line
+        # --stats: the same end-of-run statistics as JSON (atomic: no temporary file left)
+        stopped = parse_kv_line(line)
+        stats = json.loads(stats_path.read_text())
+        assert [p.name for p in stats_path.parent.iterdir()] == [stats_path.name]
+        assert STATS_KEYS <= set(stats), STATS_KEYS - set(stats)
+        assert stats["ticks"] == int(stopped["ticks"]) and stats["law_ticks"] == int(stopped["law_ticks"]) > 100
+        assert stats["failsafes"] == int(stopped["failsafes"]) >= 1
+        assert stats["maxrss_mb"] == float(stopped["maxrss_mb"]) > 0 and stats["tick_us_p50"] > 0
+        assert stats["outputs"]["mavlink"]["sent"] >= stats["ticks"] and "vehicle" in stats["links"]
     finally:
         gcs.close()
 

@@ -49,12 +49,10 @@ def test_esc_messages_pack_and_parse_as_common_xml_defines_them():
 
 
 def test_fault_codes():
-    fc = telemetry.fault_code
-    assert fc(None) == 0 and fc("odometry missing") == 1 and fc("odometry stale 0.204 s") == 2
-    assert fc("odometry rejected: nonfinite") == 3 and fc("law exception: FloatingPointError") == 4
-    assert fc("CAN link lost") == 5 and fc("odometry not yet healthy") == 6 and fc("something else") == 9
-    assert fc("internal error: OSError: disk") == 7
-    assert set(telemetry.FAULT_NAMES) == {0, 1, 2, 3, 4, 5, 6, 7, 9}
+    F = telemetry.Fault
+    assert (F.NONE, F.ODOM_MISSING, F.ODOM_STALE, F.ODOM_INSANE, F.LAW) == (0, 1, 2, 3, 4)
+    assert (F.CAN_LINK, F.NOT_HEALTHY, F.INTERNAL, F.OTHER) == (5, 6, 7, 9)
+    assert set(telemetry.FAULT_NAMES) == set(F) and F.CAN_LINK.label == "CAN link lost"
     assert {"fault", "can_link", "esc_fault_mask", "esc_status_rx"} <= set(telemetry.INDEX)
 
 
@@ -163,7 +161,7 @@ def test_daemon_both_outputs_link_loss(failsafe, tmp_path):
     import os
 
     from daemon.config import config_from_dict
-    from daemon.loop import Daemon
+    from tests.unit.test_daemon_unit import build_daemon
     from wire.mavlink import odometry
 
     cfg = config_from_dict({
@@ -175,14 +173,12 @@ def test_daemon_both_outputs_link_loss(failsafe, tmp_path):
         "can": {"interface": "virtual", "channel": f"rt-loop-{os.getpid()}-{failsafe}",
                 "failsafe_on_link_loss": failsafe, "reopen_interval_s": 60.0},
     })
-    d = Daemon(cfg)
+    d = build_daemon(cfg)
     mav_sent = []
     mav, can_out = d.outputs
-    assert mav.name == "mavlink" and can_out.name == "can" and d.can_outputs == [can_out]
+    assert mav.name == "mavlink" and can_out.name == "can" and d.outputs.can == [can_out]
     real = mav.send
     mav.send = lambda c, t, armed: (mav_sent.append((np.array(c), armed)), real(c, t, armed))[1]
-    texts = []
-    d._statustext = lambda sev, text: texts.append(text)
     eta, nu = np.array([1.0, 1.0, 1.4, 0.17, 0.17, -0.35]), np.zeros(6)
     k = [0]
 
@@ -190,11 +186,9 @@ def test_daemon_both_outputs_link_loss(failsafe, tmp_path):
         t_us = k[0] * 10000
         k[0] += 1
         m = odometry(t_us, eta, nu)
-        accepted, _ = d._on_odometry(m, d.clock())
+        accepted, _ = d.on_odometry(m, d.clock(), tick=True)
         assert accepted
-        d._safety_now = t_us * 1e-6
-        d._tick(d._safety_now, d._safety_now, t_us)
-        d._periodic()
+        d.periodic()
 
     try:
         for _ in range(5):
@@ -205,19 +199,17 @@ def test_daemon_both_outputs_link_loss(failsafe, tmp_path):
         assert v[F["can_link"]] == 1.0 and v[F["fault"]] == 0 and v[F["mode"]] == 1
         can_out.dev._bus.shutdown()                       # the adapter is gone under the daemon
         tick()                                            # this tick's CAN send fails: link down
-        assert not can_out.link_ok and any(t.startswith("rtd: CAN link lost") for t in texts)
+        assert not can_out.link_ok and any(t.startswith("rtd: CAN link lost") for _, t in d.links.vehicle.statustexts())
         tick()
         v = d.telemetry_values(d.clock())
         assert v[F["can_link"]] == 0.0
         if failsafe:
             assert not mav_sent[-1][1] and not mav_sent[-1][0].any()          # neutral on MAVLink
-            assert v[F["mode"]] == 2 and v[F["fault"]] == telemetry.FAULT_CAN_LINK
-            assert any(t == "rtd: FAILSAFE CAN link lost; neutral" for t in texts)
+            assert v[F["mode"]] == 2 and v[F["fault"]] == telemetry.Fault.CAN_LINK
+            assert any(t == "rtd: FAILSAFE CAN link lost; neutral" for _, t in d.links.vehicle.statustexts())
         else:
             assert mav_sent[-1][1] and np.abs(mav_sent[-1][0]).max() > 0      # MAVLink carries on
             assert v[F["mode"]] == 1 and v[F["fault"]] == 0
         assert v[F["cmd_tx_errors"]] >= 1
     finally:
-        for o in d.outputs:
-            o.close()
-        d.close_links()
+        d.close()

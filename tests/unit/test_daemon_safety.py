@@ -11,15 +11,20 @@ import pytest
 
 from wire import telemetry
 from daemon.safety import Mode
-from tests.unit.test_daemon_unit import ETA, FakeClock, feed, make_daemon
+from tests.unit.test_daemon_unit import ETA, FakeClock, build_daemon, feed, make_daemon
+from wire.telemetry import Fault
 
 
 class StatusCapture:
-    """Replaces Daemon._statustext: records (severity, text)."""
+    """The STATUSTEXTs (severity, text) the daemon sent on its (recorded) vehicle link since creation."""
 
     def __init__(self, dm):
-        self.texts = []
-        dm._statustext = lambda sev, text: self.texts.append((sev, text))
+        self.link = dm.links.vehicle
+        self.n0 = len(self.link.statustexts())
+
+    @property
+    def texts(self):
+        return self.link.statustexts()[self.n0:]
 
 
 def _active(dm, clock, k0=0, n=3):
@@ -39,20 +44,27 @@ def test_tick_exception_anywhere_is_failsafe_once(where, tmp_path):
         _active(dm, clock)
         n0 = len(cap.sent)
         if where == "reset":
-            dm._reset_pending = True
+            from tests.unit.test_daemon_unit import wire
+            from wire.mavlink import command_long_arm
+            for arm in (False, True):                 # disarm + arm: the law is reset before its next step
+                dm.on_command(dm.links.vehicle, wire(command_long_arm(arm)))
             dm.ctrl.reset = lambda: 1 / 0
         elif where == "ticklog":
             def boom(*a):
                 raise OSError("disk")
             dm.ticklog.append = boom
         else:
-            dm._announce = lambda ev: (_ for _ in ()).throw(RuntimeError("announce"))
+            def boom_send(m):                         # the STATUSTEXT of the tick's fail-safe event raises
+                if m.get_type() == "STATUSTEXT":
+                    raise RuntimeError("announce")
+                return True
+            dm.links.vehicle.send = boom_send
         for k in range(3, 8):
             clock.t += 0.001
             if where == "announce" and k == 3:
                 # a tick that produces an event (stale -> failsafe) and whose announce raises
                 clock.t += 1.0
-                dm._tick(dm._safety_now, None, dm.last_time_usec)
+                dm.watchdog_tick()
                 continue
             feed(dm, clock, k)
         sent = cap.sent[n0:]
@@ -60,8 +72,9 @@ def test_tick_exception_anywhere_is_failsafe_once(where, tmp_path):
         assert len(sent) == 5
         assert dm.safety.mode == Mode.FAILSAFE
         if where != "announce":
-            assert "internal error" in dm.safety.tripped
-            assert telemetry.fault_code(dm.safety.tripped) == telemetry.FAULT_INTERNAL
+            assert "internal error" in dm.safety.tripped.text
+            assert dm.safety.tripped.code == Fault.INTERNAL
+            assert dm.telemetry_values(clock())[telemetry.INDEX["fault"]] == Fault.INTERNAL
         live = [armed for _, _, armed in sent]
         first_fail = 0 if where in ("reset", "announce") else 1
         assert not any(live[first_fail:])
@@ -70,23 +83,23 @@ def test_tick_exception_anywhere_is_failsafe_once(where, tmp_path):
         assert sum("FAILSAFE" in t for _, t in st.texts) <= 1
         assert dm.loop_errors >= 1
     finally:
-        dm.close_links()
+        dm.close()
 
 
 def test_consecutive_tick_errors_reach_exit_1_despite_other_successes():
     dm, clock, cap = make_daemon()
     try:
         _active(dm, clock)
-        dm._odometry_fault = lambda now: 1 / 0
+        dm.odom.fault = lambda now: 1 / 0
         for k in range(3, 3 + 100):
             clock.t += 0.001
-            dm._iteration_guard(dm._periodic)         # successes of another part do not reset the count
-            dm._tick(dm._safety_now, dm._safety_now, k)
-        assert dm._stop and dm.exit_code == 1
+            dm.iteration_guard(dm.periodic)           # successes of another part do not reset the count
+            feed(dm, clock, k)
+        assert dm.stopping and dm.exit_code == 1
         assert dm.loop_error_counts["tick"] == 100
         assert all(not c.any() for c, _, _ in cap.sent[3:])
     finally:
-        dm.close_links()
+        dm.close()
 
 
 def test_periodic_exception_counted_no_neutral_interleaved():
@@ -97,11 +110,11 @@ def test_periodic_exception_counted_no_neutral_interleaved():
 
         def bad():
             raise ValueError("telemetry")
-        dm._send_telemetry = lambda now: bad()
+        dm.feed.send = lambda now: bad()
         n0 = len(cap.sent)
         for k in range(3, 8):
             clock.t += 0.2                           # telemetry due every time
-            dm._iteration_guard(dm._periodic)
+            dm.iteration_guard(dm.periodic)
             clock.t += 0.001
             feed(dm, clock, k)
         # only the ticks' (live) commands went out
@@ -109,7 +122,7 @@ def test_periodic_exception_counted_no_neutral_interleaved():
         assert dm.loop_error_counts["periodic"] == 5 and dm.safety.mode == Mode.ACTIVE
         assert sum("internal error in periodic" in t for _, t in st.texts) == 1
     finally:
-        dm.close_links()
+        dm.close()
 
 
 # ---- 2: logging never blocks the loop ----------------------------------------------------------------------
@@ -200,18 +213,27 @@ def test_tcp_peer_lost_detected_backoff_and_reopen():
 
 
 def test_daemon_reports_link_loss_once():
-    dm, clock, cap = make_daemon()
+    import socket
+
+    from wire.mavlink import wait_readable
+    srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    srv.bind(("127.0.0.1", 0))
+    srv.listen(4)
+    dm, clock, cap = make_daemon(links__vehicle=f"tcp:127.0.0.1:{srv.getsockname()[1]}")
     st = StatusCapture(dm)
     try:
-        dm.vlink._stream = True                       # pretend it is a stream link that lost its peer
-        dm.vlink._lost("peer closed the connection")
-        dm.vlink._next_reopen = math.inf
+        peer, _ = srv.accept()
+        peer.close()                                  # the vehicle's end of the stream goes away
+        srv.close()                                   # (and stays away: no reopen succeeds)
+        assert wait_readable(dm.links.all, 1.0)
+        dm.service_links(False)                       # reads the EOF: the link is down
         for _ in range(3):
-            dm._maintain_links()
+            dm.periodic()
         assert sum("link vehicle lost" in t for _, t in st.texts) == 1
         assert dm.counters()["links"]["vehicle"]["up"] is False
     finally:
-        dm.close_links()
+        dm.close()
+        srv.close()
 
 
 # ---- 4: time_usec jumps and time base changes ----------------------------------------------------------------
@@ -222,14 +244,14 @@ def test_single_forward_time_jump_rejected_then_normal():
         _active(dm, clock)
         from tests.unit.test_daemon_unit import odo
         m = odo(int(1e12))                               # one wild time_usec
-        acc, ins = dm._on_odometry(m, clock())
-        assert not acc and not ins and dm.rejected["time"] == 1 and dm.last_time_usec == 20000
+        acc, ins = dm.on_odometry(m, clock())
+        assert not acc and not ins and dm.odom.rejected["time"] == 1 and dm.odom.last_time_usec == 20000
         for k in range(3, 10):                           # later good messages are still accepted
             clock.t += 0.001
             assert feed(dm, clock, k)[0]
-        assert dm.safety.mode == Mode.ACTIVE and dm.time_base_changes == 0
+        assert dm.safety.mode == Mode.ACTIVE and dm.odom.time_base_changes == 0
     finally:
-        dm.close_links()
+        dm.close()
 
 
 @pytest.mark.parametrize("offset_s", [-50.0, 1e6])      # source clock restarted backwards / jumped forwards
@@ -244,14 +266,14 @@ def test_new_time_base_followed_after_confirm_with_failsafe_and_recovery(offset_
             clock.t += 0.001
             got.append(feed(dm, clock, base + j)[0])
         assert got == [False] * (TimeBaseTracker.CONFIRM - 1) + [True]
-        assert dm.time_base_changes == 1 and dm.safety.mode == Mode.FAILSAFE
-        assert "time base" in dm.safety.tripped
+        assert dm.odom.time_base_changes == 1 and dm.safety.mode == Mode.FAILSAFE
+        assert "time base" in dm.safety.tripped.text and dm.safety.tripped.code == Fault.ODOM_INSANE
         for j in range(TimeBaseTracker.CONFIRM, TimeBaseTracker.CONFIRM + 10):
             clock.t += 0.001
             assert feed(dm, clock, base + j)[0]
         assert dm.safety.mode == Mode.ACTIVE             # recovered after recovery_s, law reset
     finally:
-        dm.close_links()
+        dm.close()
 
 
 def test_reset_counter_change_is_a_new_time_base():
@@ -260,21 +282,21 @@ def test_reset_counter_change_is_a_new_time_base():
         _active(dm, clock)
         clock.t += 0.001
         assert feed(dm, clock, 0, reset_counter=1)[0]
-        assert dm.time_base_changes == 1 and dm.safety.mode == Mode.FAILSAFE
+        assert dm.odom.time_base_changes == 1 and dm.safety.mode == Mode.FAILSAFE
     finally:
-        dm.close_links()
+        dm.close()
 
 
 def test_wall_clock_jump_allowance_grows_with_elapsed_wall_time():
     dm, clock, cap = make_daemon(loop__clock="wall")
     try:
         from tests.unit.test_daemon_unit import odo
-        assert dm._on_odometry(odo(1_000_000), clock())[0]
+        assert dm.on_odometry(odo(1_000_000), clock())[0]
         clock.t += 5.0                                   # a 5 s outage of the source: its clock moved on too
-        assert dm._on_odometry(odo(6_000_000), clock())[0]
-        assert not dm._on_odometry(odo(8_000_000), clock() + 0.01)[0]   # +2 s in 10 ms: implausible
+        assert dm.on_odometry(odo(6_000_000), clock())[0]
+        assert not dm.on_odometry(odo(8_000_000), clock() + 0.01)[0]   # +2 s in 10 ms: implausible
     finally:
-        dm.close_links()
+        dm.close()
 
 
 # ---- 5: a backlog is drained and never fresh ------------------------------------------------------------------
@@ -302,7 +324,7 @@ def test_link_read_drains_more_than_64_datagrams():
 
 def _wall_feed(dm, clock, k, rx=None, backlog=False):
     from tests.unit.test_daemon_unit import odo
-    acc, _ = dm._on_odometry(odo(int(round(k * 1e4))), clock() if rx is None else rx, backlog)
+    acc, _ = dm.on_odometry(odo(int(round(k * 1e4))), clock() if rx is None else rx, backlog)
     return acc
 
 
@@ -312,22 +334,22 @@ def test_backlog_after_a_stall_is_stale_not_fresh():
         for k in range(60):                            # 10 ms odometry, 10 ms ticks
             clock.t += 0.01
             assert _wall_feed(dm, clock, k)
-            dm._tick_wall(clock())
+            dm.tick_wall(clock())
         assert dm.safety.mode == Mode.ACTIVE and cap.sent[-1][2]
         clock.t += 1.5                                 # the daemon stalled 1.5 s: 150 messages queued
         for k in range(60, 210):
             assert _wall_feed(dm, clock, k, backlog=True)   # all received in one read; the source kept sending
-        dm._tick_wall(clock())
+        dm.tick_wall(clock())
         assert dm.safety.mode == Mode.ACTIVE           # the newest of them is ~0 s old: fresh
         # now a stall where the queue holds only old messages (the source stopped 1 s before the end)
         clock.t += 1.5
         for k in range(210, 260):                      # 0.5 s of source time, all > 1 s old at receipt
             assert _wall_feed(dm, clock, k, backlog=True)
-        dm._tick_wall(clock())
-        assert dm.safety.mode == Mode.FAILSAFE and "stale" in dm.safety.tripped
-        assert dm.backlog_corrections > 0 and not cap.sent[-1][2]
+        dm.tick_wall(clock())
+        assert dm.safety.mode == Mode.FAILSAFE and dm.safety.tripped.code == Fault.ODOM_STALE
+        assert dm.odom.backlog_corrections > 0 and not cap.sent[-1][2]
     finally:
-        dm.close_links()
+        dm.close()
 
 
 def test_constant_offset_change_is_rebased_not_stale_forever():
@@ -340,10 +362,10 @@ def test_constant_offset_change_is_rebased_not_stale_forever():
         for k in range(20, 20 + 200):
             clock.t += 0.01
             assert _wall_feed(dm, clock, k, backlog=True)
-        assert dm.offset_rebases == 1
-        assert clock() - dm.last_rx < 0.01 + 1e-9      # fresh again after the rebase
+        assert dm.odom.offset_rebases == 1
+        assert clock() - dm.odom.last_rx < 0.01 + 1e-9      # fresh again after the rebase
     finally:
-        dm.close_links()
+        dm.close()
 
 
 # ---- 6: output = "can" alone: link loss is always a fail-safe; send exceptions counted and reported ------------
@@ -352,7 +374,6 @@ def test_can_only_output_link_loss_is_failsafe_and_recovery_waits(monkeypatch):
     import os
 
     from daemon.config import config_from_dict
-    from daemon.loop import Daemon
     from wire.mavlink import odometry
     pytest.importorskip("can")
     cfg = config_from_dict({
@@ -364,20 +385,17 @@ def test_can_only_output_link_loss_is_failsafe_and_recovery_waits(monkeypatch):
         "can": {"interface": "virtual", "channel": f"rt-safety-{os.getpid()}",
                 "failsafe_on_link_loss": False, "reopen_interval_s": 60.0},
     })
-    d = Daemon(cfg)
+    d = build_daemon(cfg)
     (can_out,) = d.outputs
-    texts = []
-    d._statustext = lambda sev, text: texts.append(text)
+    st = StatusCapture(d)
     eta, nu = np.array([1.0, 1.0, 1.4, 0.17, 0.17, -0.35]), np.zeros(6)
     k = [0]
 
     def tick():
         t_us = k[0] * 10000
         k[0] += 1
-        assert d._on_odometry(odometry(t_us, eta, nu), d.clock())[0]
-        d._safety_now = t_us * 1e-6
-        d._tick(d._safety_now, d._safety_now, t_us)
-        d._periodic()
+        assert d.on_odometry(odometry(t_us, eta, nu), d.clock(), tick=True)[0]
+        d.periodic()
 
     try:
         for _ in range(3):
@@ -386,7 +404,8 @@ def test_can_only_output_link_loss_is_failsafe_and_recovery_waits(monkeypatch):
         can_out.dev._bus.shutdown()
         tick()
         tick()
-        assert not can_out.link_ok and d.safety.mode == Mode.FAILSAFE and d.safety.tripped == "CAN link lost"
+        assert not can_out.link_ok and d.safety.mode == Mode.FAILSAFE and d.safety.tripped.text == "CAN link lost"
+        assert d.safety.tripped.code == Fault.CAN_LINK and any("CAN link lost" in t for _, t in st.texts)
         # the link comes back: the law waits recovery_s of health (0.05 s = 5 ticks), not at once
         monkeypatch.setattr(type(can_out), "link_ok", property(lambda self: True))
         modes = []
@@ -395,27 +414,27 @@ def test_can_only_output_link_loss_is_failsafe_and_recovery_waits(monkeypatch):
             modes.append(d.safety.mode)
         assert modes[0] == Mode.FAILSAFE and modes[-1] == Mode.ACTIVE
     finally:
-        for o in d.outputs:
-            o.close()
+        d.close()
 
 
 def test_can_send_exception_counted_and_reported_once():
     from daemon.outputs import CanOutput
     from tests.unit.test_can_output import FakeDev
+    dev = FakeDev()
+    o = CanOutput(dev)
     dm, clock, cap = make_daemon()
+    dm.close()
+    dm = build_daemon(dm.cfg, clock, [o])
     st = StatusCapture(dm)
     try:
-        dev = FakeDev()
-        o = CanOutput(dev)
-        dm.can_outputs = [o]
         dev.raise_on_send = True
         for _ in range(3):
             assert o.send(np.zeros(3), 0, False) is False
-            dm._check_links()
+            dm.outputs.check_can(dm.links.statustext)
         assert o.send_errors == 3 and o.counters()["send_errors"] == 3
         assert sum("CAN send error" in t for _, t in st.texts) == 1
     finally:
-        dm.close_links()
+        dm.close()
 
 
 # ---- 7: configuration gaps --------------------------------------------------------------------------------------
@@ -458,16 +477,16 @@ def test_service_links_flags_a_batch_as_backlog():
     dm, clock, cap = make_daemon(loop__clock="wall")
     tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     seen = []
-    real = dm._on_odometry
-    dm._on_odometry = lambda m, rx, backlog=False: (seen.append(backlog), real(m, rx, backlog))[1]
+    real = dm.odom.on_message
+    dm.odom.on_message = lambda m, rx, backlog=False: (seen.append(backlog), real(m, rx, backlog))[1]
     try:
         mav = new_mav(1, 197)
-        port = int(dm.vlink.local_address.rsplit(":", 1)[1])
+        port = int(dm.links.vehicle.local_address.rsplit(":", 1)[1])
         for k in range(3):
             tx.sendto(odometry(k * 10000, E, NU).pack(mav), ("127.0.0.1", port))
         time.sleep(0.05)
-        dm._service_links(False)
+        dm.service_links(False)
         assert seen == [True, True, True]
     finally:
         tx.close()
-        dm.close_links()
+        dm.close()

@@ -14,12 +14,13 @@ import numpy as np
 import pytest
 
 from wire import telemetry
+from wire.telemetry import Fault
 from daemon.config import config_from_dict, load_config
 from daemon.loop import Daemon
 from runtime.scheduler import DeadlineScheduler
 from daemon.main import main as rtd_main
 from wire.mavlink import M, Link, new_mav, odometry, parse_url, statustexts
-from daemon.safety import Mode, SafetyMachine
+from daemon.safety import FaultReport, Mode, SafetyMachine
 from wire.odometry import OdometryLimits, check_odometry, odometry_state, reason_key
 from vehicle.kinematics import euler_to_quaternion
 from vehicle.params import ConfigError
@@ -230,13 +231,13 @@ def test_fault_trips_in_the_same_tick_and_recovery_needs_continuous_health():
     sm = SafetyMachine(recovery_s=1.0, arm_healthy_s=0.0)
     sm.observe(0.0, None)
     assert sm.arm(0.0)[0]
-    ev = sm.observe(0.01, "odometry stale 0.21 s > 0.2 s")
+    ev = sm.observe(0.01, FaultReport(Fault.ODOM_STALE, "odometry stale 0.21 s > 0.2 s"))
     assert kinds(ev) == ["failsafe"] and ev[0].severity == 2
     assert sm.mode == Mode.FAILSAFE and not sm.output_enabled
-    assert sm.observe(0.02, "odometry stale") == []          # no repeated events
+    assert sm.observe(0.02, FaultReport(Fault.ODOM_STALE, "odometry stale")) == []          # no repeated events
     sm.observe(0.10, None)                                     # healthy again from 0.10
     sm.observe(0.60, None)
-    sm.observe(0.70, "odometry rejected (nonfinite)")          # streak broken
+    sm.observe(0.70, FaultReport(Fault.ODOM_INSANE, "odometry rejected (nonfinite)"))          # streak broken
     sm.observe(0.80, None)
     assert sm.observe(1.70, None) == [] and sm.mode == Mode.FAILSAFE   # only 0.9 s since 0.80
     ev = sm.observe(1.80, None)
@@ -248,7 +249,7 @@ def test_disarm_and_failsafe_disarms():
     sm = SafetyMachine(recovery_s=0.0, arm_healthy_s=0.0, failsafe_disarms=True)
     sm.observe(0.0, None)
     sm.arm(0.0)
-    ev = sm.observe(0.1, "law exception: ZeroDivisionError")
+    ev = sm.observe(0.1, FaultReport(Fault.LAW, "law exception: ZeroDivisionError"))
     assert kinds(ev) == ["failsafe", "disarmed"] and sm.mode == Mode.DISARMED
     sm.observe(0.2, None)
     assert sm.mode == Mode.DISARMED                      # no silent re-arm
@@ -269,7 +270,7 @@ def test_forced_arm_waits_for_health():
 
 def test_auto_arm_only_once():
     sm = SafetyMachine(recovery_s=0.0, arm_healthy_s=0.0, auto_arm=True)
-    assert kinds(sm.observe(0.0, "odometry missing")) == []
+    assert kinds(sm.observe(0.0, FaultReport(Fault.ODOM_MISSING, "odometry missing"))) == []
     assert kinds(sm.observe(0.01, None)) == ["armed"]
     sm.disarm()
     for k in range(10):
@@ -343,6 +344,48 @@ class CaptureOutput:
         return {"sent": len(self.sent)}
 
 
+class RecordingLink:
+    """A real `Link` that also keeps every message sent on it (STATUSTEXT reassembled by `statustexts`)."""
+
+    def __init__(self, link):
+        self.link = link
+        self.sent = []
+
+    def __getattr__(self, name):
+        return getattr(self.link, name)
+
+    def fileno(self):
+        return self.link.fileno()
+
+    def send(self, m):
+        self.sent.append(m)
+        return self.link.send(m)
+
+    def statustexts(self) -> list[tuple[int, str]]:
+        out, cur = [], None
+        for m in self.sent:
+            if m.get_type() != "STATUSTEXT":
+                continue
+            text = (m.text.decode() if isinstance(m.text, (bytes, bytearray)) else m.text).rstrip("\x00")
+            if m.id == 0 or m.chunk_seq == 0:
+                cur = [int(m.severity), text]
+                out.append(cur)
+            else:
+                cur[1] += text
+        return [tuple(t) for t in out]
+
+
+def build_daemon(cfg, clock=None, outputs=None):
+    """A Daemon on the links of `cfg` (the vehicle link recorded) and `outputs` (default: those of cfg)."""
+    from daemon.assemble import open_links, open_outputs
+    from daemon.link_set import LinkSet
+    real = open_links(cfg)
+    links = LinkSet(RecordingLink(real.vehicle), real.gcs, cfg.telemetry.on_vehicle_link)
+    if outputs is None:
+        outputs = open_outputs(cfg, links.vehicle)
+    return Daemon(cfg, links, outputs, clock=clock) if clock is not None else Daemon(cfg, links, outputs)
+
+
 def make_daemon(**over):
     d = base_config()
     d = with_key(d, "links.vehicle", "udpin:127.0.0.1:0")
@@ -351,21 +394,15 @@ def make_daemon(**over):
         d = with_key(d, k.replace("__", "."), v)
     cfg = config_from_dict(d)
     clock = FakeClock()
-    dm = Daemon(cfg, clock=clock)
     cap = CaptureOutput()
-    dm.outputs = [cap]
+    dm = build_daemon(cfg, clock, [cap])
     return dm, clock, cap
 
 
 def feed(dm, clock, k, eta=ETA, nu=NU, dt=0.01, **kw):
+    """One ODOMETRY through the daemon's lockstep path (a tick on an accepted or insane message)."""
     m = odo(int(round(k * dt * 1e6)), eta, nu, **kw)
-    accepted, insane = dm._on_odometry(m, clock())
-    if accepted:
-        dm._safety_now = m.time_usec * 1e-6
-        dm._tick(dm._safety_now, dm._safety_now, m.time_usec)
-    elif insane:
-        dm._tick(dm._safety_now, None, m.time_usec)
-    return accepted, insane
+    return dm.on_odometry(m, clock(), tick=True)
 
 
 def test_daemon_disarmed_sends_neutral_then_arms():
@@ -377,14 +414,14 @@ def test_daemon_disarmed_sends_neutral_then_arms():
             clock.t += 0.001
             feed(dm, clock, k, eta)
         assert len(cap.sent) == 20 and all(not c.any() and not armed for c, _, armed in cap.sent)
-        ok, _ = dm.safety.arm(dm._safety_now)
+        ok, _ = dm.safety.arm(dm.safety_now)
         assert ok
         clock.t += 0.001
         feed(dm, clock, 20, eta)
         c, t_us, armed = cap.sent[-1]
         assert armed and np.abs(c).max() > 0 and t_us == 200000
     finally:
-        dm.close_links()
+        dm.close()
 
 
 def test_daemon_stale_and_insane_go_neutral_within_the_tick():
@@ -407,11 +444,11 @@ def test_daemon_stale_and_insane_go_neutral_within_the_tick():
         assert modes[:5] == [Mode.FAILSAFE] * 5 and modes[-1] == Mode.ACTIVE
         # stale: wall age beyond the timeout -> watchdog tick is neutral
         clock.t += 0.25
-        dm._tick(dm._safety_now, None, dm.last_time_usec)
+        dm.watchdog_tick()
         assert dm.safety.mode == Mode.FAILSAFE and not cap.sent[-1][0].any()
-        assert "stale" in dm.safety.tripped
+        assert dm.safety.tripped.code == telemetry.Fault.ODOM_STALE and "stale" in dm.safety.tripped.text
     finally:
-        dm.close_links()
+        dm.close()
 
 
 @pytest.mark.parametrize("bad", ["raise", "nan"])
@@ -437,9 +474,10 @@ def test_daemon_law_exception_is_failsafe(bad):
         feed(dm, clock, 3)
         c, _, armed = cap.sent[-1]
         assert not c.any() and np.all(np.isfinite(c)) and not armed
-        assert dm.safety.mode == Mode.FAILSAFE and "law exception" in dm.safety.tripped
+        assert dm.safety.mode == Mode.FAILSAFE and dm.safety.tripped.code == telemetry.Fault.LAW
+        assert "law exception" in dm.safety.tripped.text
     finally:
-        dm.close_links()
+        dm.close()
 
 
 def test_daemon_duplicate_time_is_ignored_not_a_fault():
@@ -451,9 +489,9 @@ def test_daemon_duplicate_time_is_ignored_not_a_fault():
         n = len(cap.sent)
         acc, ins = feed(dm, clock, 1)         # replayed older time_usec
         assert not acc and not ins and len(cap.sent) == n
-        assert dm.rejected["time"] == 1 and dm.safety.mode == Mode.ACTIVE
+        assert dm.odom.rejected["time"] == 1 and dm.safety.mode == Mode.ACTIVE
     finally:
-        dm.close_links()
+        dm.close()
 
 
 # ---- link: malformed input is counted, not raised -----------------------------------------------------------
