@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import gc
 import logging
-import math
 import os
 import time
 
@@ -31,7 +30,7 @@ from daemon.odometry_input import INSANE_TICK, OdometryInput
 from daemon.output_set import OutputSet
 from daemon.safety import SEV_NOTICE, SEV_WARNING, FaultReport, SafetyMachine
 from daemon.telemetry_feed import TelemetryFeed
-from daemon.tick_stats import TickStats
+from daemon.tick_stats import LoopErrors, TickStats
 from daemon.ticklog import TickLogger
 from runtime.events import dropped as events_dropped, event
 from runtime.scheduler import DeadlineScheduler
@@ -78,13 +77,10 @@ class Daemon:
         self.final_stats: dict | None = None    # counters() + maxrss_mb, set when run() ends
         self.sched: DeadlineScheduler | None = None
         self.safety_now = 0.0                   # safety-machine time of the last tick (odometry time in lockstep)
-        self.loop_errors = 0                    # internal errors in total
-        self.loop_error_counts: dict[str, int] = {}   # ... by part (tick, service_links, periodic)
-        self._errors_in_a_row: dict[str, int] = {}
+        self.errors = LoopErrors()
         self._tick_sent = False
         self._reset_pending = True
         self._mission_start: float | None = None
-        self._last_read = math.inf              # last read of the vehicle link (for the backlog evidence)
 
     @classmethod
     def from_config(cls, cfg: DaemonConfig, clock=time.perf_counter) -> "Daemon":
@@ -152,18 +148,15 @@ class Daemon:
         except Exception as e:
             self._loop_error(where, e)
         else:
-            self._errors_in_a_row[where] = 0
+            self.errors.ok(where)
 
     def _loop_error(self, where: str, e: Exception) -> int:
         """Count an internal error of `where` (consecutive per part: a success of another part does not
         reset it); report the first of a run; give up (exit 1) after MAX_LOOP_ERRORS in a row."""
-        n = self._errors_in_a_row.get(where, 0) + 1
-        self._errors_in_a_row[where] = n
-        self.loop_errors += 1
-        self.loop_error_counts[where] = self.loop_error_counts.get(where, 0) + 1
+        n = self.errors.failed(where)
         text = f"{type(e).__name__}: {e}"
         if n == 1:
-            event(log, "loop_error", logging.ERROR, where=where, error=text, count=self.loop_errors)
+            event(log, "loop_error", logging.ERROR, where=where, error=text, count=self.errors.total)
             if where != "tick":
                 self._safe(self.links.statustext, SEV_WARNING, f"rtd: internal error in {where}: {text}")
         if n >= MAX_LOOP_ERRORS and not self.stopping:
@@ -225,12 +218,8 @@ class Daemon:
             if not msgs:
                 continue
             rx = self.clock()
-            backlog = False
-            if lk is vlink:
-                # evidence of a queue on our side: several ODOMETRY in one read, or a gap in our reading
-                backlog = (rx - self._last_read > self.odom.timeout or
-                           sum(1 for m in msgs if m.get_msgId() == M.MAVLINK_MSG_ID_ODOMETRY) > 1)
-                self._last_read = rx
+            backlog = lk is vlink and self.odom.read_backlog(
+                rx, sum(1 for m in msgs if m.get_msgId() == M.MAVLINK_MSG_ID_ODOMETRY))
             for m in msgs:
                 mid = m.get_msgId()
                 if mid == M.MAVLINK_MSG_ID_ODOMETRY and lk is vlink:
@@ -280,7 +269,7 @@ class Daemon:
         except Exception as e:
             self._tick_error(safety_now, answer_usec, e)
         else:
-            self._errors_in_a_row["tick"] = 0
+            self.errors.ok("tick")
 
     def _tick_error(self, safety_now: float, answer_usec: int, e: Exception):
         n = self._loop_error("tick", e)
@@ -394,7 +383,7 @@ class Daemon:
             "overruns": self.sched.overruns if self.sched else 0,
             "skipped": self.sched.skipped if self.sched else 0,
             "failsafes": self.safety.failsafe_count, "violations": st.violations,
-            "loop_errors": self.loop_errors, "loop_errors_by": dict(self.loop_error_counts),
+            "loop_errors": self.errors.total, "loop_errors_by": dict(self.errors.by_part),
             "log_dropped": events_dropped(),
             "time_in_bounds_s": round(st.time_in_bounds, 6),
             "outputs": self.outputs.counters(),

@@ -60,6 +60,7 @@ class OdometryInput:
         self._time_base_fault = False
         self._reset_request = False
         self._state = None
+        self._last_read = math.inf              # last read of the vehicle link (for the backlog evidence)
 
     @classmethod
     def from_config(cls, cfg) -> "OdometryInput":
@@ -67,6 +68,13 @@ class OdometryInput:
                    int(cfg.safety.max_time_jump_s * 1e6), cfg.lockstep)
 
     # ---- input ----------------------------------------------------------------------------------------
+    def read_backlog(self, rx: float, n_odometry: int) -> bool:
+        """A read of the vehicle link at `rx` that returned `n_odometry` ODOMETRY: is there evidence of a
+        queue on our side (several ODOMETRY in one read, or a gap in our reading beyond the timeout)?"""
+        backlog = rx - self._last_read > self.timeout or n_odometry > 1
+        self._last_read = rx
+        return backlog
+
     def on_message(self, m, rx: float, backlog: bool = False) -> tuple[bool, bool]:
         """Judge one ODOMETRY received at `rx` (`backlog`: evidence of a queue on our side).
         Returns (accepted, insane); a message that is neither (duplicate, out of order) is ignored."""

@@ -52,3 +52,24 @@ class TickStats:
             return math.nan, math.nan
         p50, p99 = np.percentile(h, (50, 99))
         return round(float(p50), 1), round(float(p99), 1)
+
+
+class LoopErrors:
+    """Internal errors of the loop by part (tick, service_links, periodic): in total and in a row (a
+    success of one part resets only its own run)."""
+
+    def __init__(self):
+        self.total = 0
+        self.by_part: dict[str, int] = {}
+        self._in_a_row: dict[str, int] = {}
+
+    def failed(self, where: str) -> int:
+        """Count one error of `where`; returns how many in a row."""
+        n = self._in_a_row.get(where, 0) + 1
+        self._in_a_row[where] = n
+        self.total += 1
+        self.by_part[where] = self.by_part.get(where, 0) + 1
+        return n
+
+    def ok(self, where: str) -> None:
+        self._in_a_row[where] = 0

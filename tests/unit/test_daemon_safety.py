@@ -81,7 +81,7 @@ def test_tick_exception_anywhere_is_failsafe_once(where, tmp_path):
         assert all(not c.any() for c, _, _ in sent[first_fail:])
         # reported once per episode (one fail-safe STATUSTEXT), counted
         assert sum("FAILSAFE" in t for _, t in st.texts) <= 1
-        assert dm.loop_errors >= 1
+        assert dm.errors.total >= 1
     finally:
         dm.close()
 
@@ -96,7 +96,7 @@ def test_consecutive_tick_errors_reach_exit_1_despite_other_successes():
             dm.iteration_guard(dm.periodic)           # successes of another part do not reset the count
             feed(dm, clock, k)
         assert dm.stopping and dm.exit_code == 1
-        assert dm.loop_error_counts["tick"] == 100
+        assert dm.errors.by_part["tick"] == 100
         assert all(not c.any() for c, _, _ in cap.sent[3:])
     finally:
         dm.close()
@@ -119,7 +119,7 @@ def test_periodic_exception_counted_no_neutral_interleaved():
             feed(dm, clock, k)
         # only the ticks' (live) commands went out
         assert len(cap.sent) - n0 == 5 and all(a for _, _, a in cap.sent[n0:])
-        assert dm.loop_error_counts["periodic"] == 5 and dm.safety.mode == Mode.ACTIVE
+        assert dm.errors.by_part["periodic"] == 5 and dm.safety.mode == Mode.ACTIVE
         assert sum("internal error in periodic" in t for _, t in st.texts) == 1
     finally:
         dm.close()

@@ -593,3 +593,38 @@ def test_ticklog_same_schema_as_in_process(tmp_path, segment_rows):
         assert list(d) == columns(8)
         got = np.column_stack([d[c] for c in columns(8)])
     assert np.array_equal(got, np.array(rows), equal_nan=True)
+
+
+# ---- COMMAND_LONG handling, statistics file ----------------------------------------------------------------
+
+def test_command_handler_results_and_addressing():
+    from daemon.commands import CommandHandler
+    sm = SafetyMachine(recovery_s=1.0, arm_healthy_s=0.5)
+    h = CommandHandler(sm, 1, 191)
+
+    def cmd(command, p1=0.0, p2=0.0, ts=1, tc=191):
+        return wire(M.MAVLink_command_long_message(ts, tc, command, 0, p1, p2, 0, 0, 0, 0, 0))
+
+    assert h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, ts=2), 0.0, "gcs") is None       # other system
+    assert h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, tc=1), 0.0, "gcs") is None       # other component
+    r = h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0), 0.0, "gcs")        # odometry not healthy
+    assert r.ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED and kinds(r.events) == ["arm_rejected"]
+    assert r.ack.command == M.MAV_CMD_COMPONENT_ARM_DISARM and r.ack.target_system == 1
+    assert h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 0.5, ts=0, tc=0), 0.0, "gcs").ack.result == \
+        M.MAV_RESULT_DENIED
+    r = h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 21196.0), 0.0, "gcs")   # forced
+    assert r.ack.result == M.MAV_RESULT_ACCEPTED and sm.armed and kinds(r.events) == ["armed"]
+    r = h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0), 0.0, "gcs")
+    assert r.ack.result == M.MAV_RESULT_ACCEPTED and not sm.armed and kinds(r.events) == ["disarmed"]
+    r = h.handle(cmd(M.MAV_CMD_DO_SET_MODE, 1.0), 0.0, "gcs")
+    assert r.ack.result == M.MAV_RESULT_UNSUPPORTED and r.events == []
+
+
+def test_stats_file_is_json_without_nan_and_replaced_atomically(tmp_path):
+    import json
+    from daemon.main import write_stats
+    p = tmp_path / "s.json"
+    p.write_text("old")
+    write_stats(p, {"ticks": 3, "tick_us_p50": math.nan, "outputs": {"can": {"send_us_p99": math.inf}}})
+    assert json.loads(p.read_text()) == {"ticks": 3, "tick_us_p50": None, "outputs": {"can": {"send_us_p99": None}}}
+    assert [f.name for f in tmp_path.iterdir()] == ["s.json"]
