@@ -10,6 +10,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from vehicle.params import ConfigError, VehicleParams, load_vehicle
 
@@ -17,6 +18,9 @@ from tracking.tables import dataclass_from_table
 from tracking.controller import Boundaries
 from wire.mavlink import parse_url
 from tracking.reference import reference_from_table
+
+if TYPE_CHECKING:
+    from wire.dronecan import CanSettings
 
 OUTPUTS = ("mavlink", "can", "both")
 CLOCKS = ("wall", "lockstep")
@@ -160,7 +164,7 @@ class DaemonConfig:
     reference_table: dict
     can: dict = field(default_factory=dict)     # raw [can] table (as written)
     source: str = ""
-    can_settings: object = None                 # wire.dronecan.CanSettings parsed from `can` (CAN outputs only)
+    can_settings: "CanSettings | None" = None   # parsed from `can` by wire.dronecan.parse_can_table (CAN outputs)
 
     @property
     def period_s(self) -> float:

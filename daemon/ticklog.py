@@ -21,13 +21,13 @@ log = logging.getLogger("rtd.ticklog")
 
 
 class TickLogger:
-    def __init__(self, path: str | Path, n_thrusters: int, segment_rows: int = 0):
+    def __init__(self, path: str | Path, n_thrusters: int, segment_rows: int = 0, chunk_rows: int = 4096):
         self.path = Path(path)
         self.n_thr = n_thrusters
         self.segment_rows = int(segment_rows)
         self.segment = 0
         self.rows = 0
-        self._chunk_rows = self.segment_rows or 4096
+        self._chunk_rows = self.segment_rows or int(chunk_rows)     # in-memory chunk (segment_rows = 0)
         self._log = Log(n_thrusters, capacity=self._chunk_rows)
         self._chunks: list[Log] = []
         self._threads: list[threading.Thread] = []

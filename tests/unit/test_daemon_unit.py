@@ -111,6 +111,9 @@ def test_can_output_is_a_clean_hook():
         assert str(e).startswith(("output", "can")), e
         return
     assert cfg.output == "can" and cfg.can == {"interface": "virtual"}
+    from wire.dronecan import CanSettings
+    assert isinstance(cfg.can_settings, CanSettings) and cfg.can_settings.bus_kwargs["interface"] == "virtual"
+    assert config_from_dict(base_config()).can_settings is None           # output = "mavlink": none
 
 
 def test_main_exit_2_without_traceback(tmp_path, capsys):
@@ -575,8 +578,7 @@ def test_ticklog_same_schema_as_in_process(tmp_path, segment_rows):
     from daemon.ticklog import TickLogger
     cfg = load_config(SITL_TOML)
     ctrl = cfg.make_controller()
-    tl = TickLogger(tmp_path / "ticks.npz", 8, segment_rows)
-    tl._chunk_rows = 4 if not segment_rows else tl._chunk_rows      # exercise chunking
+    tl = TickLogger(tmp_path / "ticks.npz", 8, segment_rows, chunk_rows=4)      # exercise chunking
     rows = []
     for k in range(12):
         out = ctrl.step(k * 0.01, ETA, NU)
