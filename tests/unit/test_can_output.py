@@ -177,6 +177,7 @@ def test_daemon_both_outputs_link_loss(failsafe, tmp_path):
     mav_sent = []
     mav, can_out = d.outputs
     assert mav.name == "mavlink" and can_out.name == "can" and d.outputs.can == [can_out]
+    assert can_out.dev.settings is cfg.can_settings             # the [can] table parsed once, by the config
     real = mav.send
     mav.send = lambda c, t, armed: (mav_sent.append((np.array(c), armed)), real(c, t, armed))[1]
     eta, nu = np.array([1.0, 1.0, 1.4, 0.17, 0.17, -0.35]), np.zeros(6)

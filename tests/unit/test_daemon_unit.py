@@ -111,8 +111,16 @@ def test_can_output_is_a_clean_hook():
         assert str(e).startswith(("output", "can")), e
         return
     assert cfg.output == "can" and cfg.can == {"interface": "virtual"}
+
+
+def test_can_table_parsed_once_into_the_config():
+    pytest.importorskip("can")
     from wire.dronecan import CanSettings
-    assert isinstance(cfg.can_settings, CanSettings) and cfg.can_settings.bus_kwargs["interface"] == "virtual"
+    d = with_key(base_config(), "output", "both")
+    d["can"] = {"interface": "virtual", "channel": "rt-cfg", "node_id": 12}
+    cfg = config_from_dict(d)
+    assert isinstance(cfg.can_settings, CanSettings) and cfg.can_settings.node_id == 12
+    assert cfg.can_settings.bus_kwargs["interface"] == "virtual"
     assert config_from_dict(base_config()).can_settings is None           # output = "mavlink": none
 
 
