@@ -6,11 +6,11 @@ daemon/config/sitl.toml, daemon/config/field-example.toml for complete examples.
 """
 from __future__ import annotations
 
-import dataclasses
 import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from vehicle.params import ConfigError, VehicleParams, load_vehicle
 
@@ -18,6 +18,9 @@ from tracking.tables import dataclass_from_table
 from tracking.controller import Boundaries
 from wire.mavlink import parse_url
 from tracking.reference import reference_from_table
+
+if TYPE_CHECKING:
+    from wire.dronecan import CanSettings
 
 OUTPUTS = ("mavlink", "can", "both")
 CLOCKS = ("wall", "lockstep")
@@ -159,8 +162,9 @@ class DaemonConfig:
     controller_tables: dict
     boundaries: Boundaries
     reference_table: dict
-    can: dict = field(default_factory=dict)     # raw [can] table, validated by the CAN output factory
+    can: dict = field(default_factory=dict)     # raw [can] table (as written)
     source: str = ""
+    can_settings: "CanSettings | None" = None   # parsed from `can` by wire.dronecan.parse_can_table (CAN outputs)
 
     @property
     def period_s(self) -> float:
@@ -262,7 +266,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         raise ConfigError("can: a [can] table needs output = \"can\" or \"both\"")
     if output in ("can", "both"):
         from wire.dronecan import parse_can_table    # validates every can.<key> (opens nothing)
-        parse_can_table(cfg.can, cfg.vehicle.thrusters.count)
+        cfg.can_settings = parse_can_table(cfg.can, cfg.vehicle.thrusters.count)
     if cfg.vehicle.thrusters.count > 16:
         raise ConfigError("vehicle: HIL_ACTUATOR_CONTROLS carries at most 16 thruster commands")
     cfg.make_controller()     # gains validated now (errors name controller.<type>.<key>)
@@ -280,11 +284,3 @@ def load_config(path: str | Path) -> DaemonConfig:
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"config {p}: not valid TOML: {e}") from None
     return config_from_dict(d, str(p), p.parent)
-
-
-def as_dict(cfg: DaemonConfig) -> dict:
-    """The effective configuration as plain data (for the start-up log line)."""
-    out = {"vehicle": cfg.vehicle_file, "output": cfg.output, "controller": cfg.controller_type}
-    for k in ("links", "loop", "safety", "arming", "telemetry", "log"):
-        out[k] = dataclasses.asdict(getattr(cfg, k))
-    return out
