@@ -1,12 +1,12 @@
-"""Sphere region tracking law with barrier Lyapunov functions (paper section III, corrected per ERRATA).
+"""Sphere region tracking law with barrier Lyapunov functions (paper section III, docs/paper-notes.md).
 
 Translational channel (x, y, z): V1 on s = ||z_a1||^2 in the shell (eps_1b, eps_1a(t)), eq. (5)-(8), (12),
 (14), (16), (24). Attitude channel: yaw only (roll and pitch are left to the restoring moments, as in the
 paper's section IV), V2 on z_2 = psi - psi_d in (-sqrt(eps_2a), sqrt(eps_2a)), eq. (9)-(11), (13), (15),
 (17), (25). Disturbances from the finite-time observer (18)-(19). Every formula here is checked in
-tests/test_blf_derivation.py (symbolic and finite-difference).
+tests/unit/test_blf_derivation.py (symbolic and finite-difference).
 
-Notation (ERRATA): s = ||z_a1||^2, a = eps_1a, b = eps_1b, m = (a+b)/2, D = (a-s)(s-b), W = dV1/ds.
+Notation: s = ||z_a1||^2, a = eps_1a, b = eps_1b, m = (a+b)/2, D = (a-s)(s-b), W = dV1/ds.
 """
 from __future__ import annotations
 
@@ -61,7 +61,7 @@ def V1(s: float, a: float, b: float) -> float:
 
 
 def V1_s(s: float, a: float, b: float) -> float:
-    """W = dV1/ds, eq. (6) with C_a = (a-b)^2/2 (ERRATA)."""
+    """W = dV1/ds, eq. (6) with C_a = (a-b)^2/2 (corrected, docs/paper-notes.md)."""
     m = 0.5 * (a + b)
     D = (a - s) * (s - b)
     return (s - m) * (a - b) ** 2 / (2.0 * D * D)
@@ -88,8 +88,8 @@ def V1_sa(s: float, a: float, b: float) -> float:
 
 
 def alpha1_gain(s: float, a: float, a_dot: float, b: float):
-    """c(s, a, a_dot) with alpha_1 = R^T (eta_d1_dot + c z_a1), eq. (14) corrected (ERRATA), and its
-    partials (c, dc/ds, dc/da, dc/da_dot).
+    """c(s, a, a_dot) with alpha_1 = R^T (eta_d1_dot + c z_a1), eq. (14) corrected (docs/paper-notes.md),
+    and its partials (c, dc/ds, dc/da, dc/da_dot).
 
     c = (s-b) a_dot / (2 s (a-b))       funnel motion compensation  [printed 2 C_a -> 4 C_a]
         - (a+b)(s-m) / (a-b)^2           = -(a+b)(s-m)/(2 C_a)

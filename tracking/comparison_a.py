@@ -2,7 +2,7 @@
 
 The paper prints only the outline (34) and cites Ismail & Dunnigan 2011 [9] and Liu et al. 2021 [20]
 for the rest; their full texts were not obtainable. The completion follows the region-reaching
-template of Cheah, Hou & Slotine (Automatica 2009), as ../shared/paper/COMPARISONS.md sets out, and
+template of Cheah, Hou & Slotine (Automatica 2009), as docs/comparisons.md sets out, and
 every choice it needs is a named field of `ComparisonAGains` (see docs/comparisons.md).
 
 Controlled DOFs x, y, z, yaw (roll and pitch are left to the restoring moments, K = M = 0, as for the

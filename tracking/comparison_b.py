@@ -1,7 +1,7 @@
 """Comparison B: per-DOF backstepping region control, the paper's eq. (35) -- a RECONSTRUCTION.
 
 The paper prints (35) and cites Zhang, Liu & Wang 2017 [26] for the functions in it; that text was not
-obtainable. The completion follows ../shared/paper/COMPARISONS.md, every choice a named field of
+obtainable. The completion is set out in docs/comparisons.md, every choice a named field of
 `ComparisonBGains` (see docs/comparisons.md).
 
 Controlled DOFs x, y, z, yaw (roll and pitch left to the restoring moments, K = M = 0). Earth-frame
@@ -82,7 +82,7 @@ class ComparisonBGains:
             raise ValueError("theta_norm: must be 'vector' or 'per_dof'")
 
 
-# ---- per-DOF region functions of [26] (as COMPARISONS.md reads them) ---------------------------
+# ---- per-DOF region functions of [26] (as docs/comparisons.md reads them) ----------------------
 
 def dead(z: np.ndarray, eps: np.ndarray) -> np.ndarray:
     """d_i = max(0, |z_i| - eps_i)."""

@@ -1,4 +1,4 @@
-"""Proofs of the BLF law's derivation (paper eq. (5)-(17), (24)-(25), corrected per ERRATA).
+"""Proofs of the BLF law's derivation (paper eq. (5)-(17), (24)-(25), corrected as in docs/paper-notes.md).
 
 Symbolic checks with sympy for the barrier functions' partial derivatives and identities (6)-(8),
 (10)-(11); finite-difference checks of every derivative the code uses; the closed-loop identities

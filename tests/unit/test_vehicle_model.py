@@ -11,7 +11,7 @@ from vehicle.params import ConfigError, load_vehicle, perturb, vehicle_from_dict
 
 S = 1 / math.sqrt(2)
 RH, RV = 0.356, 0.252
-TABLE = np.array([            # ODIN-reference.md
+TABLE = np.array([            # docs/vehicle.md, thruster geometry
     [S, -S, -S, S, 0, 0, 0, 0],
     [S, S, -S, -S, 0, 0, 0, 0],
     [0, 0, 0, 0, -1, -1, -1, -1],
