@@ -26,14 +26,14 @@ from __future__ import annotations
 
 import gc
 import json
-import os
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
 import numpy as np
+
+from runtime.procs import ChildProcess, child_env
 
 TARGETS = {"tick_us_p99": 150.0, "latency_us_p99": 1000.0, "lockstep_rtf": 50.0, "rss_mb": 80.0}
 
@@ -146,18 +146,15 @@ def bench_can(transfers: int = 2000, rate_hz: float = 100.0, status_rate_hz: flo
         encode_raw_command_frames(u, 10, 8, 0, range(8))
         e_fast.append((t1 - t0) * 1e6)
         e_ref.append((pc() - t1) * 1e6)
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parent.parent)
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     budget = transfers / rate_hz + 30.0
-    child = subprocess.Popen([sys.executable, "-m", "sitl.bench", "--can-sink", str(transfers), str(budget),
-                              str(status_rate_hz)], stdout=subprocess.PIPE, stdin=subprocess.DEVNULL, env=env,
-                             text=True, start_new_session=True)
+    child = ChildProcess([sys.executable, "-m", "sitl.bench", "--can-sink", str(transfers), str(budget),
+                          str(status_rate_hz)], env=child_env(Path(__file__).resolve().parent.parent))
     out = None
     try:
-        line = child.stdout.readline()
-        if not line.startswith("READY "):
-            raise RuntimeError(f"CAN sink did not start: {line!r}")
+        rest = child.wait_out("READY ", 30.0)
+        if rest is None:
+            raise RuntimeError("CAN sink did not start: " + " | ".join(child.err[-5:]))
+        line = "READY " + rest
         port = int(line.split()[1])
         out = make_output({"interface": "slcan", "channel": f"socket://127.0.0.1:{port}",
                                      "bitrate": 1000000, "sleep_after_open": 0.0}, 8)
@@ -184,22 +181,15 @@ def bench_can(transfers: int = 2000, rate_hz: float = 100.0, status_rate_hz: flo
             out.send_commands(u)
             t_send.append((pc() - t0) * 1e6)
             service()
-        done = None
-        for _ in range(100000):
-            line = child.stdout.readline()
-            if not line or line.startswith("DONE "):
-                done = line
-                break
-        if not done:
+        done = child.wait_out("DONE ", budget)
+        if done is None:
             raise RuntimeError("CAN sink gave no result")
-        res = json.loads(done[5:])
+        res = json.loads(done)
         status_rx = out.status_rx
     finally:
         if out is not None:
             out.close()
-        if child.poll() is None:
-            child.kill()
-        child.wait(10)
+        child.kill()
     n = min(len(t_enc), len(res["t_frame"]), len(res["t_decoded"]))
     lat = (np.array(res["t_frame"][:n]) - np.array(t_enc[:n])) * 1e6
     dec = (np.array(res["t_decoded"][:n]) - np.array(t_enc[:n])) * 1e6

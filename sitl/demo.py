@@ -24,12 +24,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import os
-import queue
-import signal
 import subprocess
 import sys
-import threading
 import time
 import tomllib
 from importlib import resources
@@ -38,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from runtime.events import parse_kv_line
+from runtime.procs import ChildProcess, child_env
 from tracking.record import columns, load_log
 from vehicle.params import ConfigError
 
@@ -79,75 +76,6 @@ def toml_dumps(d: dict, _prefix: str = "") -> str:
         name = f"{_prefix}{k}"
         out += f"\n[{name}]\n" + toml_dumps(v, name + ".")
     return out
-
-
-# ---- processes -------------------------------------------------------------------------------------------
-
-class _Proc:
-    """A child process with its stdout lines collected by a thread (bounded)."""
-
-    def __init__(self, argv, stderr_path: Path, env=None):
-        self.argv = argv
-        self._err = open(stderr_path, "wb")
-        self.p = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=self._err, stdin=subprocess.DEVNULL,
-                                  env=env, start_new_session=True)
-        self.lines: queue.Queue = queue.Queue(maxsize=10000)
-        self._t = threading.Thread(target=self._pump, daemon=True)
-        self._t.start()
-
-    def _pump(self):
-        for raw in self.p.stdout:
-            try:
-                self.lines.put_nowait(raw.decode(errors="replace").rstrip("\n"))
-            except queue.Full:
-                pass
-
-    def wait_line(self, prefix: str, timeout: float) -> str | None:
-        end = time.monotonic() + timeout
-        while True:
-            rem = end - time.monotonic()
-            if rem <= 0:
-                return None
-            try:
-                line = self.lines.get(timeout=min(rem, 0.2))
-            except queue.Empty:
-                if self.p.poll() is not None and self.lines.empty():
-                    return None
-                continue
-            if line.startswith(prefix):
-                return line[len(prefix):]
-
-    def terminate(self, timeout: float = 10.0) -> int:
-        if self.p.poll() is None:
-            try:
-                self.p.send_signal(signal.SIGTERM)
-            except ProcessLookupError:
-                pass
-            try:
-                self.p.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.p.kill()
-                self.p.wait(5)
-        self._err.close()
-        return self.p.returncode
-
-    def kill(self):
-        if self.p.poll() is None:
-            self.p.kill()
-            try:
-                self.p.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
-        if not self._err.closed:
-            self._err.close()
-
-
-def _child_env() -> dict:
-    env = dict(os.environ)
-    root = str(Path(__file__).resolve().parent.parent)
-    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
-    env.setdefault("PYTHONUNBUFFERED", "1")
-    return env
 
 
 def scenario_vehicle_file(name_or_path: str) -> str:
@@ -278,7 +206,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     for p in (truth_path, dlog_path, cap_path):
         if p.exists():
             p.unlink()
-    env = _child_env()
+    env = child_env(Path(__file__).resolve().parent.parent)
     py = sys.executable
     wall0 = time.perf_counter()
     sitl_argv = [py, "-m", "sitl.cli", "serve", "--scenario", scenario, "--seed", str(sc.seed),
@@ -289,10 +217,10 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         sitl_argv.append("--no-sensor-errors")
     if use_can:
         sitl_argv += ["--commands", "can", "--can-capture", str(cap_path)]
-    sitl = _Proc(sitl_argv, out / "sitl.log", env)
+    sitl = ChildProcess(sitl_argv, env=env, stderr_path=out / "sitl.log")
     rtd = None
     try:
-        ready = sitl.wait_line("READY ", 30.0)
+        ready = sitl.wait_out("READY ", 30.0)
         if ready is None:
             raise RuntimeError(f"rt-sitl serve did not start (see {out / 'sitl.log'})")
         ready_info = json.loads(ready)
@@ -301,17 +229,18 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         cfg = daemon_config_for(sc, scenario, controller, port, gport, dlog_path, realtime, output,
                                 ready_info.get("can_url", ""))
         (out / "rtd.toml").write_text("# written by rt-sitl demo\n" + toml_dumps(cfg))
-        rtd = _Proc([py, "-m", "daemon.main", "--config", str(out / "rtd.toml")], out / "rtd.log", env)
+        rtd = ChildProcess([py, "-m", "daemon.main", "--config", str(out / "rtd.toml")], env=env,
+                           stderr_path=out / "rtd.log")
         if on_ready is not None:
             on_ready({"sitl_port": port, "gcs_url": f"udpout:127.0.0.1:{gport}", "rtd_pid": rtd.p.pid,
                       "sitl_pid": sitl.p.pid, "can_url": ready_info.get("can_url")})
         budget = 60.0 + (sc.duration_s * 1.5 if realtime else sc.duration_s)   # lockstep rtf >= 1 assumed
-        end = sitl.wait_line("END ", budget)
+        end = sitl.wait_out("END ", budget)
         if end is None:
             raise RuntimeError(f"rt-sitl serve did not finish in {budget:.0f} s (see {out / 'sitl.log'}, "
                                f"{out / 'rtd.log'})")
         rtd_rc = rtd.terminate(15.0)        # at once: the odometry has stopped
-        done = sitl.wait_line("DONE ", 60.0)
+        done = sitl.wait_out("DONE ", 60.0)
         if done is None:
             raise RuntimeError(f"rt-sitl serve did not write its record (see {out / 'sitl.log'})")
         sitl_stats = json.loads(done)

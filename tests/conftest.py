@@ -5,7 +5,8 @@ from procs import Proc
 
 @pytest.fixture
 def procs():
-    """start(argv) -> Proc; every process started is killed on teardown."""
+    """start(argv) -> Proc (a `runtime.procs.ChildProcess`); every process started is killed (as a
+    process group) on teardown."""
     started: list[Proc] = []
 
     def start(argv):
