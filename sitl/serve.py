@@ -7,7 +7,8 @@
 
 Sends HEARTBEAT (1 Hz wall) and ODOMETRY (#331) at the odometry rate (default: the scenario's control
 rate, 100 Hz): frame_id LOCAL_NED (or LOCAL_FRD with --frame frd), child_frame_id BODY_FRD, the body-to-NED
-quaternion, body velocities and rates, covariances unknown (NaN), time_usec = simulated time.
+quaternion, body velocities and rates, covariances unknown (NaN), time_usec = simulated time on the
+integer-microsecond grid round(k * 1e6 / rate) (per step, never accumulated: no drift at e.g. 300 Hz).
 Receives HIL_ACTUATOR_CONTROLS (#93): controls[0:n] = normalised thruster commands, time_usec = the
 ODOMETRY time_usec they answer.
 
@@ -42,30 +43,36 @@ from pathlib import Path
 import numpy as np
 
 from runtime.events import event
-from runtime.scheduler import DeadlineScheduler
 from wire.mavlink import M, MAV_COMP_ID_VIO, Link, LinkError, heartbeat, odometry, wait_readable
 from vehicle.kinematics import euler_to_quaternion
 from vehicle.params import ConfigError
 
+from sitl.pacing import MODES, StepStatus, make_pacing
+from sitl.sources import CanCommands, MavlinkCommands
+
 log = logging.getLogger("sitl.serve")
 
-ST_OK, ST_MISSING, ST_DROPPED, ST_HELD = 0, 1, 2, 3
+ST_OK, ST_MISSING, ST_DROPPED, ST_HELD = (StepStatus.OK, StepStatus.MISSING, StepStatus.DROPPED,
+                                          StepStatus.HELD)
 
 
 class SitlServer:
+    """One step loop (`run`) for every pacing policy (`sitl.pacing`) and command source (`sitl.sources`):
+    send ODOMETRY -> wait for / collect the answer as the pacing says -> apply it or hold -> advance the
+    plant -> record -> statistics."""
+
     def __init__(self, sc, link: Link, mode: str = "lockstep", rate_hz: float | None = None,
                  timeout_s: float = 0.5, connect_timeout_s: float = 30.0, sensor_errors: bool = True,
                  frame: str = "ned", clock=time.perf_counter, can=None):
-        if mode not in ("lockstep", "realtime"):
+        if mode not in MODES:
             raise ConfigError(f"mode: expected lockstep or realtime, got {mode!r}")
         self.sc = sc
         self.link = link
         self.mode = mode
         self.rate = float(rate_hz or sc.control_rate_hz)
-        if not self.rate > 0:
+        if not (self.rate > 0 and math.isfinite(self.rate)):
             raise ConfigError("rate: must be > 0")
         self.dt = 1.0 / self.rate
-        self.dt_us = int(round(self.dt * 1e6))
         self.timeout_s = float(timeout_s)
         self.connect_timeout_s = float(connect_timeout_s)
         self.frame_id = M.MAV_FRAME_LOCAL_NED if frame == "ned" else M.MAV_FRAME_LOCAL_FRD
@@ -91,21 +98,45 @@ class SitlServer:
         self.k = 0
         self.cmd = np.zeros(self.n_thr)
         self.cmd_armed = False
-        self.late = 0
         self.missing = 0
         self.dropped = 0
-        self.bad_commands = 0
-        self.commands_rx = 0
+        self.pacing = make_pacing(mode, self.dt, self.timeout_s)
         self.can = can                               # CanCommandPort: commands over CAN (None: MAVLink)
+        self.source = CanCommands(can) if can is not None else \
+            MavlinkCommands(self.n_thr, link, self._read_link, self.pacing.keeps_newest, clock)
         self.mavlink_commands_ignored = 0
         self.statustexts: list[str] = []
         self._stop = False
         self._next_hb = 0.0
         self.wall_s = 0.0
-        self.overruns = 0
 
     def stop(self, *_):
         self._stop = True
+
+    def _stopped(self) -> bool:
+        return self._stop
+
+    # counters kept by the command source
+    @property
+    def late(self) -> int:
+        return self.source.late
+
+    @property
+    def commands_rx(self) -> int:
+        return self.source.commands_rx
+
+    @property
+    def bad_commands(self) -> int:
+        return self.source.bad_commands
+
+    @property
+    def overruns(self) -> int:
+        return self.pacing.overruns
+
+    def t_usec(self, k: int) -> int:
+        """time_usec of step k on the integer-microsecond grid: round(k * 1e6 / rate), per step, never
+        accumulated (a period that is no whole number of microseconds, e.g. 300 Hz, does not drift)."""
+        return int(round(k * 1e6 / self.rate))
 
     # ---- messages -----------------------------------------------------------------------------------
     def _heartbeat_if_due(self, now: float):
@@ -113,42 +144,26 @@ class SitlServer:
             self.link.send(heartbeat(M.MAV_TYPE_SUBMARINE, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE))
             self._next_hb = now + 1.0
 
-    def _decode_command(self, m):
-        c = np.asarray(m.controls[: self.n_thr], dtype=float)
-        if not np.all(np.isfinite(c)):
-            self.bad_commands += 1
-            c = np.where(np.isfinite(c), c, 0.0)
-        if np.any(np.abs(c) > 1.0):
-            self.bad_commands += 1
-            c = np.clip(c, -1.0, 1.0)
-        return c, bool(m.mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
-
-    def _read(self, t_us: int | None, count: bool = True):
-        """Read pending messages. lockstep: the command answering t_us (others count `late`);
-        realtime: the newest command. None if there is none."""
-        answer = None
+    def _read_link(self, count: bool = True) -> list:
+        """Read pending MAVLink messages (non-blocking): STATUSTEXT logged; the HIL_ACTUATOR_CONTROLS
+        returned when the command source takes them (counted `mavlink_commands_ignored` when it does not,
+        not looked at with count=False)."""
+        cmds = []
         for m in self.link.read():
             mid = m.get_msgId()
             if mid == M.MAVLINK_MSG_ID_HIL_ACTUATOR_CONTROLS:
                 if not count:
                     continue
-                if self.can is not None:         # commands come over CAN
+                if not self.source.takes_mavlink:
                     self.mavlink_commands_ignored += 1
                     continue
-                self.commands_rx += 1
-                if self.mode == "lockstep":
-                    if t_us is not None and m.time_usec == t_us:
-                        answer = m
-                    else:
-                        self.late += 1
-                else:
-                    answer = m if (answer is None or m.time_usec >= answer.time_usec) else answer
+                cmds.append(m)
             elif mid == M.MAVLINK_MSG_ID_STATUSTEXT:
                 txt = m.text.decode(errors="replace") if isinstance(m.text, (bytes, bytearray)) else str(m.text)
                 if len(self.statustexts) < 1000:
                     self.statustexts.append(txt)
                 event(log, "statustext", severity=m.severity, text=txt)
-        return answer
+        return cmds
 
     def _odometry_bytes(self, t_us: int, eta, nu):
         if np.any(self.noise):
@@ -172,26 +187,20 @@ class SitlServer:
                 next_hb = now + 0.1
             if wait_readable([self.link], min(0.05, t_end - now)):
                 before = self.link.rx_msgs
-                self._read(None, count=False)
+                self._read_link(count=False)
                 if self.link.rx_msgs > before:
                     # CAN: the daemon opens its bus before it sends its first frame; give the adapter
                     # emulation the rest of the connect budget to see the channel opened
-                    return self.can is None or self.can.wait_open(max(0.0, t_end - self.clock()))
+                    return self.source.wait_ready(max(0.0, t_end - self.clock()))
         return False
 
     def run(self) -> dict:
         if not self.wait_for_peer():
             raise TimeoutError(f"no MAVLink peer within {self.connect_timeout_s:g} s")
         event(log, "sitl_start", mode=self.mode, rate_hz=self.rate, steps=self.steps, url=self.link.url,
-              commands="can" if self.can is not None else "mavlink", **(self.can.info() if self.can else {}))
+              commands=self.source.name, **self.source.info())
         wall0 = self.clock()
-        if self.can is not None:
-            self.can.drain()                       # anything sent before the first step
-            self._run_lockstep_can() if self.mode == "lockstep" else self._run_realtime_can()
-        elif self.mode == "lockstep":
-            self._run_lockstep()
-        else:
-            self._run_realtime()
+        self._run_steps()
         self.wall_s = self.clock() - wall0
         st = self.stats()
         event(log, "sitl_done", **{k: v for k, v in st.items() if not isinstance(v, (dict, list))})
@@ -207,7 +216,7 @@ class SitlServer:
     def _begin_step(self, k: int):
         """Record the true state of step k and send its ODOMETRY (unless dropped). Returns (t_us, t_sent)."""
         p = self.plant
-        t_us = k * self.dt_us
+        t_us = self.t_usec(k)
         eta, nu = p.eta, p.nu
         drop = self.p_drop > 0 and self.rng.random() < self.p_drop
         if drop:
@@ -220,147 +229,34 @@ class SitlServer:
         self._record(k, t_us * 1e-6, eta, nu, ST_OK)     # while the daemon computes
         return t_us, t_sent
 
-    def _apply(self, k: int, m, t_sent):
-        if m is not None:
-            self.cmd, self.cmd_armed = self._decode_command(m)
-            if t_sent is not None and m.time_usec == k * self.dt_us:
-                self.rec_latency_us[k] = (self.clock() - t_sent) * 1e6
-        self.rec_u[k] = self.cmd
-        self.rec_armed[k] = self.cmd_armed
-        self.plant.advance(self.cmd, self.dt)
-
-    def _run_lockstep(self):
-        clock = self.clock
+    def _run_steps(self):
+        """The step loop: the pacing policy says how long to wait, the command source what arrived."""
+        clock, src, pace = self.clock, self.source, self.pacing
+        src.start()
+        pace.start(clock())
         for k in range(self.steps):
             if self._stop:
                 break
+            src.collect(pace.collect_deadline(), self._stopped)
             t_us, t_sent = self._begin_step(k)
-            answer = None
-            if t_sent is not None:
-                deadline = t_sent + self.timeout_s
-                while not self._stop:
-                    answer = self._read(t_us)
-                    if answer is not None:
-                        break
-                    rem = deadline - clock()
-                    if rem <= 0:
-                        break
-                    wait_readable([self.link], rem)
-                if answer is None:
-                    self.missing += 1
-                    self.rec_status[k] = ST_MISSING
-            self._apply(k, answer, t_sent)
-            self.k = k + 1
-            self._heartbeat_if_due(clock())
-
-    def _run_realtime(self):
-        clock = self.clock
-        sched = DeadlineScheduler(self.dt, clock())
-        wait_max = min(self.timeout_s, 0.8 * self.dt)   # leave the rest of the period for the plant step
-        for k in range(self.steps):
-            if self._stop:
-                break
-            while not self._stop:                       # until this step's deadline
-                rem = sched.deadline - clock()
-                if rem <= 0:
-                    break
-                if wait_readable([self.link], rem):
-                    self._absorb(self._read(None))
-            t_us, t_sent = self._begin_step(k)
-            answer = None
-            if t_sent is not None:
-                end = t_sent + wait_max
-                while not self._stop:
-                    m = self._read(t_us)
-                    if m is not None and m.time_usec == t_us:
-                        answer = m
-                        break
-                    self._absorb(m)
-                    rem = end - clock()
-                    if rem <= 0:
-                        break
-                    wait_readable([self.link], rem)
-            if answer is None:
-                self.missing += 1
-                if self.rec_status[k] == ST_OK:
-                    self.rec_status[k] = ST_HELD
-            self._apply(k, answer, t_sent)
-            self.k = k + 1
-            self._heartbeat_if_due(clock())
-            sched.advance(clock())
-        self.overruns = sched.overruns
-
-    # ---- commands over CAN --------------------------------------------------------------------------------
-    def _apply_can(self, k: int, answered: bool, t_sent):
-        can = self.can
-        self.cmd = can.commands()
-        self.cmd_armed = bool(np.any(self.cmd != 0.0))   # RawCommand has no arm flag: non-neutral = live
-        if answered and t_sent is not None and can.t_cmd is not None:
-            self.rec_latency_us[k] = (can.t_cmd - t_sent) * 1e6
-        self.rec_u[k] = self.cmd
-        self.rec_armed[k] = self.cmd_armed
-        self.plant.advance(self.cmd, self.dt)
-        can.publish_status(self.plant.thrust)
-
-    def _run_lockstep_can(self):
-        clock, can = self.clock, self.can
-        seq_done = can.seq                            # transfers accounted for so far
-        for k in range(self.steps):
-            if self._stop:
-                break
-            can.drain()                               # decode first what arrived before this ODOMETRY
-            seq0 = can.seq
-            # transfers that arrived after the previous step's answer (extra ones, or the answer to a step
-            # that had already timed out) answer no ODOMETRY of this step: late, and never applied
-            self.late += seq0 - seq_done
-            t_us, t_sent = self._begin_step(k)
-            answered = False
-            if t_sent is not None:
-                answered = can.wait_answer(seq0, self.timeout_s)
-                if not answered:
-                    self.missing += 1
-                    self.rec_status[k] = ST_MISSING
-                else:
-                    self.commands_rx += 1
-                    if can.seq > seq0 + 1:            # more than one transfer for one ODOMETRY
-                        self.late += can.seq - seq0 - 1
-            seq_done = can.seq
-            self._read(None)                          # STATUSTEXT etc. (non-blocking)
-            self._apply_can(k, answered, t_sent)
-            self.k = k + 1
-            self._heartbeat_if_due(clock())
-
-    def _run_realtime_can(self):
-        clock, can = self.clock, self.can
-        sched = DeadlineScheduler(self.dt, clock())
-        wait_max = min(self.timeout_s, 0.8 * self.dt)
-        for k in range(self.steps):
-            if self._stop:
-                break
-            self.late += can.wait_until(sched.deadline)   # answers after the previous step's wait: late
-            seq0 = can.seq
-            t_us, t_sent = self._begin_step(k)
-            answered = False
-            if t_sent is not None:
-                answered = can.wait_answer(seq0, wait_max)
-                if answered:
-                    self.commands_rx += 1
+            sent = t_sent is not None
+            answered = sent and src.answer(t_us, t_sent, pace.answer_wait_s, self._stopped)
             if not answered:
-                self.missing += 1
-                if self.rec_status[k] == ST_OK:
-                    self.rec_status[k] = ST_HELD
-            self._read(None)
-            self._apply_can(k, answered, t_sent)
+                counts, status = pace.no_answer(sent, StepStatus(self.rec_status[k]))
+                self.missing += counts
+                self.rec_status[k] = status
+            if not src.takes_mavlink:
+                self._read_link()                     # STATUSTEXT etc. (non-blocking)
+            self.cmd, self.cmd_armed = src.command()
+            if answered and src.answered_at is not None:
+                self.rec_latency_us[k] = (src.answered_at - t_sent) * 1e6
+            self.rec_u[k] = self.cmd
+            self.rec_armed[k] = self.cmd_armed
+            self.plant.advance(self.cmd, self.dt)
+            src.after_advance(self.plant.thrust)
             self.k = k + 1
             self._heartbeat_if_due(clock())
-            sched.advance(clock())
-        self.overruns = sched.overruns
-
-    def _absorb(self, m):
-        """realtime: a command that is not the answer to the current step: late, but it is the newest."""
-        if m is not None:
-            self.late += 1
-            self.cmd, self.cmd_armed = self._decode_command(m)
+            pace.end_step(clock())
 
     # ---- results ------------------------------------------------------------------------------------
     def stats(self) -> dict:
@@ -376,16 +272,16 @@ class SitlServer:
             "latency_us_p99": round(float(np.percentile(lat, 99)), 1) if lat.size else math.nan,
             "latency_us_max": round(float(np.max(lat)), 1) if lat.size else math.nan,
             "rx_errors": dict(self.link.rx_errors),
-            "commands": "can" if self.can is not None else "mavlink",
+            "commands": self.source.name,
             "mavlink_commands_ignored": self.mavlink_commands_ignored,
-            "can": self.can.stats() if self.can is not None else {},
+            "can": self.source.stats(),
             "statustexts": self.statustexts[-20:],
         }
 
     def save(self, path: Path, extra: dict | None = None):
         k = self.k
         meta = {"scenario": self.sc.name, "seed": self.sc.seed, "dt": self.dt, "mode": self.mode,
-                "status_codes": {"ok": ST_OK, "missing": ST_MISSING, "dropped": ST_DROPPED, "held": ST_HELD}}
+                "status_codes": {st.name.lower(): int(st) for st in StepStatus}}
         meta.update(extra or {})
         path.parent.mkdir(parents=True, exist_ok=True)
         np.savez_compressed(path, t=self.rec_t[:k], eta=self.rec_eta[:k], nu=self.rec_nu[:k],
