@@ -37,3 +37,12 @@ def summarize(log: dict, dt: float) -> dict:
         "reference_jumps": int(np.sum(log["ref_jump"])),
         "nonfinite_ticks": int(np.sum(log["nonfinite"])),
     }
+
+
+def boundary_side_times(log: dict, dt: float) -> dict:
+    """The two sides of dbcd_outside_s: time at or above the outer boundary sqrt(eps_1a(t)) and time at
+    or below the inner one sqrt(eps_1b). Laws A and B have no inner boundary (their regions are a ball
+    and a box), so for them the second is not a violation of their own objective."""
+    d, r_in, r_out = log["dist"], log["r_inner"], log["r_outer"]
+    return {"dbcd_above_outer_s": float(np.count_nonzero(d >= r_out) * dt),
+            "dbcd_below_inner_s": float(np.count_nonzero(d <= r_in) * dt)}

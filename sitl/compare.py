@@ -22,13 +22,14 @@ from pathlib import Path
 
 import numpy as np
 
+from analysis.summary import boundary_side_times
 from tracking.laws import CONTROLLERS
 
 log = logging.getLogger("sitl.compare")
 
 # the metrics of the table (from analysis.summary), each reported as <metric>_mean and <metric>_max
 METRICS = ("dbcd_outside_s", "yaw_outside_s", "steady_dbcd_max_m", "thrust_rms_n", "thrust_tv_n_per_s")
-# further columns kept in comparison.json (the first two computed here from the log, see _extra_metrics)
+# further columns kept in comparison.json (the first two: analysis.summary.boundary_side_times)
 EXTRA_METRICS = ("dbcd_above_outer_s", "dbcd_below_inner_s", "dbcd_max_excess_m", "yaw_max_excess_rad",
                  "steady_dbcd_mean_m", "steady_yaw_max_rad", "saturated_fraction", "nonfinite_ticks")
 
@@ -40,15 +41,6 @@ def _load(scenario):
     return scenario if isinstance(scenario, Scenario) else load_scenario(str(scenario))
 
 
-def _extra_metrics(rec, dt: float) -> dict:
-    """The two sides of dbcd_outside_s: time at or above the outer boundary sqrt(eps_1a(t)) and time at
-    or below the inner one sqrt(eps_1b). Laws A and B have no inner boundary (their regions are a ball
-    and a box), so for them the second is not a violation of their own objective."""
-    d, r_in, r_out = rec.col("dist"), rec.col("r_inner"), rec.col("r_outer")
-    return {"dbcd_above_outer_s": float(np.count_nonzero(d >= r_out) * dt),
-            "dbcd_below_inner_s": float(np.count_nonzero(d <= r_in) * dt)}
-
-
 def _run_one(task):
     """One closed-loop run in a worker: (scenario, controller, seed, duration, run_dir) -> metrics."""
     from sitl.run import run_closed_loop, write_run
@@ -56,7 +48,7 @@ def _run_one(task):
     scenario, controller, seed, duration, run_dir = task
     sc = _load(scenario).with_overrides(seed=seed, duration_s=duration)
     rec, summary = run_closed_loop(sc, controller, progress=False)
-    summary.update(_extra_metrics(rec, sc.dt))
+    summary.update(boundary_side_times({c: rec.col(c) for c in ("dist", "r_inner", "r_outer")}, sc.dt))
     write_run(Path(run_dir), rec, summary)
     return controller, seed, summary
 
