@@ -10,11 +10,12 @@ Every output has the same small interface, called from the control thread once p
 The MAVLink output sends HIL_ACTUATOR_CONTROLS on the vehicle link. The CAN output sends DroneCAN
 RawCommand: `make_can_output(table, n_thrusters)` calls ``wire.dronecan.make_output(table, n_thrusters)``
 (the raw ``[can]`` table of the config; it validates it and raises ConfigError naming ``can.<key>``) and
-adapts the returned `DroneCanOutput` (`send_commands(u)`, `tick()`, `poll()`, `status_report()`,
-`close()`); `CanOutput` adds link-change reporting, ESC status for telemetry and timing.
+adapts the returned `DroneCanOutput` (`send_commands(u)`, `tick()`, `poll()`, `status_report()` -> a list of
+`EscStatus`, `close()`); `CanOutput` adds link-change reporting, ESC status for telemetry and timing.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -22,6 +23,7 @@ import numpy as np
 
 from vehicle.params import ConfigError
 
+from wire.dronecan.esc import EscState, EscStatus
 from wire.mavlink import Link, actuator_controls
 
 
@@ -128,9 +130,9 @@ class CanOutput:
         self._reported_link = ok
         return ok, ("" if ok else self.link_reason)
 
-    def esc_report(self) -> list:
-        """The device's status_report with errors held for error_hold_s (`error_held`); updates
-        `esc_fault_mask` (bit i: thruster i not ok)."""
+    def esc_report(self) -> list[EscStatus]:
+        """The device's status_report with errors held for error_hold_s (`EscStatus.error_held`, and an OK state
+        shown as ERROR while held); updates `esc_fault_mask` (bit i: thruster i not OK)."""
         now = self._clock()
         try:
             rep = self.dev.status_report(now, self.status_timeout_s)
@@ -138,20 +140,21 @@ class CanOutput:
             self.service_errors += 1
             return []
         mask = 0
+        out = []
         for r in rep:
-            i = int(r["thruster"])
+            i = int(r.thruster)
             if i >= len(self._err_until):
                 self._err_until.extend([-math.inf] * (i + 1 - len(self._err_until)))
-            if r["flag"] == "error":
+            if r.state is EscState.ERROR:
                 self._err_until[i] = now + self.error_hold_s
             held = now < self._err_until[i]
-            r["error_held"] = held
-            if r["flag"] == "ok" and held:
-                r["flag"] = "error"
-            if r["flag"] != "ok":
+            state = EscState.ERROR if (r.state is EscState.OK and held) else r.state
+            r = dataclasses.replace(r, state=state, error_held=held)
+            if r.state is not EscState.OK:
                 mask |= 1 << i
+            out.append(r)
         self.esc_fault_mask = mask
-        return rep
+        return out
 
     @property
     def status_rx(self) -> int:
@@ -210,14 +213,3 @@ def build_outputs(kind: str, vehicle_link: Link, lockstep: bool, can_table: dict
         outs.append(make_can_output(can_table, n_thrusters))
     return outs
 
-
-def sanitize(commands, n: int) -> np.ndarray:
-    """Finite, clipped to [-1, 1]; anything else becomes neutral."""
-    c = np.asarray(commands, dtype=float)
-    if c.shape != (n,) or not np.all(np.isfinite(c)):
-        return np.zeros(n)
-    return np.clip(c, -1.0, 1.0)
-
-
-def is_neutral(commands) -> bool:
-    return all(v == 0.0 and not math.isnan(v) for v in commands)

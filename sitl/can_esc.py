@@ -32,9 +32,9 @@ from wire.dronecan import (
     RAW_COMMAND_DTID,
     ReceiverCounters,
     TransferReceiver,
-    _check_esc_indices,
-    _check_ids,
-    _dronecan,
+    check_esc_indices,
+    check_node_id,
+    dronecan_module,
     encode_message_frames,
 )
 
@@ -92,7 +92,7 @@ class EmulatedEscs(ReceiverCounters):
         self.n = int(n)
         if esc_indices is None:
             esc_indices = range(self.n)
-        self.esc_indices = _check_esc_indices(esc_indices)
+        self.esc_indices = check_esc_indices(esc_indices)
         if len(self.esc_indices) != self.n:
             raise ValueError("len(esc_indices) != n")
         if isinstance(node_id, (int, np.integer)):
@@ -102,7 +102,7 @@ class EmulatedEscs(ReceiverCounters):
             if len(self.node_ids) != self.n:
                 raise ValueError("need one node id per ESC")
         for nid in self.node_ids:
-            _check_ids(nid, priority)
+            check_node_id(nid, priority)
         self.priority = int(priority)
         self.accept_from = None if accept_from is None else frozenset(int(x) for x in accept_from)
         self.status_rate_hz = float(status_rate_hz)
@@ -116,7 +116,7 @@ class EmulatedEscs(ReceiverCounters):
         self.temp_rise_k_per_a = float(temp_rise_k_per_a)
         self.temp_tau_s = float(temp_tau_s)
 
-        self._dc = _dronecan()
+        self._dc = dronecan_module()
         self._rx = TransferReceiver(wanted_dtids=(RAW_COMMAND_DTID, NODE_STATUS_DTID))
         self._u = np.zeros(self.n)
         self._t_cmd: Optional[float] = None

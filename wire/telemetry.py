@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from .dronecan.esc import EscState
 from .mavlink_esc import ESC_CONNECTION_TYPE_CAN, ESC_FAILURE_GENERIC, ESC_FAILURE_NONE, INT16_MAX
 from .mavlink import M
 
@@ -150,8 +151,8 @@ def build(values: list, time_usec: int, time_boot_ms: int, commands, named_value
 
 
 def esc_messages(report: list, time_usec: int, counter: int) -> list:
-    """ESC_STATUS + ESC_INFO per group of 4 ESCs from a CAN output's `esc_report()` (one dict per thruster:
-    flag ok/stale/missing/error, rpm, voltage, current, temperature [K], error_count, error_held).
+    """ESC_STATUS + ESC_INFO per group of 4 ESCs from a CAN output's `esc_report()` (one
+    `wire.dronecan.EscStatus` per thruster: state, rpm, voltage, current, temperature [K], error_count, error_held).
 
     ESC_STATUS: rpm, voltage [V], current [A] as last reported (0 for an ESC never heard from).
     ESC_INFO: ``count`` = number of ESCs, ``connection_type`` CAN, ``info`` = online bits of all ESCs
@@ -161,7 +162,7 @@ def esc_messages(report: list, time_usec: int, counter: int) -> list:
     n = len(report)
     online = 0
     for i, r in enumerate(report):
-        if r["flag"] in ("ok", "error") and i < 8:
+        if r.state.online and i < 8:
             online |= 1 << i
     esc_status = M.mavlink_map[291]
     esc_info = M.mavlink_map[290]
@@ -169,15 +170,15 @@ def esc_messages(report: list, time_usec: int, counter: int) -> list:
     for base in range(0, n, 4):
         group = report[base:base + 4]
         pad = 4 - len(group)
-        rpm = [int(r["rpm"] or 0) for r in group] + [0] * pad
-        volt = [float(r["voltage"] or 0.0) for r in group] + [0.0] * pad
-        cur = [float(r["current"] or 0.0) for r in group] + [0.0] * pad
-        flags = [ESC_FAILURE_GENERIC if (r["flag"] == "error" or r.get("error_held")) else ESC_FAILURE_NONE
+        rpm = [int(r.rpm or 0) for r in group] + [0] * pad
+        volt = [float(r.voltage or 0.0) for r in group] + [0.0] * pad
+        cur = [float(r.current or 0.0) for r in group] + [0.0] * pad
+        flags = [ESC_FAILURE_GENERIC if (r.state is EscState.ERROR or r.error_held) else ESC_FAILURE_NONE
                  for r in group] + [0] * pad
-        errs = [int(r["error_count"] or 0) & 0xFFFFFFFF for r in group] + [0] * pad
+        errs = [int(r.error_count or 0) & 0xFFFFFFFF for r in group] + [0] * pad
         temp = []
         for r in group:
-            t = r["temperature"]
+            t = r.temperature
             temp.append(INT16_MAX if t is None or not math.isfinite(t)
                         else max(-32768, min(32766, int(round((t - 273.15) * 100.0)))))
         temp += [INT16_MAX] * pad

@@ -514,14 +514,14 @@ def test_status_back_to_daemon(link):
         server.send(m)
     assert wait_until(lambda: out.status_rx >= 5, 3.0, step=lambda: out.poll(now_s=t))
     rep = out.status_report(now_s=t + 0.1, timeout_s=0.5)
-    assert [r["flag"] for r in rep] == ["ok"] * 5 + ["missing"]
-    assert [r["rpm"] for r in rep[:5]] == [3000, -3000, 1500, -1500, 0]
-    assert all(abs(r["voltage"] - 48.0) < 0.1 for r in rep[:5])
-    assert all(r["source_node_id"] == 60 for r in rep[:5])
-    assert rep[0]["current"] > rep[2]["current"] > rep[4]["current"]
-    assert rep[5]["rpm"] is None
+    assert [r.state.value for r in rep] == ["ok"] * 5 + ["missing"]
+    assert [r.rpm for r in rep[:5]] == [3000, -3000, 1500, -1500, 0]
+    assert all(abs(r.voltage - 48.0) < 0.1 for r in rep[:5])
+    assert all(r.source_node_id == 60 for r in rep[:5])
+    assert rep[0].current > rep[2].current > rep[4].current
+    assert rep[5].rpm is None
     # nothing new for longer than the timeout: stale
-    assert [r["flag"] for r in out.status_report(now_s=t + 1.0, timeout_s=0.5)][:5] == ["stale"] * 5
+    assert [r.state.value for r in out.status_report(now_s=t + 1.0, timeout_s=0.5)][:5] == ["stale"] * 5
     # error_count rising on ESC 2 -> "error" once, then "ok"
     escs.inject_error(2, 3)
     t = 12.0
@@ -530,9 +530,9 @@ def test_status_back_to_daemon(link):
         server.send(m)
     assert wait_until(lambda: out.status_rx >= n0 + 5, 3.0, step=lambda: out.poll(now_s=t))
     rep = out.status_report(now_s=t, timeout_s=0.5)
-    assert [r["flag"] for r in rep] == ["ok", "ok", "error", "ok", "ok", "missing"]
-    assert rep[2]["error_count"] == 3 and rep[2]["error_count_delta"] == 3
-    assert out.status_report(now_s=t, timeout_s=0.5)[2]["flag"] == "ok"
+    assert [r.state.value for r in rep] == ["ok", "ok", "error", "ok", "ok", "missing"]
+    assert rep[2].error_count == 3 and rep[2].error_count_delta == 3
+    assert out.status_report(now_s=t, timeout_s=0.5)[2].state.value == "ok"
 
 
 def test_daemon_ignores_garbage_and_other_types(link):
@@ -569,7 +569,7 @@ def test_daemon_ignores_garbage_and_other_types(link):
     assert c["frames_rx"] == len(garbage) + len(other) + len(status)
     assert out.link_ok
     rep = out.status_report(now_s=1.0)
-    assert rep[1]["flag"] == "ok" and [r["flag"] for r in rep].count("missing") == 5
+    assert rep[1].state.value == "ok" and [r.state.value for r in rep].count("missing") == 5
 
 
 def test_adapter_disconnect_and_recovery(link):
@@ -669,10 +669,10 @@ def test_round_trip_over_python_can_virtual_bus():
         assert escs.status_sent >= 15
         assert wait_until(lambda: out.status_rx >= escs.status_sent, 3.0, step=lambda: out.poll(now_s=5.1))
         rep = out.status_report(now_s=5.1)
-        assert [r["flag"] for r in rep] == ["ok"] * 3
-        assert [r["source_node_id"] for r in rep] == [61, 62, 63]
-        assert [r["esc_index"] for r in rep] == [2, 0, 1]
-        assert rep[0]["rpm"] == round(3000 * 0.9)
+        assert [r.state.value for r in rep] == ["ok"] * 3
+        assert [r.source_node_id for r in rep] == [61, 62, 63]
+        assert [r.esc_index for r in rep] == [2, 0, 1]
+        assert rep[0].rpm == round(3000 * 0.9)
     finally:
         out.close()
         esc_bus.shutdown()
@@ -712,7 +712,7 @@ def test_round_trip_over_vcan():
             for m in escs.status_frame_for(i, 1.0):
                 esc_bus.send(m)
         assert wait_until(lambda: out.status_rx >= 8, 3.0, step=lambda: out.poll(now_s=1.0))
-        assert [r["flag"] for r in out.status_report(now_s=1.0)] == ["ok"] * 8
+        assert [r.state.value for r in out.status_report(now_s=1.0)] == ["ok"] * 8
     finally:
         if out is not None:
             out.close()

@@ -9,18 +9,17 @@ import pytest
 from wire import mavlink_esc, telemetry
 from wire.mavlink import new_mav
 from daemon.outputs import CanOutput
+from wire.dronecan import EscState, EscStatus
 
 
-def _rep(flags, **kw):
+def _rep(flags, held=()):
     out = []
     for i, f in enumerate(flags):
-        r = {"thruster": i, "esc_index": i, "flag": f, "rpm": None, "current": None, "voltage": None,
-             "temperature": None, "error_count": None}
+        kw = {}
         if f != "missing":
-            r.update(rpm=100 * (i + 1) * (-1) ** i, current=0.5 * i, voltage=48.0, temperature=273.15 + 20 + i,
-                     error_count=i)
-        r.update(kw)
-        out.append(r)
+            kw = dict(rpm=100 * (i + 1) * (-1) ** i, current=0.5 * i, voltage=48.0, temperature=273.15 + 20 + i,
+                      error_count=i)
+        out.append(EscStatus(thruster=i, esc_index=i, state=EscState(f), error_held=i in held, **kw))
     return out
 
 
@@ -29,8 +28,7 @@ def test_esc_messages_pack_and_parse_as_common_xml_defines_them():
     assert mavlink_esc.MAVLink_esc_status_message.crc_extra == 10
     assert mavlink_esc.MAVLink_esc_info_message.unpacker.size == 46
     assert mavlink_esc.MAVLink_esc_status_message.unpacker.size == 57
-    rep = _rep(["ok", "stale", "missing", "error", "ok", "ok"])
-    rep[4]["error_held"] = True
+    rep = _rep(["ok", "stale", "missing", "error", "ok", "ok"], held={4})
     msgs = telemetry.esc_messages(rep, 123456, 70000)
     assert [m.get_type() for m in msgs] == ["ESC_STATUS", "ESC_INFO", "ESC_STATUS", "ESC_INFO"]
     tx, rx = new_mav(1, 191), new_mav(255, 190)
@@ -79,7 +77,7 @@ class FakeDev:
 
     def status_report(self, now, timeout_s):
         assert now == self.t and timeout_s == 0.3
-        return [{"thruster": i, "flag": f} for i, f in enumerate(self.flags)]
+        return [EscStatus(thruster=i, esc_index=i, state=EscState(f)) for i, f in enumerate(self.flags)]
 
     def poll(self):
         raise OSError("poll failed")
@@ -100,15 +98,15 @@ def test_can_output_adapter_holds_errors_reports_link_changes_never_raises():
     assert o.send(np.zeros(3), 0, False) is False and o.failed == 1
     o.service(0.0)
     assert o.service_errors == 1                                # a failing poll is counted, not raised
-    assert [r["flag"] for r in o.esc_report()] == ["ok"] * 3 and o.esc_fault_mask == 0
+    assert [r.state.value for r in o.esc_report()] == ["ok"] * 3 and o.esc_fault_mask == 0
     dev.flags = ["ok", "error", "stale"]
-    assert [r["flag"] for r in o.esc_report()] == ["ok", "error", "stale"] and o.esc_fault_mask == 0b110
+    assert [r.state.value for r in o.esc_report()] == ["ok", "error", "stale"] and o.esc_fault_mask == 0b110
     dev.flags = ["ok", "ok", "ok"]
     dev.t += 0.5                                                # within error_hold_s: still flagged
     rep = o.esc_report()
-    assert [r["flag"] for r in rep] == ["ok", "error", "ok"] and rep[1]["error_held"] and o.esc_fault_mask == 0b10
+    assert [r.state.value for r in rep] == ["ok", "error", "ok"] and rep[1].error_held and o.esc_fault_mask == 0b10
     dev.t += 0.6
-    assert [r["flag"] for r in o.esc_report()] == ["ok"] * 3 and o.esc_fault_mask == 0
+    assert [r.state.value for r in o.esc_report()] == ["ok"] * 3 and o.esc_fault_mask == 0
     # link transitions: reported once each
     assert o.link_change() is None
     dev.link_ok, dev.link_reason = False, "recv: CanOperationError: socket disconnected"
@@ -203,7 +201,7 @@ def test_daemon_both_outputs_link_loss(failsafe, tmp_path):
         F = telemetry.INDEX
         v = d.telemetry_values(d.clock())
         assert v[F["can_link"]] == 1.0 and v[F["fault"]] == 0 and v[F["mode"]] == 1
-        can_out.dev._bus.shutdown()                       # the adapter is gone under the daemon
+        can_out.dev.bus.raw.shutdown()                       # the adapter is gone under the daemon
         tick()                                            # this tick's CAN send fails: link down
         assert not can_out.link_ok and any(t.startswith("rtd: CAN link lost") for t in texts)
         tick()

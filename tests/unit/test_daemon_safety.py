@@ -383,7 +383,7 @@ def test_can_only_output_link_loss_is_failsafe_and_recovery_waits(monkeypatch):
         for _ in range(3):
             tick()
         assert d.safety.mode == Mode.ACTIVE
-        can_out.dev._bus.shutdown()
+        can_out.dev.bus.raw.shutdown()
         tick()
         tick()
         assert not can_out.link_ok and d.safety.mode == Mode.FAILSAFE and d.safety.tripped == "CAN link lost"
