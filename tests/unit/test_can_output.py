@@ -154,6 +154,33 @@ def test_make_output_validates(bad):
         make_output(bad, 2)
 
 
+def test_make_output_accepts_parsed_settings():
+    from wire.dronecan import CanSettings, make_output, parse_can_table
+
+    st = parse_can_table({"interface": "virtual", "channel": "rt-can-settings-test", "node_id": 13,
+                          "esc_indices": [2, 0, 1], "error_hold_s": 3.5}, 3)
+    assert isinstance(st, CanSettings)
+    dev = make_output(st, 3)
+    try:
+        assert dev.settings is st and dev.node_id == 13 and dev.esc_indices == [2, 0, 1] and dev.link_ok
+        assert CanOutput(dev).error_hold_s == 3.5
+    finally:
+        dev.close()
+    with pytest.raises(ValueError, match="3 ESC indices for 2 thrusters"):
+        make_output(st, 2)
+
+
+def test_esc_report_is_typed_and_hold_keeps_an_error_visible():
+    dev = FakeDev()
+    o = CanOutput(dev)
+    dev.flags = ["error", "ok", "missing"]
+    rep = o.esc_report()
+    assert all(isinstance(r, EscStatus) for r in rep)
+    assert [r.state for r in rep] == [EscState.ERROR, EscState.OK, EscState.MISSING]
+    assert [r.error_held for r in rep] == [True, False, False] and o.esc_fault_mask == 0b101
+    assert [r.state.online for r in rep] == [True, True, False]
+
+
 # ---- the loop with output = "both" on python-can's virtual bus (in process) ------------------------------------
 
 @pytest.mark.parametrize("failsafe", [False, True])
