@@ -73,7 +73,7 @@ class CanOutput:
         self.error_hold_s = float(getattr(st, "error_hold_s", 2.0))
         self.failsafe_on_link_loss = bool(getattr(st, "failsafe_on_link_loss", False))
         self.n = int(getattr(dev, "n_thrusters", 0) or 0)
-        self._clock = getattr(dev, "_clock", time.monotonic)
+        self._clock = getattr(dev, "clock", time.monotonic)
         self.sent = 0
         self.failed = 0
         self.service_errors = 0

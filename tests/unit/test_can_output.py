@@ -61,7 +61,7 @@ class FakeDev:
         self.settings = type("S", (), {"status_timeout_s": 0.3, "error_hold_s": 1.0, "failsafe_on_link_loss": True})()
         self.n_thrusters = 3
         self.t = 100.0
-        self._clock = lambda: self.t
+        self.clock = lambda: self.t
         self.flags = ["ok", "ok", "ok"]
         self.link_ok = True
         self.link_reason = ""

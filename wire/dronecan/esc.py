@@ -146,7 +146,7 @@ class DroneCanOutput(ReceiverCounters):
         self.node_status_priority = int(node_status_priority)
         self.max_frames_per_poll = int(max_frames_per_poll)
         self.max_poll_s = float(max_poll_s)
-        self._clock = clock
+        self.clock = clock     # the device's clock (now_s arguments are on it); public for the daemon adapter
 
         self.esc_indices: Optional[list[int]] = None
         if esc_indices is not None:
@@ -245,7 +245,7 @@ class DroneCanOutput(ReceiverCounters):
     def tick(self, now_s: Optional[float] = None) -> bool:
         """Housekeeping from the daemon loop: 1 Hz NodeStatus, link reopen, stale partial transfers.
         Returns True if a NodeStatus was sent."""
-        now = self._clock() if now_s is None else float(now_s)
+        now = self.clock() if now_s is None else float(now_s)
         if self._t0 is None:
             self._t0 = now
         self._rx.prune()
@@ -265,7 +265,7 @@ class DroneCanOutput(ReceiverCounters):
 
     def poll(self, now_s: Optional[float] = None) -> int:
         """Non-blocking: read the pending frames (within the poll bounds), decode ESC Status. Returns frames read."""
-        now = self._clock() if now_s is None else float(now_s)
+        now = self.clock() if now_s is None else float(now_s)
         n = 0
         for msg in self.bus.received(self.max_frames_per_poll, self.max_poll_s):
             n += 1
@@ -294,7 +294,7 @@ class DroneCanOutput(ReceiverCounters):
         ``state``: MISSING (never heard of), STALE (nothing within ``timeout_s``), ERROR (error_count rose since
         the previous report), else OK. Temperature is in kelvin as on the bus.
         """
-        now = self._clock() if now_s is None else float(now_s)
+        now = self.clock() if now_s is None else float(now_s)
         out = []
         for i in range(self.n_thrusters):
             e = self.esc_indices[i]
