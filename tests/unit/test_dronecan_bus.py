@@ -210,7 +210,7 @@ def test_shutdown_bus_closes_port_and_socket_when_python_can_shutdown_fails(loop
     monkeypatch.setattr(port, "write", dead_write)
     with pytest.raises(can.CanError):                      # python-can's own shutdown stops at writing "C"
         loop_bus.shutdown()
-    assert port.is_open
+    assert port.is_open, "python-can now closes the port itself: shutdown_bus's workaround may go"
     canbus.shutdown_bus(loop_bus)
     assert not port.is_open
 

@@ -6,10 +6,13 @@ max_s)`` (the pending frames, within a budget), ``close()``; ``link_ok`` / ``lin
 opened itself is reopened after a failure, at most every ``reopen_interval_s``, in a helper thread so that a slow
 open never stalls the control loop. It never raises on bus trouble.
 
-Written against python-can 4.6.1 and pyserial 3.5 (the versions pinned by pyproject.toml's ranges and installed in
-the venv). The slcan backend (``can.interfaces.slcan.slcanBus``) needs four workarounds; each helper below says what
-in that version it works around. They only apply to serial-line buses (the ones with a ``serialPortOrig``
-attribute); socketcan, virtual and every other backend go through plain ``bus.send`` / ``bus.recv``.
+Written against python-can 4.6.1 and pyserial 3.5, the versions installed in the venv (pyproject.toml asks for
+python-can >= 4.3, pyserial >= 3.5; tests/unit/test_dronecan_bus.py runs each workaround against the installed
+python-can, so an upgrade that changes what it works around shows there). The slcan backend
+(``can.interfaces.slcan.slcanBus``) needs four workarounds (`ReadAheadPort`, `slcan_write`, `rx_pending`,
+`shutdown_bus`); each says what in those versions it works around. They only apply to serial-line buses (the
+ones with a ``serialPortOrig`` attribute); socketcan, virtual and every other backend go through plain
+``bus.send`` / ``bus.recv``.
 """
 
 from __future__ import annotations
