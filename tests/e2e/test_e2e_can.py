@@ -418,7 +418,9 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
                 resumed = m
                 break
         assert resumed is not None, "control did not resume"
-        assert any(t.startswith("rtd: recovered") for t in gcs.texts)
+        # the STATUSTEXT goes out off the hot path, after that tick's answer: wait for it (bounded)
+        assert wait_for(lambda: any(t.startswith("rtd: recovered") for t in gcs.texts), 3.0, step=service), \
+            gcs.texts
         rtd.p.send_signal(signal.SIGTERM)
         assert rtd.p.wait(10) == 0
         stopped = parse_kv_line(wait_for(lambda: rtd.err_match(r"event=stopped"), 5.0))
