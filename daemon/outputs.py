@@ -10,12 +10,13 @@ Every output has the same small interface, called from the control thread once p
 The MAVLink output sends HIL_ACTUATOR_CONTROLS on the vehicle link. The CAN output sends DroneCAN
 RawCommand: `make_can_output(settings, n_thrusters)` calls ``wire.dronecan.make_output(settings, n_thrusters)``
 (the ``CanSettings`` parsed once by daemon.config, or a raw ``[can]`` table, which it validates: ConfigError
-naming ``can.<key>``) and
-adapts the returned `DroneCanOutput` (`send_commands(u)`, `tick()`, `poll()`, `status_report()`,
-`close()`); `CanOutput` adds link-change reporting, ESC status for telemetry and timing.
+naming ``can.<key>``) and adapts the returned `DroneCanOutput` (`send_commands(u)`, `tick()`, `poll()`,
+`status_report()` -> a list of `EscStatus`, `close()`); `CanOutput` adds link-change reporting, ESC status
+for telemetry and timing.
 """
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -23,6 +24,7 @@ import numpy as np
 
 from vehicle.params import ConfigError
 
+from wire.dronecan.esc import EscState, EscStatus
 from wire.mavlink import Link, actuator_controls
 
 
@@ -72,7 +74,7 @@ class CanOutput:
         self.error_hold_s = float(getattr(st, "error_hold_s", 2.0))
         self.failsafe_on_link_loss = bool(getattr(st, "failsafe_on_link_loss", False))
         self.n = int(getattr(dev, "n_thrusters", 0) or 0)
-        self._clock = getattr(dev, "_clock", time.monotonic)
+        self._clock = getattr(dev, "clock", time.monotonic)
         self.sent = 0
         self.failed = 0
         self.service_errors = 0
@@ -129,9 +131,9 @@ class CanOutput:
         self._reported_link = ok
         return ok, ("" if ok else self.link_reason)
 
-    def esc_report(self) -> list:
-        """The device's status_report with errors held for error_hold_s (`error_held`); updates
-        `esc_fault_mask` (bit i: thruster i not ok)."""
+    def esc_report(self) -> list[EscStatus]:
+        """The device's status_report with errors held for error_hold_s (`EscStatus.error_held`, and an OK state
+        shown as ERROR while held); updates `esc_fault_mask` (bit i: thruster i not OK)."""
         now = self._clock()
         try:
             rep = self.dev.status_report(now, self.status_timeout_s)
@@ -139,20 +141,21 @@ class CanOutput:
             self.service_errors += 1
             return []
         mask = 0
+        out = []
         for r in rep:
-            i = int(r["thruster"])
+            i = int(r.thruster)
             if i >= len(self._err_until):
                 self._err_until.extend([-math.inf] * (i + 1 - len(self._err_until)))
-            if r["flag"] == "error":
+            if r.state is EscState.ERROR:
                 self._err_until[i] = now + self.error_hold_s
             held = now < self._err_until[i]
-            r["error_held"] = held
-            if r["flag"] == "ok" and held:
-                r["flag"] = "error"
-            if r["flag"] != "ok":
+            state = EscState.ERROR if (r.state is EscState.OK and held) else r.state
+            r = dataclasses.replace(r, state=state, error_held=held)
+            if r.state is not EscState.OK:
                 mask |= 1 << i
+            out.append(r)
         self.esc_fault_mask = mask
-        return rep
+        return out
 
     @property
     def status_rx(self) -> int:
@@ -211,14 +214,3 @@ def build_outputs(kind: str, vehicle_link: Link, lockstep: bool, can_settings, n
         outs.append(make_can_output(can_settings, n_thrusters))
     return outs
 
-
-def sanitize(commands, n: int) -> np.ndarray:
-    """Finite, clipped to [-1, 1]; anything else becomes neutral."""
-    c = np.asarray(commands, dtype=float)
-    if c.shape != (n,) or not np.all(np.isfinite(c)):
-        return np.zeros(n)
-    return np.clip(c, -1.0, 1.0)
-
-
-def is_neutral(commands) -> bool:
-    return all(v == 0.0 and not math.isnan(v) for v in commands)

@@ -9,18 +9,17 @@ import pytest
 from wire import mavlink_esc, telemetry
 from wire.mavlink import new_mav
 from daemon.outputs import CanOutput
+from wire.dronecan import EscState, EscStatus
 
 
-def _rep(flags, **kw):
+def _rep(flags, held=()):
     out = []
     for i, f in enumerate(flags):
-        r = {"thruster": i, "esc_index": i, "flag": f, "rpm": None, "current": None, "voltage": None,
-             "temperature": None, "error_count": None}
+        kw = {}
         if f != "missing":
-            r.update(rpm=100 * (i + 1) * (-1) ** i, current=0.5 * i, voltage=48.0, temperature=273.15 + 20 + i,
-                     error_count=i)
-        r.update(kw)
-        out.append(r)
+            kw = dict(rpm=100 * (i + 1) * (-1) ** i, current=0.5 * i, voltage=48.0, temperature=273.15 + 20 + i,
+                      error_count=i)
+        out.append(EscStatus(thruster=i, esc_index=i, state=EscState(f), error_held=i in held, **kw))
     return out
 
 
@@ -29,8 +28,7 @@ def test_esc_messages_pack_and_parse_as_common_xml_defines_them():
     assert mavlink_esc.MAVLink_esc_status_message.crc_extra == 10
     assert mavlink_esc.MAVLink_esc_info_message.unpacker.size == 46
     assert mavlink_esc.MAVLink_esc_status_message.unpacker.size == 57
-    rep = _rep(["ok", "stale", "missing", "error", "ok", "ok"])
-    rep[4]["error_held"] = True
+    rep = _rep(["ok", "stale", "missing", "error", "ok", "ok"], held={4})
     msgs = telemetry.esc_messages(rep, 123456, 70000)
     assert [m.get_type() for m in msgs] == ["ESC_STATUS", "ESC_INFO", "ESC_STATUS", "ESC_INFO"]
     tx, rx = new_mav(1, 191), new_mav(255, 190)
@@ -61,7 +59,7 @@ class FakeDev:
         self.settings = type("S", (), {"status_timeout_s": 0.3, "error_hold_s": 1.0, "failsafe_on_link_loss": True})()
         self.n_thrusters = 3
         self.t = 100.0
-        self._clock = lambda: self.t
+        self.clock = lambda: self.t
         self.flags = ["ok", "ok", "ok"]
         self.link_ok = True
         self.link_reason = ""
@@ -77,7 +75,7 @@ class FakeDev:
 
     def status_report(self, now, timeout_s):
         assert now == self.t and timeout_s == 0.3
-        return [{"thruster": i, "flag": f} for i, f in enumerate(self.flags)]
+        return [EscStatus(thruster=i, esc_index=i, state=EscState(f)) for i, f in enumerate(self.flags)]
 
     def poll(self):
         raise OSError("poll failed")
@@ -98,15 +96,15 @@ def test_can_output_adapter_holds_errors_reports_link_changes_never_raises():
     assert o.send(np.zeros(3), 0, False) is False and o.failed == 1
     o.service(0.0)
     assert o.service_errors == 1                                # a failing poll is counted, not raised
-    assert [r["flag"] for r in o.esc_report()] == ["ok"] * 3 and o.esc_fault_mask == 0
+    assert [r.state.value for r in o.esc_report()] == ["ok"] * 3 and o.esc_fault_mask == 0
     dev.flags = ["ok", "error", "stale"]
-    assert [r["flag"] for r in o.esc_report()] == ["ok", "error", "stale"] and o.esc_fault_mask == 0b110
+    assert [r.state.value for r in o.esc_report()] == ["ok", "error", "stale"] and o.esc_fault_mask == 0b110
     dev.flags = ["ok", "ok", "ok"]
     dev.t += 0.5                                                # within error_hold_s: still flagged
     rep = o.esc_report()
-    assert [r["flag"] for r in rep] == ["ok", "error", "ok"] and rep[1]["error_held"] and o.esc_fault_mask == 0b10
+    assert [r.state.value for r in rep] == ["ok", "error", "ok"] and rep[1].error_held and o.esc_fault_mask == 0b10
     dev.t += 0.6
-    assert [r["flag"] for r in o.esc_report()] == ["ok"] * 3 and o.esc_fault_mask == 0
+    assert [r.state.value for r in o.esc_report()] == ["ok"] * 3 and o.esc_fault_mask == 0
     # link transitions: reported once each
     assert o.link_change() is None
     dev.link_ok, dev.link_reason = False, "recv: CanOperationError: socket disconnected"
@@ -154,6 +152,33 @@ def test_make_output_validates(bad):
         make_output(bad, 2)
 
 
+def test_make_output_accepts_parsed_settings():
+    from wire.dronecan import CanSettings, make_output, parse_can_table
+
+    st = parse_can_table({"interface": "virtual", "channel": "rt-can-settings-test", "node_id": 13,
+                          "esc_indices": [2, 0, 1], "error_hold_s": 3.5}, 3)
+    assert isinstance(st, CanSettings)
+    dev = make_output(st, 3)
+    try:
+        assert dev.settings is st and dev.node_id == 13 and dev.esc_indices == [2, 0, 1] and dev.link_ok
+        assert CanOutput(dev).error_hold_s == 3.5
+    finally:
+        dev.close()
+    with pytest.raises(ValueError, match="3 ESC indices for 2 thrusters"):
+        make_output(st, 2)
+
+
+def test_esc_report_is_typed_and_hold_keeps_an_error_visible():
+    dev = FakeDev()
+    o = CanOutput(dev)
+    dev.flags = ["error", "ok", "missing"]
+    rep = o.esc_report()
+    assert all(isinstance(r, EscStatus) for r in rep)
+    assert [r.state for r in rep] == [EscState.ERROR, EscState.OK, EscState.MISSING]
+    assert [r.error_held for r in rep] == [True, False, False] and o.esc_fault_mask == 0b101
+    assert [r.state.online for r in rep] == [True, True, False]
+
+
 # ---- the loop with output = "both" on python-can's virtual bus (in process) ------------------------------------
 
 @pytest.mark.parametrize("failsafe", [False, True])
@@ -198,7 +223,7 @@ def test_daemon_both_outputs_link_loss(failsafe, tmp_path):
         F = telemetry.INDEX
         v = d.telemetry_values(d.clock())
         assert v[F["can_link"]] == 1.0 and v[F["fault"]] == 0 and v[F["mode"]] == 1
-        can_out.dev._bus.shutdown()                       # the adapter is gone under the daemon
+        can_out.dev.bus.raw.shutdown()                       # the adapter is gone under the daemon
         tick()                                            # this tick's CAN send fails: link down
         assert not can_out.link_ok and any(t.startswith("rtd: CAN link lost") for _, t in d.links.vehicle.statustexts())
         tick()
