@@ -6,6 +6,7 @@ daemon/config/sitl.toml, daemon/config/field-example.toml for complete examples.
 """
 from __future__ import annotations
 
+import copy
 import math
 import tomllib
 from dataclasses import dataclass, field
@@ -25,7 +26,8 @@ if TYPE_CHECKING:
 OUTPUTS = ("mavlink", "can", "both")
 CLOCKS = ("wall", "lockstep")
 TOP_KEYS = ("vehicle", "output", "links", "loop", "safety", "arming", "telemetry", "log", "controller",
-            "boundaries", "reference", "can")
+            "boundaries", "reference", "can", "params")
+STATE_SUFFIX = ".params.json"                   # default params.state_file: <config stem>.params.json next to it
 
 
 @dataclass(frozen=True)
@@ -135,6 +137,9 @@ class LogConfig:
     segment_rows: int = 0                       # > 0: write path-NNNN.npz every this many rows
     format: str = "kv"                          # event lines: "kv" (key=value) | "json"
     level: str = "info"                         # debug | info | warning | error
+    tlog: bool = False                          # MAVLink telemetry log (.tlog) next to `path` (daemon.tlog)
+    tlog_max_mb: float = 0.0                    # > 0: rotate to <stem>-NNNN.tlog at this size
+    tlog_max_s: float = 0.0                     # > 0: rotate to <stem>-NNNN.tlog after this long
 
     def validate(self):
         if self.format not in ("kv", "json"):
@@ -145,6 +150,17 @@ class LogConfig:
             raise ValueError("segment_rows: must be 0 (one file at exit) or >= 1000")
         if self.path and not self.path.endswith(".npz"):
             raise ValueError("path: must end in .npz")
+        if self.tlog and not self.path:
+            raise ValueError("tlog: needs log.path (the .tlog is written next to the per-tick log)")
+        if not (math.isfinite(self.tlog_max_mb) and self.tlog_max_mb >= 0):
+            raise ValueError("tlog_max_mb: must be >= 0 (0 = one file)")
+        if not (math.isfinite(self.tlog_max_s) and self.tlog_max_s >= 0):
+            raise ValueError("tlog_max_s: must be >= 0 (0 = no time rotation)")
+
+
+@dataclass(frozen=True)
+class ParamsConfig:
+    state_file: str = ""                        # accepted PARAM_SETs (daemon.params); "" = <config>.params.json
 
 
 @dataclass
@@ -165,6 +181,12 @@ class DaemonConfig:
     can: dict = field(default_factory=dict)     # raw [can] table (as written)
     source: str = ""
     can_settings: "CanSettings | None" = None   # parsed from `can` by wire.dronecan.parse_can_table (CAN outputs)
+    params: ParamsConfig = field(default_factory=ParamsConfig)
+    raw: dict = field(default_factory=dict)     # the effective table (file + overlay): PARAM_SET rebuilds from it
+    base_dir: Path | None = None                # relative paths of the file are relative to this
+    state_path: Path | None = None              # the parameter overlay file (None: sets are not persisted)
+    overlay: dict = field(default_factory=dict) # {dotted key: value} taken from state_path at load
+    overlay_file_values: dict = field(default_factory=dict)   # {dotted key: value in the file, None = default}
 
     @property
     def period_s(self) -> float:
@@ -259,6 +281,9 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         reference_table=ref_table,
         can=_table(d, "can"),
         source=source,
+        params=dataclass_from_table(ParamsConfig, _table(d, "params"), "params"),
+        raw=copy.deepcopy(d),
+        base_dir=base_dir,
     )
     if cfg.safety.freshness_timeout_s < cfg.period_s:
         raise ConfigError("safety.freshness_timeout_s: must be at least one control period (1/loop.rate_hz)")
@@ -273,7 +298,23 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
     return cfg
 
 
-def load_config(path: str | Path) -> DaemonConfig:
+def state_path_for(d: dict, config_path: Path | None) -> Path | None:
+    """Where accepted parameter sets persist: ``params.state_file`` (relative to the config file's folder),
+    by default ``<config stem>.params.json`` next to the config; None for a config without a file."""
+    ptab = d.get("params", {}) if isinstance(d, dict) else {}
+    sf = ptab.get("state_file", "") if isinstance(ptab, dict) else ""
+    if not isinstance(sf, str):
+        raise ConfigError("params.state_file: expected a string")
+    if sf:
+        sp = Path(sf)
+        return sp if sp.is_absolute() or config_path is None else config_path.parent / sp
+    return None if config_path is None else config_path.with_name(config_path.stem + STATE_SUFFIX)
+
+
+def load_config(path: str | Path, overlay: bool = True) -> DaemonConfig:
+    """The configuration of file `path`, with the parameter overlay (`daemon.params`, ``params.state_file``)
+    applied when `overlay` and the state file exists. An overlay that no longer validates with the file is a
+    ConfigError naming ``params.state_file`` and the key."""
     p = Path(path)
     try:
         text = p.read_text()
@@ -283,4 +324,19 @@ def load_config(path: str | Path) -> DaemonConfig:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"config {p}: not valid TOML: {e}") from None
-    return config_from_dict(d, str(p), p.parent)
+    sp = state_path_for(d, p)
+    if not overlay or sp is None or not sp.exists():
+        cfg = config_from_dict(d, str(p), p.parent)
+        cfg.state_path = sp
+        return cfg
+    from daemon.params import read_state, with_overlay
+    ov = read_state(sp)
+    merged, file_values = with_overlay(d, ov, f"params.state_file {sp}")
+    try:
+        cfg = config_from_dict(merged, str(p), p.parent)
+    except ConfigError as e:
+        config_from_dict(d, str(p), p.parent)        # the file alone is wrong: report that
+        raise ConfigError(f"params.state_file {sp}: the saved parameters no longer validate with {p}: {e} "
+                          f"(fix or delete the state file)") from None
+    cfg.state_path, cfg.overlay, cfg.overlay_file_values = sp, ov, file_values
+    return cfg

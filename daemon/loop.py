@@ -28,10 +28,12 @@ from daemon.config import DaemonConfig
 from daemon.link_set import LinkSet
 from daemon.odometry_input import INSANE_TICK, OdometryInput
 from daemon.output_set import OutputSet
+from daemon.params import MSG_IDS as PARAM_MSG_IDS, ParamService
 from daemon.safety import SEV_NOTICE, SEV_WARNING, FaultReport, SafetyMachine
 from daemon.telemetry_feed import TelemetryFeed
 from daemon.tick_stats import LoopErrors, TickStats
 from daemon.ticklog import TickLogger
+from daemon.tlog import TlogWriter
 from runtime.events import dropped as events_dropped, event
 from runtime.scheduler import DeadlineScheduler
 from wire.mavlink import M, wait_readable
@@ -72,6 +74,15 @@ class Daemon:
                     raise PermissionError("directory not writable")
             except OSError as e:
                 raise ConfigError(f"log.path: cannot write {cfg.log.path}: {getattr(e, 'strerror', None) or e}") from None
+        # parameter protocol (daemon.params) and .tlog (daemon.tlog)
+        self.params = ParamService(cfg, lambda: self.safety.armed, self.reconfigure, self.links.statustext,
+                                   cfg.links.source_system, cfg.links.source_component)
+        try:
+            self.tlog = TlogWriter.for_config(cfg.log)
+        except OSError as e:
+            raise ConfigError(f"log.tlog: cannot write next to {cfg.log.path}: {e.strerror or e}") from None
+        if self.tlog is not None:
+            self.tlog.attach(self.links)
         self.stopping = False
         self.exit_code = 0
         self.final_stats: dict | None = None    # counters() + maxrss_mb, set when run() ends
@@ -106,6 +117,10 @@ class Daemon:
         if self.ticklog is not None:
             self.ticklog.close()
             self.ticklog = None
+        self.params.close()
+        if self.tlog is not None:
+            self.tlog.close()
+            self.tlog = None
         self.outputs.close()
         self.links.close()
 
@@ -226,6 +241,8 @@ class Daemon:
                     self.on_odometry(m, rx, backlog, tick_on_odometry)
                 elif mid == M.MAVLINK_MSG_ID_COMMAND_LONG:
                     self.on_command(lk, m)
+                elif mid in PARAM_MSG_IDS:
+                    self.params.on_message(lk, m)
 
     def on_odometry(self, m, rx: float, backlog: bool = False, tick: bool = False) -> tuple[bool, bool]:
         """One ODOMETRY of the vehicle link; with `tick` (lockstep) an accepted or insane one runs a tick.
@@ -363,6 +380,7 @@ class Daemon:
         self.links.maintain()
         now = self.clock()
         self.feed.service(now)
+        self.params.service()
         self.outputs.service(now)
         if self.outputs.can:
             self.outputs.check_can(self.links.statustext)
@@ -387,8 +405,24 @@ class Daemon:
             "log_dropped": events_dropped(),
             "time_in_bounds_s": round(st.time_in_bounds, 6),
             "outputs": self.outputs.counters(),
+            "params": self.params.counters(),
         })
+        if self.tlog is not None:
+            c["tlog"] = self.tlog.counters()
         return c
+
+    def reconfigure(self, cfg: DaemonConfig, ctrl) -> None:
+        """Take a configuration accepted by the parameter service into effect (disarmed only; `ctrl` is its
+        controller, built off the loop): law, safety limits, loop rate. Counters and links are kept."""
+        self.cfg, self.ctrl = cfg, ctrl
+        self._reset_pending = True
+        self.period = self.stats.period = cfg.period_s
+        self.safety.recovery_s = cfg.safety.recovery_s
+        self.odom.limits = OdometryInput.from_config(cfg).limits
+        self.odom.timeout = cfg.safety.freshness_timeout_s
+        s = self.sched
+        if s is not None and s.period != self.period:      # continue from the current deadline, new grid
+            s.t0, s.k, s.period = s.deadline, 0, self.period
 
     def _shutdown(self):
         for _ in range(3):

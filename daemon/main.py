@@ -65,7 +65,10 @@ def main(argv=None) -> int:
 
 def _run(args, cfg) -> int:
     if args.check:
+        from daemon.params import overlay_lines
         sys.stderr.write(f"rtd: configuration ok: {args.config}\n")
+        for line in overlay_lines(cfg):            # the parameter overlay (params.state_file), if any
+            sys.stderr.write(f"rtd: {line}\n")
         return 0
     from daemon.loop import Daemon
     try:

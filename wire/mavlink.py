@@ -137,6 +137,7 @@ class Link:
         self._connecting = False
         self._next_reopen = -math.inf
         self._reported_up = True
+        self.tap = None                 # callable(frame bytes): every valid frame received and sent (.tlog)
         self._open()
 
     # ---- open / close -------------------------------------------------------------------------------
@@ -304,6 +305,9 @@ class Link:
             mav.buf_index = 0
             mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
         self.rx_msgs += len(out)
+        if self.tap is not None:
+            for m in out:
+                self.tap(m.get_msgbuf())
         return out
 
     def read(self, max_datagrams: int = 4096, budget_s: float = 0.005) -> list:
@@ -365,6 +369,8 @@ class Link:
         if not self.is_open or self._connecting:
             self.tx_errors += 1
             return False
+        if self.tap is not None and self.has_peer:
+            self.tap(buf)
         try:
             if self._serial is not None:
                 self._serial.write(buf)
