@@ -485,6 +485,20 @@ def plot_run(run_dir) -> list[Path]:
             _funnel(log, summary, run_dir / "funnel.png")]
 
 
+def plot_tlog(tlog_path, out_dir) -> list[Path]:
+    """The funnel figures (fig4_boundaries.png, funnel.png) of rtd's telemetry in a .tlog
+    (`analysis.tlog.read_funnel`), written into `out_dir`; return their paths."""
+    from analysis.tlog import read_funnel
+    tlog_path, out_dir = Path(tlog_path), Path(out_dir)
+    log = read_funnel(tlog_path)
+    if len(log["t"]) < 2:
+        raise ValueError(f"{tlog_path}: fewer than two telemetry periods of rtd with the law running "
+                         f"(DEBUG_FLOAT_ARRAY RT_FUNNEL, mode 1), nothing to plot")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    summary = {"controller": "rtd telemetry", "scenario": tlog_path.name, "seed": "-"}
+    return [_fig4(log, summary, out_dir / "fig4_boundaries.png"), _funnel(log, summary, out_dir / "funnel.png")]
+
+
 # ------------------------------------------------------------------------------------ comparison figures
 
 def _seed_dirs(ctrl_dir: Path) -> list[tuple[int, Path]]:

@@ -4,7 +4,8 @@
     rtctl watch   [--connect URL] [--interval S] [--count N] [--duration S]   live view (rich)
     rtctl arm     [--connect URL] [--force] [--timeout S]  COMMAND_LONG ARM_DISARM, waits for COMMAND_ACK
     rtctl disarm  [--connect URL] [--timeout S]
-    rtctl plot DIR|LOG.npz                                  figures of a run's log (same as rt-sitl plot)
+    rtctl plot DIR|LOG.npz|RUN.tlog                         figures of a run's log (same as rt-sitl plot), or
+                                                            the funnel figures of rtd's telemetry in a .tlog
 
 URL: --connect (alias --url), else --config RTD.toml (its [links] gcs), else $RTCTL_CONNECT, else
 udpout:127.0.0.1:14551 (rtd's documented GCS endpoint on the same machine).
@@ -63,8 +64,8 @@ def _parser() -> argparse.ArgumentParser:
     _add_link_args(p)
     p.set_defaults(func=cmd_arm, arm=False, force=False)
     p = sub.add_parser("plot", help="figures of a run directory (log.npz, summary.json) or of an rtd per-tick "
-                                     "log file, as rt-sitl plot")
-    p.add_argument("dir", type=Path, metavar="DIR|LOG.npz")
+                                     "log file, as rt-sitl plot; of a .tlog: the funnel figures of rtd's telemetry")
+    p.add_argument("dir", type=Path, metavar="DIR|LOG.npz|RUN.tlog")
     p.set_defaults(func=cmd_plot)
     return ap
 
@@ -158,8 +159,30 @@ def _plot_dir(target: Path) -> Path:
     return d
 
 
+def _plot_tlog(target: Path) -> int:
+    """Funnel figures of a .tlog into FILE-figures/ next to it."""
+    try:
+        from analysis.plot import plot_tlog     # lazily: matplotlib only when plotting
+    except ImportError as e:
+        _err(f"plot: needs matplotlib (pip install 'region-tracking[plot]'): {e}")
+        return 1
+    try:
+        paths = plot_tlog(target, target.with_name(target.stem + "-figures"))
+    except (OSError, ValueError) as e:
+        _err(f"plot: {target}: {e}")
+        return 1
+    for p in paths:
+        print(p)
+    return 0
+
+
 def cmd_plot(args) -> int:
     target = args.dir
+    if target.suffix == ".tlog":
+        if not target.is_file():
+            _err(f"plot: {target} not found")
+            return 1
+        return _plot_tlog(target)
     if not (target / "log.npz").exists() and not (target.is_file() and target.suffix == ".npz"):
         _err(f"plot: {target / 'log.npz'} not found (give a run directory of rt-sitl run / rt-sitl demo, "
              f"or an rtd per-tick log file .npz)")

@@ -12,8 +12,9 @@
    state, so sensor noise cannot flatter it) into DIR/log.npz (the `tracking.record` schema) and writes
    DIR/summary.json with `analysis.summary.summarize` (the in-process keys + demo keys), and the figures.
 
-Also in DIR: truth.npz (SITL record), daemon-log.npz (rtd's own log), rtd-stats.json (rtd's end-of-run
-statistics, `rtd --stats`), rtd.log and sitl.log (events).
+Also in DIR: truth.npz (SITL record), daemon-log.npz (rtd's own log), daemon-log.tlog (rtd's MAVLink traffic,
+both links, pymavlink's .tlog format: mavlogdump.py, MAVExplorer, ``rtctl plot``), rtd-stats.json (rtd's
+end-of-run statistics, `rtd --stats`), rtd.log and sitl.log (events).
 
 ``--output can`` (or ``both``): the SITL takes the thruster commands as DroneCAN RawCommand from emulated
 ESCs behind an slcan adapter emulation on 127.0.0.1 (``rt-sitl serve --commands can``), rtd gets
@@ -173,8 +174,10 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
         "loop": {"rate_hz": float(sc.control_rate_hz), "clock": "wall" if realtime else "lockstep"},
         "safety": {"freshness_timeout_s": 0.2, "recovery_s": 1.0},
         "arming": {"auto_arm": True, "arm_healthy_s": 0.0},
-        "telemetry": {"rate_hz": 10.0},
-        "log": {"path": str(log_path), "format": "kv"},
+        # telemetry also on the vehicle link, so the .tlog (next to the per-tick log) holds the funnel
+        # telemetry even when no ground station is connected (`rtctl plot DIR/daemon-log.tlog`)
+        "telemetry": {"rate_hz": 10.0, "on_vehicle_link": True},
+        "log": {"path": str(log_path), "format": "kv", "tlog": True},
         "controller": {"type": controller, **tables},
         "boundaries": dataclasses.asdict(sc.boundaries),
         "reference": dict(sc.reference_table),
@@ -440,7 +443,8 @@ def cmd_demo(args) -> int:
     out = args.out
     figs = s.pop("_figures", [])
     perr = s.pop("_plot_error", None)
-    print(f"wrote {out / 'summary.json'}, {out / 'log.npz'} (+ truth.npz, daemon-log.npz, rtd.toml, rtd.log, sitl.log)")
+    print(f"wrote {out / 'summary.json'}, {out / 'log.npz'} (+ truth.npz, daemon-log.npz, daemon-log.tlog, rtd.toml, "
+          f"rtd.log, sitl.log)")
     for f in figs:
         print(f"figure {f}")
     if perr:

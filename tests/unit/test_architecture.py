@@ -7,7 +7,7 @@ Libraries under them import no program, and each imports only the libraries belo
     tracking                     control library (laws, observer, funnels, references, log schema)
     wire                         wire protocols (MAVLink, rtd telemetry encoding, ODOMETRY checks, DroneCAN)
     runtime                      process plumbing (structured logs, deadline scheduler, child processes)
-    analysis                     plots and analysis of recorded runs
+    analysis                     plots and analysis of recorded runs (reads .tlog telemetry through wire)
 """
 import ast
 import subprocess
@@ -25,7 +25,7 @@ LIBRARIES = {
     "tracking": {"vehicle", "allocation"},
     "wire": {"vehicle"},
     "runtime": set(),
-    "analysis": {"tracking", "vehicle"},
+    "analysis": {"tracking", "vehicle", "wire"},
 }
 PROJECT = set(PROGRAMS) | set(LIBRARIES)
 TRANSPORTS = {"pymavlink", "can", "dronecan", "socket", "serial", "subprocess", "threading"}
