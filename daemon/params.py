@@ -333,9 +333,14 @@ class ParamService:
     def _refuse(self, lk, i: int | None, name: str, why: str) -> None:
         self.counts["sets_refused"] += 1
         event(log, "param_refused", logging.WARNING, name=name, reason=why)
-        self.statustext(SEV_WARNING, f"rtd: {name} not set: {why}")
         if i is not None:
-            self._queue(lk, i)
+            self._echo(lk, i)
+        self.statustext(SEV_WARNING, f"rtd: {name} not set: {why}")
+
+    def _echo(self, lk, i: int) -> None:
+        """The answer to a PARAM_SET: its PARAM_VALUE at once (before the STATUSTEXT), one per set."""
+        lk.send(self.value_message(i))
+        self.counts["values_sent"] += 1
 
     # ---- the worker ---------------------------------------------------------------------------------------
     def _start_next(self) -> None:
@@ -396,8 +401,8 @@ class ParamService:
             self.counts["sets_accepted"] += 1
             event(log, "param_set", name=spec.name, key=spec.key, old=old, new=self.values[res.index],
                   state_file=str(self.cfg.state_path or ""))
+            self._echo(res.link, res.index)
             self.statustext(SEV_INFO, f"rtd: {spec.name} = {self.values[res.index]:g}")
-            self._queue(res.link, res.index)
         self._start_next()
 
     # ---- output --------------------------------------------------------------------------------------------
