@@ -11,7 +11,8 @@ Protocol (MAVLink parameter protocol on rtd's own component, links.source_system
   build and the write of the state file run in a worker thread (off the control tick); the result is
   applied by the loop (`Daemon.reconfigure`) if rtd is still disarmed. Accepted: PARAM_VALUE with the new
   value, persisted atomically to the state file (tmp + fsync + rename) that overlays the config at the next
-  start. Refused: PARAM_VALUE with the old value and a STATUSTEXT saying why.
+  start. Refused: PARAM_VALUE with the old value and a STATUSTEXT saying why. The PARAM_VALUE answering a
+  set goes out at once, before its STATUSTEXT (a client that shows the text has the value).
 * Requests for all components (target_component 0) are answered for LIST/READ; PARAM_SET must name rtd's
   component exactly (a broadcast set never changes rtd).
 * FILE_TRANSFER_PROTOCOL (MAVLink FTP, e.g. MAVProxy's ``@PARAM/param.pck`` download): rtd has no file

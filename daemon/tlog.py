@@ -4,8 +4,9 @@ Format (pymavlink's ``mavlogfile`` / MAVProxy's .tlog, read by mavlogdump.py and
 8-byte big-endian timestamp in microseconds since the epoch, then the raw MAVLink frame. Frames carry their
 sender (rtd's own sysid/compid for what it sent, the peer's for what it received), so direction is known.
 
-Off the hot path: a link's tap (`record`) only stamps the frame and puts it in a bounded queue; a writer
-thread writes. A full queue drops the frame (counted: ``dropped``), it never blocks the loop.
+Off the hot path: a link's tap (`record`) only stamps the frame and appends it to a bounded deque (no lock:
+deque.append is atomic); a writer thread drains it every `POLL_S` and writes. A full deque drops the frame
+(counted: ``dropped``), it never blocks the loop.
 
 Files (``log.tlog = true``, next to ``log.path``): ``<stem>.tlog``; with ``log.tlog_max_mb`` or
 ``log.tlog_max_s`` > 0 segments ``<stem>-0001.tlog``, ``-0002``, ... (as the per-tick log's segments), a new
@@ -14,17 +15,17 @@ one when the current reaches the size or age.
 from __future__ import annotations
 
 import logging
-import queue
 import struct
 import threading
 import time
+from collections import deque
 from pathlib import Path
 
 from runtime.events import event
 
 log = logging.getLogger("rtd.tlog")
-QUEUE_MAX = 16384                 # frames waiting for the writer (~2 s of a busy 100 Hz run)
-_STOP = object()
+QUEUE_MAX = 16384                 # frames waiting for the writer (~30 s of a 100 Hz run with telemetry)
+POLL_S = 0.05                     # the writer drains the queue this often
 
 
 def tlog_path(log_path: str | Path) -> Path:
@@ -41,7 +42,9 @@ class TlogWriter:
         self.max_age_s = float(max_age_s)
         self.rotating = self.max_bytes > 0 or self.max_age_s > 0
         self.clock = clock
-        self.q: queue.Queue = queue.Queue(maxsize=queue_max)
+        self.queue_max = int(queue_max)
+        self.q: deque = deque()
+        self._stop = threading.Event()
         self.frames = 0                   # written
         self.dropped = 0                  # queue full
         self.write_errors = 0
@@ -68,10 +71,10 @@ class TlogWriter:
 
     # ---- hot path -------------------------------------------------------------------------------------
     def record(self, frame: bytes) -> None:
-        try:
-            self.q.put_nowait((int(self.clock() * 1e6), frame))
-        except queue.Full:
+        if len(self.q) >= self.queue_max:
             self.dropped += 1
+            return
+        self.q.append((int(self.clock() * 1e6), frame))
 
     # ---- writer thread ------------------------------------------------------------------------------------
     def _segment_path(self) -> Path:
@@ -95,20 +98,14 @@ class TlogWriter:
 
     def _run(self) -> None:
         while True:
-            item = self.q.get()
-            if item is _STOP:
+            stopping = self._stop.wait(POLL_S)
+            batch = []
+            for _ in range(len(self.q)):          # what is queued now, in one go
+                batch.append(self.q.popleft())
+            if batch:
+                self._write(batch)
+            if stopping and not self.q:
                 break
-            batch = [item]
-            while len(batch) < 512:           # write what is queued in one go
-                try:
-                    nxt = self.q.get_nowait()
-                except queue.Empty:
-                    break
-                if nxt is _STOP:
-                    self._write(batch)
-                    return self._end()
-                batch.append(nxt)
-            self._write(batch)
         self._end()
 
     def _write(self, batch) -> None:
@@ -136,15 +133,8 @@ class TlogWriter:
 
     def close(self, timeout: float = 5.0) -> None:
         """Write what is queued and close (bounded wait)."""
-        end = time.monotonic() + timeout
-        while True:
-            try:
-                self.q.put(_STOP, timeout=0.1)
-                break
-            except queue.Full:
-                if time.monotonic() > end:
-                    break
-        self._t.join(max(0.0, end - time.monotonic()))
+        self._stop.set()
+        self._t.join(timeout)
         event(log, "tlog_written", path=str(self.paths[-1]), segments=len(self.paths), frames=self.frames,
               dropped=self.dropped)
 

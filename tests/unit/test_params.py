@@ -316,3 +316,16 @@ def test_ftp_open_is_nacked_for_the_sender():
     assert (r.target_system, r.target_component) == (255, 230)
     assert (seq, session, opcode, size, req_op) == (8, 3, P.FTP_NACK, 1, P.FTP_OPEN_FILE_RO)
     assert r.payload[12] == P.FTP_ERR_FILE_NOT_FOUND and h.svc.counts["ftp_nacks"] == 1
+
+
+def test_set_armed_while_being_checked_is_refused_and_the_old_state_kept(tmp_path):
+    cfg = _cfg(tmp_path)
+    P.write_state(cfg.state_path, {"boundaries.rho_01": 2.5})
+    cfg = load_config(tmp_path / "rtd.toml")
+    h = Harness(cfg)
+    lk = FakeLink()
+    h.svc.on_message(lk, pset("BLF_K1", 0.4))      # judged (threaded=False: at once), not yet applied
+    h.armed = True                                  # an arm arrives before the loop applies it
+    h.drain()
+    assert h.applied == [] and "armed while" in h.texts[-1][1] and abs(lk.values()[0].param_value - 0.3) < 1e-7
+    assert load_config(tmp_path / "rtd.toml").overlay == {"boundaries.rho_01": 2.5}
