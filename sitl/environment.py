@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from vehicle.jit import maybe_njit
+
 
 @dataclass(frozen=True)
 class CurrentSpec:
@@ -41,34 +43,78 @@ class CurrentSpec:
 
 class GaussMarkov:
     """x_dot = -mu x + w (Fossen 8.1.3), exactly discretised: x+ = e^{-mu h} x + std sqrt(1-e^{-2 mu h}) N(0,1).
-    Starts from its stationary distribution, so the mean and standard deviation hold from t = 0."""
+    Starts from its stationary distribution, so the mean and standard deviation hold from t = 0.
+
+    The N(0,1) draws come in batches of _BATCH from the process's own generator (same sequence, less
+    per-call overhead); `noise[i:]` are the draws not used yet, which the plant's kernel reads directly
+    (`ensure`, then `consume`)."""
 
     _BATCH = 4096
 
     def __init__(self, mean: float, std: float, tau: float, rng: np.random.Generator):
         self.mean, self.std, self.mu, self.rng = mean, std, 1.0 / tau, rng
-        self._noise, self._i = [], 0
+        self.noise, self.i = np.empty(0), 0
         self.x = std * self._normal()
         self._h = None
 
     def _normal(self) -> float:
-        # drawn in batches from the process's own generator: same sequence, less per-call overhead
-        if self._i >= len(self._noise):
-            self._noise, self._i = self.rng.standard_normal(self._BATCH).tolist(), 0
-        self._i += 1
-        return self._noise[self._i - 1]
+        if self.i >= len(self.noise):
+            self.noise, self.i = self.rng.standard_normal(self._BATCH), 0
+        self.i += 1
+        return float(self.noise[self.i - 1])
+
+    def available(self) -> int:
+        return len(self.noise) - self.i
+
+    def draw_batch(self) -> None:
+        """Append the next batch of draws to the unused ones (the draws the next steps would make)."""
+        self.noise = np.concatenate((self.noise[self.i:], self.rng.standard_normal(self._BATCH)))
+        self.i = 0
+
+    def transition(self, h: float) -> tuple[float, float]:
+        """(e^{-mu h}, std sqrt(1 - e^{-2 mu h})) of a step h (Fossen 8.1.3, discretised)."""
+        phi = math.exp(-self.mu * h)
+        return phi, self.std * math.sqrt(1.0 - phi * phi)
 
     def step(self, h: float) -> float:
         if h != self._h:
             self._h = h
-            self._phi = math.exp(-self.mu * h)
-            self._gain = self.std * math.sqrt(1.0 - self._phi * self._phi)
+            self._phi, self._gain = self.transition(h)
         self.x = self._phi * self.x + self._gain * self._normal()
         return self.mean + self.x
 
     @property
     def value(self) -> float:
         return self.mean + self.x
+
+
+def ensure_draws(processes, n: int) -> None:
+    """Make n unused draws available in each Gauss-Markov process sharing one generator, drawing batches
+    in the order the processes would draw them step by step (one batch each in turn), so the values are
+    those of n calls of `step`. The processes must be in lockstep (they are: each draws once at start
+    and once a step); afterwards their unused draws start at the same index."""
+    if len({g.i for g in processes}) != 1 or len({len(g.noise) for g in processes}) != 1:
+        raise ValueError("Gauss-Markov processes of one generator out of lockstep")
+    while processes[0].available() < n:
+        for g in processes:
+            g.draw_batch()
+
+
+@maybe_njit
+def current_vector_f(enabled, speed, alpha, beta, min_speed, max_speed):
+    """v_c = V_c [cos a cos b, sin b, sin a cos b], V_c clamped to [min, max] (paper section IV)."""
+    if not enabled:
+        return 0.0, 0.0, 0.0
+    V = min(max(speed, min_speed), max_speed)
+    return V * math.cos(alpha) * math.cos(beta), V * math.sin(beta), V * math.sin(alpha) * math.cos(beta)
+
+
+@maybe_njit
+def disturbance_f(rp, sa, om, ph, o, t, out, oo):
+    """tau_ed,i(t) = rand_i + sin_amplitude_i sin(omega_i t + phase_i), i = 0..5, from parameter arrays at
+    offset o (rp: the held random part) into out[oo:oo+6] (paper section IV)."""
+    for i in range(6):
+        out[oo + i] = rp[o + i] + sa[o + i] * math.sin(om[o + i] * t + ph[o + i])
 
 
 class Current:
@@ -83,11 +129,14 @@ class Current:
         self.vector = self._vector()
 
     def _vector(self) -> tuple:
-        if not self.spec.enabled:
-            return (0.0, 0.0, 0.0)
-        V = min(max(self.speed.value, self.spec.min_speed), self.spec.max_speed)
-        a, b = self.alpha.value, self.beta.value
-        return (V * math.cos(a) * math.cos(b), V * math.sin(b), V * math.sin(a) * math.cos(b))
+        s = self.spec
+        return current_vector_f(s.enabled, self.speed.value, self.alpha.value, self.beta.value,
+                                s.min_speed, s.max_speed)
+
+    @property
+    def processes(self) -> tuple:
+        """The three Gauss-Markov processes, in the order they draw from the current's generator."""
+        return self.speed, self.alpha, self.beta
 
     def step(self, h: float) -> None:
         self.speed.step(h)
@@ -117,6 +166,11 @@ class DisturbanceSpec:
 
 
 class Disturbance:
+    """The uniform draws of the random part come in batches from the generator (same sequence as one
+    `rng.random(6)` per sample); `uniform[ui:]` are the unused ones, which the plant's kernel reads."""
+
+    _BATCH = 6 * 1024
+
     def __init__(self, spec: DisturbanceSpec, rng: np.random.Generator):
         self.spec = spec
         self.rng = rng
@@ -125,11 +179,24 @@ class Disturbance:
         self.om = np.array(spec.omega)
         self.ph = np.array(spec.phase)
         self._sa, self._om, self._ph = self.sa.tolist(), self.om.tolist(), self.ph.tolist()
+        self.uniform, self.ui = np.empty(0), 0
         self.resample()
+
+    def ensure_uniform(self, n: int) -> None:
+        """Make n unused uniform draws available."""
+        if len(self.uniform) - self.ui < n:
+            m = max(self._BATCH, n)
+            self.uniform = np.concatenate((self.uniform[self.ui:], self.rng.random(m)))
+            self.ui = 0
 
     def resample(self) -> None:
         """Draw the 'rand' part (uniform [0, 1)), held for one sample period."""
-        self.rand_part = self.ra * self.rng.random(6)
+        self.ensure_uniform(6)
+        self.set_rand_part(self.ra * self.uniform[self.ui:self.ui + 6])
+        self.ui += 6
+
+    def set_rand_part(self, rand_part) -> None:
+        self.rand_part = np.array(rand_part, dtype=float)
         self._rp = self.rand_part.tolist()
 
     def force(self, t: float) -> np.ndarray:
@@ -138,7 +205,7 @@ class Disturbance:
         return self.rand_part + self.sa * np.sin(self.om * t + self.ph)
 
     def force_list(self, t: float) -> list:
-        """force(t) as a list of floats (the plant's RK4 stages)."""
+        """force(t) as a list of floats."""
         if not self.spec.enabled:
             return [0.0] * 6
         rp, sa, om, ph = self._rp, self._sa, self._om, self._ph

@@ -9,6 +9,7 @@ import math
 
 import numpy as np
 
+from .jit import maybe_njit
 from .kinematics import skew
 from .params import VehicleParams
 
@@ -245,3 +246,114 @@ class FastModel(Model):
         ts[4] += gz * sth + gx * cth * cph
         ts[5] += -gx * cth * sph - gy * sth
         return ts
+
+
+# ---- the same equations as float functions (numba subset) ---------------------------------------------
+# `model_constants(p)` packs the constant terms into one float array; the `*_f` functions read it by the
+# offsets below and work on plain floats, so they run as Python or, under RT_JIT=1, compiled by numba
+# (vehicle.jit). They assume diagonal M_A and damping, as the vehicle file defines them.
+
+K_MASS = 0      # m
+K_MINV = 1      # M^-1, 36 values row-major (Fossen 6.3)
+K_IO = 37       # I_o, 9 values row-major (Fossen 3.37)
+K_MA = 46       # diag(M_A), 6 values (Fossen 6.41)
+K_DL = 52       # linear damping, 6 (Fossen 6.59)
+K_DQ = 58       # quadratic damping, 6 (Fossen 6.61)
+K_RG = 64       # r_g, 3
+K_WB = 67       # W - B
+K_GX = 68       # x_g W - x_b B
+K_GY = 69       # y_g W - y_b B
+K_GZ = 70       # z_g W - z_b B
+N_MODEL_CONSTANTS = 71
+
+
+def model_constants(p: VehicleParams) -> np.ndarray:
+    """The constants of Fossen (8.1) for the `*_f` functions, as one float array (layout: K_*)."""
+    MA = added_mass(p)
+    if np.any(MA != np.diag(np.diag(MA))):
+        raise ValueError("added mass: the float functions assume a diagonal M_A (Fossen 6.41)")
+    k = np.zeros(N_MODEL_CONSTANTS)
+    k[K_MASS] = p.mass
+    k[K_MINV:K_MINV + 36] = np.linalg.inv(mass_matrix(p)).ravel()
+    k[K_IO:K_IO + 9] = inertia_about_co(p).ravel()
+    k[K_MA:K_MA + 6] = np.diag(MA)
+    k[K_DL:K_DL + 6] = p.damping_linear
+    k[K_DQ:K_DQ + 6] = p.damping_quadratic
+    k[K_RG:K_RG + 3] = p.r_g
+    W, B = float(p.weight), float(p.buoyancy)
+    k[K_WB] = W - B
+    k[K_GX] = p.r_g[0] * W - p.r_b[0] * B
+    k[K_GY] = p.r_g[1] * W - p.r_b[1] * B
+    k[K_GZ] = p.r_g[2] * W - p.r_b[2] * B
+    return k
+
+
+@maybe_njit
+def n_terms_f(k, phi, theta, u, v, w, p, q, r, ucx, ucy, ucz):
+    """C_RB(nu) nu + C_A(nu_r) nu_r + D(nu_r) nu_r + g(eta) as a 6-tuple of floats, nu_r = nu - nu_c with
+    the (linear, body-frame) current (ucx, ucy, ucz); the float form of `FastModel.n_terms`."""
+    m = k[K_MASS]
+    xg, yg, zg = k[K_RG], k[K_RG + 1], k[K_RG + 2]
+    # C_RB(nu) nu = [m (w x v - w x (r_g x w)); m r_g x (w x v) + w x I_o w]   (Fossen 3.60)
+    c0 = q * w - r * v
+    c1 = r * u - p * w
+    c2 = p * v - q * u
+    gw0 = yg * r - zg * q
+    gw1 = zg * p - xg * r
+    gw2 = xg * q - yg * p
+    t0 = m * (c0 - (q * gw2 - r * gw1))
+    t1 = m * (c1 - (r * gw0 - p * gw2))
+    t2 = m * (c2 - (p * gw1 - q * gw0))
+    h0 = k[K_IO] * p + k[K_IO + 1] * q + k[K_IO + 2] * r
+    h1 = k[K_IO + 3] * p + k[K_IO + 4] * q + k[K_IO + 5] * r
+    h2 = k[K_IO + 6] * p + k[K_IO + 7] * q + k[K_IO + 8] * r
+    t3 = m * (yg * c2 - zg * c1) + (q * h2 - r * h1)
+    t4 = m * (zg * c0 - xg * c2) + (r * h0 - p * h2)
+    t5 = m * (xg * c1 - yg * c0) + (p * h1 - q * h0)
+    # relative velocity nu_r = nu - nu_c (Fossen 8.1)
+    ur, vr, wr = u - ucx, v - ucy, w - ucz
+    a0, a1, a2 = k[K_MA] * ur, k[K_MA + 1] * vr, k[K_MA + 2] * wr
+    b0, b1, b2 = k[K_MA + 3] * p, k[K_MA + 4] * q, k[K_MA + 5] * r
+    # C_A(nu_r) nu_r = [w x a1; v_r x a1 + w x a2]   (Fossen 6.43)
+    t0 += q * a2 - r * a1
+    t1 += r * a0 - p * a2
+    t2 += p * a1 - q * a0
+    t3 += (vr * a2 - wr * a1) + (q * b2 - r * b1)
+    t4 += (wr * a0 - ur * a2) + (r * b0 - p * b2)
+    t5 += (ur * a1 - vr * a0) + (p * b1 - q * b0)
+    # D(nu_r) nu_r = (D_l + D_q |nu_r|) nu_r   (Fossen 6.59-6.61)
+    t0 += (k[K_DL] + k[K_DQ] * abs(ur)) * ur
+    t1 += (k[K_DL + 1] + k[K_DQ + 1] * abs(vr)) * vr
+    t2 += (k[K_DL + 2] + k[K_DQ + 2] * abs(wr)) * wr
+    t3 += (k[K_DL + 3] + k[K_DQ + 3] * abs(p)) * p
+    t4 += (k[K_DL + 4] + k[K_DQ + 4] * abs(q)) * q
+    t5 += (k[K_DL + 5] + k[K_DQ + 5] * abs(r)) * r
+    # g(eta)   (Fossen 4.6)
+    sph, cph = math.sin(phi), math.cos(phi)
+    sth, cth = math.sin(theta), math.cos(theta)
+    WB, gx, gy, gz = k[K_WB], k[K_GX], k[K_GY], k[K_GZ]
+    t0 += WB * sth
+    t1 += -WB * cth * sph
+    t2 += -WB * cth * cph
+    t3 += -gy * cth * cph + gz * cth * sph
+    t4 += gz * sth + gx * cth * cph
+    t5 += -gx * cth * sph - gy * sth
+    return t0, t1, t2, t3, t4, t5
+
+
+@maybe_njit
+def nu_dot_f(k, phi, theta, u, v, w, p, q, r, tau, to, ucx, ucy, ucz, udx, udy, udz, out, oo):
+    """Fossen (8.1) solved for nu_dot, written to out[oo:oo+6]:
+    M nu_dot = tau - C_RB(nu) nu - C_A(nu_r) nu_r - D(nu_r) nu_r - g(eta) + M_A nu_c_dot,
+    tau = tau[to:to+6]; body-frame current (ucx, ucy, ucz), its derivative (udx, udy, udz)."""
+    t0, t1, t2, t3, t4, t5 = n_terms_f(k, phi, theta, u, v, w, p, q, r, ucx, ucy, ucz)
+    r0 = tau[to] - t0 + k[K_MA] * udx
+    r1 = tau[to + 1] - t1 + k[K_MA + 1] * udy
+    r2 = tau[to + 2] - t2 + k[K_MA + 2] * udz
+    r3 = tau[to + 3] - t3
+    r4 = tau[to + 4] - t4
+    r5 = tau[to + 5] - t5
+    for i in range(6):
+        b = K_MINV + 6 * i
+        out[oo + i] = (k[b] * r0 + k[b + 1] * r1 + k[b + 2] * r2 + k[b + 3] * r3
+                       + k[b + 4] * r4 + k[b + 5] * r5)
