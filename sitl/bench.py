@@ -1,6 +1,7 @@
 """`rt-sitl bench`: performance figures of the daemon and the two-process lockstep loop (prints JSON).
 
     rt-sitl bench [--duration 200] [--ticks 3000] [--scenario paper] [--controller blf] [--out DIR]
+    rt-sitl bench --plant          (only the plant period, plain and compiled)
 
 tick_us_p50/p99     one daemon tick in process, on states of a closed-loop run: ODOMETRY decode (pymavlink)
                     + sanity check + quaternion->Euler + observer/law/allocation (Controller.step) +
@@ -10,6 +11,10 @@ latency_us_p50/p99  ODOMETRY sent by the SITL -> the command answering it receiv
 lockstep_rtf        simulated seconds per wall second of the lockstep demo loop over sockets.
 rss_mb              peak resident set size of the rtd process (ru_maxrss at its exit).
 plant_us_p50        one plant period (sitl.plant advance over 1/rate) in process: what bounds lockstep_rtf.
+plant_plain_us_*, plant_jit_us_*   one plant period with random commands in a fresh process, plain Python
+                    and compiled (RT_JIT=1, numba; None without numba); plant_jit_speedup their ratio;
+                    jit_first_compile_s: that process's import + first period with an empty numba cache,
+                    jit_cached_start_s: the same with the cache warm (plain_start_s: without numba).
 can_latency_us_p50/p99   DroneCAN: RawCommand (8 thrusters, 3 frames) encoded by the daemon's CAN output
                     (`wire.dronecan.make_output`, slcan over TCP) -> its last
                     frame received by the SITL's slcan adapter emulation in another process (time.monotonic
@@ -98,6 +103,63 @@ def bench_tick(scenario: str = "paper", controller: str = "blf", ticks: int = 30
             "law_us_p50": _pct(law, 50), "law_us_p99": _pct(law, 99),
             "io_us_p50": _pct(io, 50), "io_us_p99": _pct(io, 99),
             "plant_us_p50": _pct(plant_us, 50), "plant_us_p99": _pct(plant_us, 99), "ticks": ticks}
+
+
+def _plant_child(periods: int, scenario: str) -> int:
+    """Child process of `bench_plant`: times the plant in this process's mode (RT_JIT decides). Prints JSON."""
+    t_start = time.perf_counter()
+    from sitl.scenario import load_scenario
+
+    plant = load_scenario(scenario).make_plant()
+    rng = np.random.default_rng(0)
+    U = rng.uniform(-0.8, 0.8, (periods, plant.n_thr))
+    dt = 1.0 / 100.0
+    plant.advance(U[0], dt)
+    start_s = time.perf_counter() - t_start
+    pc = time.perf_counter
+    us = []
+    for u in U[1:]:
+        t0 = pc()
+        plant.advance(u, dt)
+        us.append((pc() - t0) * 1e6)
+    print(json.dumps({"compiled": plant.compiled, "start_s": round(start_s, 3), "us_p50": _pct(us, 50),
+                      "us_p99": _pct(us, 99)}), flush=True)
+    return 0
+
+
+def bench_plant(periods: int = 5000, scenario: str = "paper") -> dict:
+    """The plant period plain and compiled, each in a fresh process (RT_JIT is read at import)."""
+    import importlib.util
+
+    root = str(Path(__file__).resolve().parent.parent)
+
+    def child(jit: bool, cache_dir: str | None) -> dict:
+        env = {k: v for k, v in os.environ.items() if k != "RT_JIT"}
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        if jit:
+            env["RT_JIT"] = "1"
+            env["NUMBA_CACHE_DIR"] = cache_dir
+        r = subprocess.run([sys.executable, "-m", "sitl.bench", "--plant-child", str(periods), scenario],
+                           capture_output=True, text=True, env=env, stdin=subprocess.DEVNULL, timeout=600)
+        if r.returncode != 0:
+            raise RuntimeError(f"plant bench child failed: {r.stderr[-2000:]}")
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    plain = child(False, None)
+    res = {"plant_plain_us_p50": plain["us_p50"], "plant_plain_us_p99": plain["us_p99"],
+           "plain_start_s": plain["start_s"], "plant_jit_us_p50": None, "plant_jit_us_p99": None,
+           "plant_jit_speedup": None, "jit_first_compile_s": None, "jit_cached_start_s": None}
+    if importlib.util.find_spec("numba") is None:
+        return res
+    with tempfile.TemporaryDirectory(prefix="rt-bench-numba-") as cache:
+        first = child(True, cache)          # empty cache: compiles
+        warm = child(True, cache)           # cached
+    if not (first["compiled"] and warm["compiled"]):
+        raise RuntimeError("RT_JIT=1 did not compile the plant")
+    res.update({"plant_jit_us_p50": warm["us_p50"], "plant_jit_us_p99": warm["us_p99"],
+                "plant_jit_speedup": round(plain["us_p50"] / warm["us_p50"], 1),
+                "jit_first_compile_s": first["start_s"], "jit_cached_start_s": warm["start_s"]})
+    return res
 
 
 def _can_sink(n_transfers: int, timeout_s: float, status_rate_hz: float) -> int:
@@ -240,6 +302,7 @@ def run_bench(duration: float = 200.0, ticks: int = 3000, scenario: str = "paper
     res = {"scenario": scenario, "controller": controller}
     base0 = baseline_us()
     res.update(bench_tick(scenario, controller, ticks))
+    res.update(bench_plant(scenario=scenario))
     tmp = None
     if out is None:
         tmp = tempfile.TemporaryDirectory(prefix="rt-bench-")
@@ -299,10 +362,14 @@ def add_parser(sub):
     p.add_argument("--out", type=Path, default=None, help="keep the demo run here (default: temporary)")
     p.add_argument("--no-can", action="store_true", help="skip the CAN figures (can_*)")
     p.add_argument("--can-duration", type=float, default=50.0, help="simulated seconds of the CAN lockstep demo")
+    p.add_argument("--plant", action="store_true", help="only the plant period, plain and compiled (plant_*)")
     p.set_defaults(func=cmd_bench)
 
 
 def cmd_bench(args) -> int:
+    if args.plant:
+        print(json.dumps(bench_plant(scenario=args.scenario), indent=2))
+        return 0
     res = run_bench(args.duration, args.ticks, args.scenario, args.controller, args.out, not args.no_can,
                     args.can_duration)
     print(json.dumps(res, indent=2))
@@ -310,6 +377,8 @@ def cmd_bench(args) -> int:
 
 
 if __name__ == "__main__":      # python -m sitl.bench --can-sink N TIMEOUT_S STATUS_HZ (child of bench_can)
+    if len(sys.argv) == 4 and sys.argv[1] == "--plant-child":       # child of bench_plant
+        sys.exit(_plant_child(int(sys.argv[2]), sys.argv[3]))
     if len(sys.argv) == 5 and sys.argv[1] == "--can-sink":
         sys.exit(_can_sink(int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])))
     sys.exit("usage: python -m sitl.bench --can-sink N TIMEOUT_S STATUS_HZ (use rt-sitl bench)")
