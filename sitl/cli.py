@@ -3,6 +3,8 @@
     rt-sitl run --scenario paper|PATH --controller blf|a|b --seed N --out DIR [--duration S] [--plot]
     rt-sitl plot DIR
     rt-sitl compare --scenario paper|PATH --seeds N --out DIR [--duration S]
+    rt-sitl campaign SPEC.toml --out DIR [--jobs J | --scheduler tcp://HOST:8786]
+    rt-sitl campaign --scenario paper|PATH --seeds N --out DIR   (Monte-Carlo / grid studies)
     rt-sitl serve ...      (the plant as its own process, MAVLink/CAN)
     rt-sitl demo --out DIR (rtd + rt-sitl serve as separate processes)
     rt-sitl bench
@@ -60,7 +62,8 @@ def main(argv=None) -> int:
     p = sub.add_parser("plot", help="figures (paper Figs. 3-5) of a run directory")
     p.add_argument("dir", type=Path)
     p.set_defaults(func=cmd_plot)
-    for name, module in (("compare", "compare"), ("serve", "serve"), ("demo", "demo"), ("bench", "bench")):
+    for name, module in (("compare", "compare"), ("campaign", "campaign"), ("serve", "serve"), ("demo", "demo"),
+                         ("bench", "bench")):
         try:
             mod = __import__(f"sitl.{module}", fromlist=["add_parser"])
         except ImportError:
