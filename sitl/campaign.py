@@ -256,6 +256,8 @@ def spec_from_dict(d: dict, spec_dir: Path | None = None, source: str = "campaig
     for k, v in _flatten(d.get("grid", {}), "grid"):
         if not isinstance(v, list) or not v:
             raise ConfigError(f"grid.{k}: expected a non-empty list of values")
+        if not all(_is_scalar(x) for x in v):
+            raise ConfigError(f"grid.{k}: expected a list of numbers, strings or booleans")
         if len(set(map(repr, v))) != len(v):
             raise ConfigError(f"grid.{k}: values repeat")
         grid[k] = list(v)
