@@ -381,33 +381,60 @@ def run_task(task: dict) -> dict:
 
 
 # ---- executors -----------------------------------------------------------------------------------------
-def _local(tasks: list[dict], jobs: int):
-    if jobs <= 1:
-        for t in tasks:
-            yield run_task(t)
-        return
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+class _LocalPool:
+    """The local executor: inline for one job, else a process pool. Entering submits every run (so the
+    worker processes exist before the progress bar's thread starts); the iterator yields rows as runs
+    finish. Leaving early (Ctrl-C) cancels the runs not started."""
 
-    with ProcessPoolExecutor(max_workers=jobs) as ex:
-        futures = [ex.submit(run_task, t) for t in tasks]
-        try:
-            for f in as_completed(futures):
-                yield f.result()
-        except BaseException:
-            for f in futures:
-                f.cancel()
-            raise
+    def __init__(self, tasks: list[dict], jobs: int):
+        self.tasks, self.jobs, self.ex, self.futures = tasks, jobs, None, []
 
+    def __enter__(self):
+        if self.jobs > 1 and self.tasks:
+            from concurrent.futures import ProcessPoolExecutor
+            self.ex = ProcessPoolExecutor(max_workers=self.jobs)
+            self.futures = [self.ex.submit(run_task, t) for t in self.tasks]
+        return self._rows()
 
-def _dask(tasks: list[dict], scheduler: str):
-    try:
-        from distributed import Client, as_completed
-    except ImportError:
-        raise ConfigError("--scheduler: needs dask.distributed (pip install 'region-tracking[cluster]')") from None
-    with Client(scheduler, timeout="30s") as client:
-        futures = client.map(run_task, tasks, key=[f"rt-run-{t['run_id']}" for t in tasks], pure=False)
-        for f in as_completed(futures):
+    def _rows(self):
+        if self.ex is None:
+            for t in self.tasks:
+                yield run_task(t)
+            return
+        from concurrent.futures import as_completed
+        for f in as_completed(self.futures):
             yield f.result()
+
+    def __exit__(self, *exc):
+        if self.ex is not None:
+            self.ex.shutdown(wait=True, cancel_futures=True)
+        return False
+
+
+class _DaskPool:
+    """The Dask executor: a client of the scheduler at `address`; every run is one task (the function
+    `run_task` by reference: the workers need this project installed, as the local side)."""
+
+    def __init__(self, tasks: list[dict], address: str):
+        self.tasks, self.address, self.client = tasks, address, None
+
+    def __enter__(self):
+        try:
+            from distributed import Client, as_completed
+        except ImportError:
+            raise ConfigError("--scheduler: needs dask.distributed (pip install 'region-tracking[cluster]')") from None
+        try:
+            self.client = Client(self.address, timeout="30s")
+        except (OSError, TimeoutError) as e:
+            raise ConfigError(f"--scheduler: cannot reach {self.address}: {e}") from None
+        futures = self.client.map(run_task, self.tasks, key=[f"rt-run-{t['run_id']}" for t in self.tasks],
+                                  pure=False)
+        return (f.result() for f in as_completed(futures))
+
+    def __exit__(self, *exc):
+        if self.client is not None:
+            self.client.close()
+        return False
 
 
 class _Progress:
@@ -472,7 +499,11 @@ def write_table(rows: list[dict], out_dir: Path) -> list[Path]:
         import pyarrow.parquet as pq
     except ImportError:
         return paths
-    table = pa.table({c: [r.get(c) for r in rows] for c in cols})
+    try:
+        table = pa.table({c: [r.get(c) for r in rows] for c in cols})
+    except (pa.ArrowException, TypeError) as e:       # e.g. a [random] choice of mixed types
+        event(log, "campaign_no_parquet", level=logging.WARNING, reason=str(e))
+        return paths
     pq.write_table(table, out_dir / "runs.parquet")
     return paths + [out_dir / "runs.parquet"]
 
@@ -507,16 +538,17 @@ def run_campaign(spec: CampaignSpec, out_dir: Path, jobs: int | None = None, sch
     n_jobs = min(n_jobs, max(1, len(todo)))
     event(log, "campaign_start", name=spec.name, runs=len(tasks), done=len(tasks) - len(todo), todo=len(todo),
           executor=scheduler or f"local x{n_jobs}")
-    bar = _Progress(len(tasks), len(tasks) - len(todo), progress)
     wall0 = time.perf_counter()
-    try:
-        results = _dask(todo, scheduler) if scheduler else _local(todo, n_jobs)
-        for row in results if todo else ():
-            _write_json_atomic(run_dir / f"{row['run_id']}.json", row)
-            done[row["run_id"]] = row
-            bar.update(row)
-    finally:
-        bar.close()
+    pool = _DaskPool(todo, scheduler) if scheduler else _LocalPool(todo, n_jobs)
+    with pool as results:
+        bar = _Progress(len(tasks), len(tasks) - len(todo), progress)
+        try:
+            for row in results:
+                _write_json_atomic(run_dir / f"{row['run_id']}.json", row)
+                done[row["run_id"]] = row
+                bar.update(row)
+        finally:
+            bar.close()
     wall = time.perf_counter() - wall0
     rows = [done[t["run_id"]] for t in tasks]
     files = write_table(rows, out_dir)
