@@ -182,3 +182,22 @@ def test_compiled_plant_matches_plain_over_10_s(frame):
     assert a.shape == b.shape == (1000, 20)
     assert np.max(np.abs(a - b)) < 1e-9
     assert np.max(np.abs(a[-1, 6:12])) > 0.05       # it moved
+
+
+def test_numba_cache_dir_follows_every_source_file(tmp_path):
+    """A compiled caller inlines its callees from other files, which numba's own cache check misses:
+    the cache directory changes whenever any source file of the compiled packages changes."""
+    from vehicle.jit import cache_dir, source_digest
+    for pkg in ("vehicle", "sitl"):
+        (tmp_path / pkg).mkdir()
+        (tmp_path / pkg / "a.py").write_text("x = 1\n")
+    d0 = source_digest(tmp_path)
+    assert source_digest(tmp_path) == d0
+    f = tmp_path / "vehicle" / "a.py"
+    f.write_text("x = 22\n")
+    d1 = source_digest(tmp_path)
+    assert d1 != d0
+    os.utime(f, ns=(f.stat().st_atime_ns, f.stat().st_mtime_ns + 1000))
+    assert source_digest(tmp_path) != d1
+    (tmp_path / "sitl" / "b.py").write_text("")
+    assert cache_dir(tmp_path).name == source_digest(tmp_path) != d1
