@@ -1,6 +1,7 @@
 """`rt-sitl campaign`: Monte-Carlo and grid studies over scenario parameters.
 
     rt-sitl campaign SPEC.toml --out DIR [--jobs J | --scheduler tcp://HOST:8786] [--duration S]
+    rt-sitl campaign SPEC.toml --out DIR --seeds 100              (more seeds: only the new runs run)
     rt-sitl campaign --scenario NAME --seeds N --out DIR          (a plain seed sweep)
 
 Every run is the closed loop of `rt-sitl run` (sitl.run.run_closed_loop; the controller object comes
@@ -573,8 +574,8 @@ def add_parser(sub):
     p = sub.add_parser("campaign", help="Monte-Carlo / grid study over scenario parameters")
     p.add_argument("spec", nargs="?", type=Path, help="campaign spec TOML")
     p.add_argument("--scenario", default=None, help="without a spec: a plain seed sweep of this scenario")
-    p.add_argument("--seeds", type=int, default=None, help="with --scenario: number of seeds (0..N-1)")
-    p.add_argument("--controller", default=None, choices=CONTROLLERS, help="with --scenario (default blf)")
+    p.add_argument("--seeds", type=int, default=None, help="seeds per cell (0..N-1); overrides the spec's")
+    p.add_argument("--controller", default=None, choices=CONTROLLERS, help="default blf; overrides the spec's")
     p.add_argument("--duration", type=float, default=None, help="seconds per run; overrides spec and scenario")
     p.add_argument("--out", required=True, type=Path)
     p.add_argument("--jobs", type=int, default=None, help="local worker processes (default: all cores)")
@@ -586,11 +587,12 @@ def add_parser(sub):
 
 def cmd_campaign(args) -> int:
     if args.spec is not None:
-        if args.scenario is not None or args.seeds is not None or args.controller is not None:
-            raise ConfigError("--scenario/--seeds/--controller: not with a spec file (set them in the spec)")
+        if args.scenario is not None:
+            raise ConfigError("--scenario: not with a spec file (set scenario in the spec)")
         d = _read_spec_table(args.spec)
-        if args.duration is not None:
-            d["duration_s"] = args.duration
+        for key, value in (("duration_s", args.duration), ("seeds", args.seeds), ("controller", args.controller)):
+            if value is not None:           # command-line overrides of the spec (e.g. more seeds)
+                d[key] = value
         spec = spec_from_dict(d, args.spec.parent, str(args.spec))
     else:
         if args.scenario is None or args.seeds is None:

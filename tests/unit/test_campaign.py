@@ -241,6 +241,13 @@ def test_cli_seed_sweep_and_bad_spec(tmp_path):
     r = subprocess.run([sys.executable, "-m", "sitl.cli", "campaign", str(bad), "--out", str(tmp_path / "d")],
                        capture_output=True, text=True, timeout=120, cwd=ROOT)
     assert r.returncode == 2 and "max_fraction" in r.stderr and "Traceback" not in r.stderr
+    good = tmp_path / "good.toml"
+    good.write_text('scenario = "paper"\nseeds = 1\n[grid]\nmodel_error = [0.1]\n')
+    r = subprocess.run([sys.executable, "-m", "sitl.cli", "campaign", str(good), "--seeds", "2", "--duration", "0.2",
+                        "--out", str(tmp_path / "e"), "--jobs", "1", "--quiet", "--no-plot"],
+                       capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert r.returncode == 0, r.stderr
+    assert json.loads(r.stdout)["runs"] == 2          # --seeds overrides the spec's
 
 
 def test_plots_one_figure_per_swept_parameter(tmp_path):
