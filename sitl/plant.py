@@ -251,21 +251,25 @@ class Plant:
     def t(self) -> float:
         return float(self._S[S_T])
 
+    def _view(self, a: int, b: int) -> np.ndarray:
+        """A copy of S[a:b] as an array (S is an array when compiled, a list of floats otherwise)."""
+        return self._S[a:b].copy() if self.compiled else np.array(self._S[a:b])
+
     @property
     def x(self) -> np.ndarray:
-        return np.array(self._S[S_X:S_X + 12], dtype=float)
+        return self._view(S_X, S_X + 12)
 
     @property
     def eta(self) -> np.ndarray:
-        return np.array(self._S[S_X:S_X + 6], dtype=float)
+        return self._view(S_X, S_X + 6)
 
     @property
     def nu(self) -> np.ndarray:
-        return np.array(self._S[S_X + 6:S_X + 12], dtype=float)
+        return self._view(S_X + 6, S_X + 12)
 
     @property
     def thrust(self) -> np.ndarray:
-        return np.array(self._S[S_F:S_F + self.n_thr], dtype=float)
+        return self._view(S_F, S_F + self.n_thr)
 
     @property
     def f(self) -> np.ndarray:
