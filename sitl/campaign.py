@@ -272,8 +272,8 @@ def spec_from_dict(d: dict, spec_dir: Path | None = None, source: str = "campaig
         if target in seen:
             raise ConfigError(f"{k}: the same scenario key as {seen[target]} ({target})")
         seen[target] = k
-    if "seed" in keys.values() and ("seeds" in d or "seed0" in d):
-        raise ConfigError("seeds: not with seed in [grid] or [random] (one run per cell then)")
+    if any(resolve(k)[0] == "seed" for k in grid) and ("seeds" in d or "seed0" in d):
+        raise ConfigError("seeds: not with seed in [grid] (one run per cell then)")
     spec = CampaignSpec(name=str(d.get("name", Path(source).stem)), scenario=base, source=src,
                         controller=controller, seeds=seeds, seed0=seed0, random_seed=random_seed,
                         grid=grid, random=rand)
@@ -534,7 +534,7 @@ def run_campaign(spec: CampaignSpec, out_dir: Path, jobs: int | None = None, sch
     run_dir.mkdir(parents=True, exist_ok=True)
     tasks = expand(spec)
     done = done_rows(run_dir)
-    todo = [t for t in tasks if t["run_id"] not in done]
+    todo = list({t["run_id"]: t for t in tasks if t["run_id"] not in done}.values())   # identical runs once
     n_jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
     n_jobs = min(n_jobs, max(1, len(todo)))
     event(log, "campaign_start", name=spec.name, runs=len(tasks), done=len(tasks) - len(todo), todo=len(todo),

@@ -258,3 +258,13 @@ def test_plots_one_figure_per_swept_parameter(tmp_path):
     assert sorted(res["plots"]) == ["plots/campaign_current_speed.png", "plots/campaign_thrust_scale.png"]
     for p in res["plots"]:
         assert (tmp_path / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (tmp_path / p).stat().st_size > 10_000
+
+
+def test_identical_runs_run_once_and_count_per_draw(tmp_path):
+    """A seed drawn from [random] can repeat: the run executes once, its row counts for each draw."""
+    s = spec(seeds=6, random={"seed": {"dist": "choice", "values": [3, 4]}})
+    ids = [t["run_id"] for t in cp.expand(s)]
+    assert len(set(ids)) == 2
+    res = cp.run_campaign(s, tmp_path, jobs=1, plot=False)
+    assert res["executed"] == 2 and res["runs"] == 6
+    assert len((tmp_path / "runs.csv").read_text().splitlines()) == 7
