@@ -95,9 +95,10 @@ def marginal_groups(rows: list[dict], param: str, bins: int = 8) -> list[tuple[o
     return groups
 
 
-def plot_campaign(rows: list[dict], params: list[str], out_dir: Path) -> list[Path]:
+def plot_campaign(rows: list[dict], params: list[str], out_dir: Path, grid: list[str] | None = None) -> list[Path]:
     """One figure per swept parameter: violation probability (rate and Clopper-Pearson 95 % interval)
-    and the minimum outer and yaw margins of every run against it. Returns the PNG paths."""
+    and the minimum outer and yaw margins of every run against it; with two or more grid parameters,
+    also a map of the violations over the first two (campaign_grid.png). Returns the PNG paths."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
@@ -144,4 +145,34 @@ def plot_campaign(rows: list[dict], params: list[str], out_dir: Path) -> list[Pa
         path = out_dir / f"campaign_{safe}.png"
         fig.savefig(path)
         paths.append(path)
+    if grid and len(grid) >= 2:
+        paths.append(_plot_grid(rows, grid[0], grid[1], out_dir / "campaign_grid.png", Figure, FigureCanvasAgg))
     return paths
+
+
+def _plot_grid(rows, px: str, py: str, path: Path, Figure, FigureCanvasAgg) -> Path:
+    """Violation rate over two grid parameters (others pooled), each cell labelled k/n and its
+    Clopper-Pearson 95 % upper bound."""
+    xs = [v for v, _ in marginal_groups(rows, px, bins=10 ** 9)]
+    ys = [v for v, _ in marginal_groups(rows, py, bins=10 ** 9)]
+    rate = np.full((len(ys), len(xs)), np.nan)
+    fig = Figure(figsize=(1.3 * len(xs) + 2.5, 0.9 * len(ys) + 1.8), dpi=110, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.subplots()
+    for i, y in enumerate(ys):
+        for j, x in enumerate(xs):
+            g = [r for r in rows if r.get(px) == x and r.get(py) == y]
+            if not g:
+                continue
+            k = sum(1 for r in g if r.get("violation"))
+            rate[i, j] = k / len(g)
+            ax.text(j, i, f"{k}/{len(g)}\n<= {clopper_pearson_upper(k, len(g)):.2f}", ha="center", va="center",
+                    fontsize=8, color="white" if rate[i, j] > 0.5 else "black")
+    im = ax.imshow(rate, origin="lower", cmap="Reds", vmin=0.0, vmax=1.0, aspect="auto")
+    ax.set_xticks(range(len(xs)), [str(v) for v in xs])
+    ax.set_yticks(range(len(ys)), [str(v) for v in ys])
+    ax.set_xlabel(px)
+    ax.set_ylabel(py)
+    fig.colorbar(im, ax=ax, label="violation rate (runs k/n, CP 95 % upper bound)")
+    fig.savefig(path)
+    return path

@@ -560,7 +560,8 @@ def run_campaign(spec: CampaignSpec, out_dir: Path, jobs: int | None = None, sch
     if plot and rows:
         try:
             from analysis.campaign import plot_campaign
-            res["plots"] = [str(p.relative_to(out_dir)) for p in plot_campaign(rows, spec.swept, out_dir / "plots")]
+            res["plots"] = [str(p.relative_to(out_dir)) for p in plot_campaign(rows, spec.swept, out_dir / "plots",
+                                                                         grid=list(spec.grid))]
         except ImportError:
             event(log, "campaign_no_plots", level=logging.WARNING, reason="matplotlib not installed")
     _write_json_atomic(out_dir / "campaign.json", res)

@@ -252,10 +252,11 @@ def test_cli_seed_sweep_and_bad_spec(tmp_path):
 
 def test_plots_one_figure_per_swept_parameter(tmp_path):
     pytest.importorskip("matplotlib")
-    s = spec(seeds=2, grid={"current_speed": [0.3, 0.9]}, random={"thrust_scale": {"dist": "uniform",
-                                                                                     "low": 0.8, "high": 1.2}})
+    s = spec(seeds=2, grid={"current_speed": [0.3, 0.9], "model_error": [0.0, 0.3]},
+             random={"thrust_scale": {"dist": "uniform", "low": 0.8, "high": 1.2}})
     res = cp.run_campaign(s, tmp_path, jobs=1, plot=True)
-    assert sorted(res["plots"]) == ["plots/campaign_current_speed.png", "plots/campaign_thrust_scale.png"]
+    assert sorted(res["plots"]) == ["plots/campaign_current_speed.png", "plots/campaign_grid.png",
+                                    "plots/campaign_model_error.png", "plots/campaign_thrust_scale.png"]
     for p in res["plots"]:
         assert (tmp_path / p).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and (tmp_path / p).stat().st_size > 10_000
 
