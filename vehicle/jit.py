@@ -47,11 +47,23 @@ def cache_dir(root: Path | None = None) -> Path:
     return base / "region-tracking-numba" / source_digest(root)
 
 
+def _writable_cache_dir() -> Path:
+    d = cache_dir()
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+    except OSError:         # no writable home (a service account): the system's temporary directory
+        import tempfile
+        d = Path(tempfile.gettempdir()) / "region-tracking-numba" / d.name
+        d.mkdir(parents=True, exist_ok=True)
+        return d
+
+
 def _load_njit():
     if not _wanted():
         return None
     if not os.environ.get("NUMBA_CACHE_DIR"):
-        os.environ["NUMBA_CACHE_DIR"] = str(cache_dir())     # read by numba when it is imported
+        os.environ["NUMBA_CACHE_DIR"] = str(_writable_cache_dir())     # read by numba when it is imported
     try:
         from numba import njit
     except ImportError:       # asked for but not installed: plain Python, same results, slower
