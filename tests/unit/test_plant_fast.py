@@ -150,38 +150,43 @@ import numpy as np
 import sitl.plant
 from sitl.scenario import load_scenario
 import dataclasses
-sc = load_scenario("paper")
-sc = dataclasses.replace(sc, current=dataclasses.replace(sc.current, frame=sys.argv[1]))
-pl = sc.make_plant()
-rng = np.random.default_rng(3)
-xs = []
-for k in range(1000):                       # 10 s at 100 Hz
-    pl.advance(rng.uniform(-0.8, 0.8, 8), 0.01)
-    xs.append(pl.x.tolist() + pl.thrust.tolist())
-print(json.dumps({"compiled": pl.compiled, "kernel": type(sitl.plant.advance_kernel).__name__, "x": xs}))
+out = {"compiled": None, "kernel": type(sitl.plant.advance_kernel).__name__, "x": {}}
+for frame in ("body", "ned"):
+    sc = load_scenario("paper")
+    sc = dataclasses.replace(sc, current=dataclasses.replace(sc.current, frame=frame))
+    pl = sc.make_plant()
+    rng = np.random.default_rng(3)
+    xs = []
+    for k in range(1000):                       # 10 s at 100 Hz
+        pl.advance(rng.uniform(-0.8, 0.8, 8), 0.01)
+        xs.append(pl.x.tolist() + pl.thrust.tolist())
+    out["compiled"], out["x"][frame] = pl.compiled, xs
+print(json.dumps(out))
 """
 
 
-def _trajectory(frame: str, jit: bool) -> dict:
+def _trajectories(jit: bool) -> dict:
     env = {k: v for k, v in os.environ.items() if k != "RT_JIT"}
     if jit:
         env["RT_JIT"] = "1"
-    r = subprocess.run([sys.executable, "-c", _TRAJ, frame], capture_output=True, text=True, cwd=ROOT, env=env,
+    r = subprocess.run([sys.executable, "-c", _TRAJ], capture_output=True, text=True, cwd=ROOT, env=env,
                        timeout=300)
     assert r.returncode == 0, r.stderr
     return json.loads(r.stdout)
 
 
 @pytest.mark.skipif(importlib.util.find_spec("numba") is None, reason="numba not installed (extra 'fast')")
-@pytest.mark.parametrize("frame", ["body", "ned"])
-def test_compiled_plant_matches_plain_over_10_s(frame):
-    fast, plain = _trajectory(frame, True), _trajectory(frame, False)
+def test_compiled_plant_matches_plain_over_10_s():
+    """Body- and NED-frame current, 10 s of random commands each: compiled and plain agree to 1e-9."""
+    fast, plain = _trajectories(True), _trajectories(False)
     assert fast["compiled"] and fast["kernel"] == "CPUDispatcher"
     assert not plain["compiled"] and plain["kernel"] == "function"
-    a, b = np.array(fast["x"]), np.array(plain["x"])
-    assert a.shape == b.shape == (1000, 20)
-    assert np.max(np.abs(a - b)) < 1e-9
-    assert np.max(np.abs(a[-1, 6:12])) > 0.05       # it moved
+    for frame in ("body", "ned"):
+        a, b = np.array(fast["x"][frame]), np.array(plain["x"][frame])
+        assert a.shape == b.shape == (1000, 20)
+        assert np.max(np.abs(a - b)) < 1e-9, frame
+        assert np.max(np.abs(a[-1, 6:12])) > 0.05       # it moved
+    assert np.max(np.abs(np.array(plain["x"]["body"]) - np.array(plain["x"]["ned"]))) > 1e-3
 
 
 def test_numba_cache_dir_follows_every_source_file(tmp_path):
