@@ -1,9 +1,9 @@
-"""The SITL plant: the true ODIN-class vehicle, its thrusters, current and disturbances.
+"""The SITL plant: the true vehicle (ODIN-class, BlueROV2 Heavy-class, ...), its thrusters, current and disturbances.
 
 State x = [eta (6), nu (6)], integrated by classical RK4 at a fixed step `step_s` (default 5 ms, two
 steps per 10 ms control period). Between calls to `advance` the thruster commands are held
 (zero-order hold). Thrusters: signed-square map to a demanded force, saturated at the asymmetric
-limits, dead band, first-order lag f_dot = (f_cmd - f)/T, solved exactly over each step
+limits, dead band (or, driven by servo PWM, the vehicle file's [thrusters.pwm] curve), first-order lag f_dot = (f_cmd - f)/T, solved exactly over each step
 (f(t0 + s) = f_cmd + (f(t0) - f_cmd) e^{-s/T}) and fed to the RK4 stages at their times. Current and the disturbance's
 random part are held over each step and re-drawn on the step grid from their own seeded generators.
 """
@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from allocation import command_to_thrust, effectiveness
+from allocation import command_to_thrust, effectiveness, pwm_to_thrust
 from vehicle.dynamics import FastModel
 from vehicle.params import VehicleParams
 
@@ -28,6 +28,7 @@ class Plant:
         th = params.thrusters
         self.B = effectiveness(th.positions, th.directions)
         self.n_thr = th.count
+        self.thrust_scale = float(thrust_scale)
         self.fmax = th.max_forward_n * thrust_scale
         self.frev = th.max_reverse_n * thrust_scale
         self.T = th.time_constant_s
@@ -60,6 +61,14 @@ class Plant:
         f[np.abs(f) < self.dead_band] = 0.0
         return f
 
+    def pwm_thrust(self, pwm: np.ndarray) -> np.ndarray:
+        """Demanded thrust per thruster from servo PWM (us) through the vehicle file's [thrusters.pwm]
+        curve (its own dead band; PWM 0 = no pulse = no thrust), times the scenario's thrust_scale."""
+        curve = self.params.thrusters.pwm
+        if curve is None:
+            raise ValueError(f"vehicle {self.params.name!r} has no [thrusters.pwm] curve: it cannot be driven by PWM")
+        return pwm_to_thrust(np.asarray(pwm, dtype=float), curve) * self.thrust_scale
+
     # ---- dynamics ---------------------------------------------------------------------------------
     def deriv(self, x: list, tau: list) -> list:
         """[eta_dot, nu_dot] in plain floats (one RK4 stage), tau the total body wrench."""
@@ -89,7 +98,11 @@ class Plant:
 
     def advance(self, command: np.ndarray, duration: float) -> None:
         """Hold `command` (normalised, per thruster) for `duration` seconds."""
-        f_cmd = self.demanded_thrust(np.asarray(command, dtype=float))
+        self.advance_thrust(self.demanded_thrust(np.asarray(command, dtype=float)), duration)
+
+    def advance_thrust(self, f_cmd: np.ndarray, duration: float) -> None:
+        """Hold the demanded thrust `f_cmd` (N, per thruster, e.g. `pwm_thrust`) for `duration` seconds."""
+        f_cmd = np.asarray(f_cmd, dtype=float)
         n = max(1, int(round(duration / self.h)))
         h = duration / n
         lag_half, lag_full = math.exp(-0.5 * h / self.T), math.exp(-h / self.T)

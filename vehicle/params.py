@@ -18,6 +18,33 @@ class ConfigError(ValueError):
     """A configuration, vehicle or scenario file is invalid; the message names the key."""
 
 
+#: vehicle files shipped in vehicle/data, selectable by name wherever a vehicle file path is accepted
+BUILTIN_VEHICLES = {"odin": "odin.toml", "bluerov2_heavy": "bluerov2_heavy.toml",
+                    "bluerov2_heavy_t200": "bluerov2_heavy_t200.toml"}
+
+PWM_LAWS = ("signed_square", "table")
+
+
+@dataclass(frozen=True)
+class PwmCurve:
+    """A thruster's PWM -> thrust curve, the vehicle file's optional `[thrusters.pwm]` table (all thrusters
+    of the vehicle share it). The functions are in `allocation.thrust_map` (pwm_to_thrust, thrust_to_pwm).
+
+    signed_square: f = F_fwd out|out| above neutral, out = (pwm - neutral) / (range_hi - neutral); below,
+                   F_rev and (pwm - neutral) / (neutral - range_lo).
+    table:         piecewise linear through (table_pwm_us, table_thrust_n)."""
+    neutral_us: float = 1500.0
+    deadband_lo_us: float = 1475.0
+    deadband_hi_us: float = 1525.0
+    range_lo_us: float = 1100.0
+    range_hi_us: float = 1900.0
+    law: str = "signed_square"
+    max_forward_n: float = 51.48
+    max_reverse_n: float = 51.48
+    table_pwm_us: tuple = ()
+    table_thrust_n: tuple = ()
+
+
 @dataclass(frozen=True)
 class ThrusterSet:
     positions: np.ndarray          # (n, 3) m, body FRD
@@ -26,6 +53,7 @@ class ThrusterSet:
     max_reverse_n: float
     time_constant_s: float
     dead_band_n: float
+    pwm: PwmCurve | None = None    # [thrusters.pwm]: the PWM curve (RC-override / servo outputs)
 
     @property
     def count(self) -> int:
@@ -94,6 +122,72 @@ def _num(d: dict, key: str, where: str, positive: bool = True) -> float:
     return float(v)
 
 
+def _pair(d: dict, key: str, where: str, default) -> tuple[float, float]:
+    v = d.get(key, default)
+    if (not isinstance(v, (list, tuple)) or len(v) != 2
+            or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)):
+        raise ConfigError(f"{where}.{key}: expected [low, high] in microseconds, got {v!r}")
+    lo, hi = float(v[0]), float(v[1])
+    if not (0 < lo <= hi):
+        raise ConfigError(f"{where}.{key}: expected 0 < low <= high, got {v!r}")
+    return lo, hi
+
+
+def pwm_curve_from_dict(d: dict, where: str) -> PwmCurve:
+    """Validate a `[thrusters.pwm]` table (errors name the key)."""
+    if not isinstance(d, dict):
+        raise ConfigError(f"{where}: expected a table")
+    known = {"neutral_us", "deadband_us", "range_us", "law", "max_thrust_n", "max_forward_n", "max_reverse_n",
+             "points"}
+    unknown = set(d) - known
+    if unknown:
+        raise ConfigError(f"{where}.{sorted(unknown)[0]}: unknown key (known: {', '.join(sorted(known))})")
+    neutral = _num(d, "neutral_us", where) if "neutral_us" in d else 1500.0
+    db = _pair(d, "deadband_us", where, [1475, 1525])
+    rng = _pair(d, "range_us", where, [1100, 1900])
+    if not (rng[0] < db[0] <= neutral <= db[1] < rng[1]):
+        raise ConfigError(f"{where}: expected range_us[0] < deadband_us[0] <= neutral_us <= deadband_us[1] "
+                          f"< range_us[1], got range {rng}, dead band {db}, neutral {neutral:g}")
+    law = d.get("law", "signed_square")
+    if law not in PWM_LAWS:
+        raise ConfigError(f"{where}.law: expected one of {', '.join(PWM_LAWS)}, got {law!r}")
+    kw = dict(neutral_us=neutral, deadband_lo_us=db[0], deadband_hi_us=db[1], range_lo_us=rng[0],
+              range_hi_us=rng[1], law=law)
+    if law == "signed_square":
+        if "points" in d:
+            raise ConfigError(f"{where}.points: only with law = \"table\"")
+        if "max_thrust_n" in d:
+            if "max_forward_n" in d or "max_reverse_n" in d:
+                raise ConfigError(f"{where}.max_thrust_n: give either max_thrust_n or max_forward_n/max_reverse_n")
+            kw["max_forward_n"] = kw["max_reverse_n"] = _num(d, "max_thrust_n", where)
+        else:
+            kw["max_forward_n"] = _num(d, "max_forward_n", where)
+            kw["max_reverse_n"] = _num(d, "max_reverse_n", where)
+        return PwmCurve(**kw)
+    for k in ("max_thrust_n", "max_forward_n", "max_reverse_n"):
+        if k in d:
+            raise ConfigError(f"{where}.{k}: not used with law = \"table\" (the points give the limits)")
+    pts = _get(d, "points", where)
+    try:
+        a = np.asarray(pts, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError(f"{where}.points: expected a list of [pwm_us, thrust_n]") from None
+    if a.ndim != 2 or a.shape[1] != 2 or a.shape[0] < 4 or not np.all(np.isfinite(a)):
+        raise ConfigError(f"{where}.points: expected at least 4 finite [pwm_us, thrust_n] pairs")
+    pw, th = a[:, 0], a[:, 1]
+    if np.any(np.diff(pw) <= 0):
+        raise ConfigError(f"{where}.points: PWM must increase strictly")
+    if pw[0] > rng[0] or pw[-1] < rng[1]:
+        raise ConfigError(f"{where}.points: must cover range_us {rng[0]:g}-{rng[1]:g}")
+    fwd, rev = pw > db[1], pw < db[0]
+    if not (np.all(th[fwd] > 0) and np.all(th[rev] < 0)):
+        raise ConfigError(f"{where}.points: thrust must be < 0 below and > 0 above the dead band")
+    if np.any(np.diff(th[fwd]) <= 0) or np.any(np.diff(th[rev]) <= 0):
+        raise ConfigError(f"{where}.points: thrust must increase strictly with PWM outside the dead band")
+    kw.update(table_pwm_us=tuple(pw.tolist()), table_thrust_n=tuple(th.tolist()))
+    return PwmCurve(**kw)
+
+
 def vehicle_from_dict(d: dict, source: str = "vehicle") -> VehicleParams:
     rb = _get(d, "rigid_body", source)
     am = _get(d, "added_mass", source)
@@ -115,7 +209,22 @@ def vehicle_from_dict(d: dict, source: str = "vehicle") -> VehicleParams:
         max_reverse_n=_num(th, "max_reverse_n", w_th),
         time_constant_s=_num(th, "time_constant_s", w_th),
         dead_band_n=_num(th, "dead_band_n", w_th, positive=False),
+        pwm=pwm_curve_from_dict(th["pwm"], f"{w_th}.pwm") if "pwm" in th else None,
     )
+    if thrusters.pwm is not None:
+        c = thrusters.pwm
+        if c.law == "table":
+            f_fwd = float(np.interp(c.range_hi_us, c.table_pwm_us, c.table_thrust_n))
+            f_rev = -float(np.interp(c.range_lo_us, c.table_pwm_us, c.table_thrust_n))
+        else:
+            f_fwd, f_rev = c.max_forward_n, c.max_reverse_n
+        # the allocator's limits must be thrust the curve can give
+        if thrusters.max_forward_n > f_fwd * (1 + 1e-9):
+            raise ConfigError(f"{w_th}.max_forward_n: {thrusters.max_forward_n:g} N is more than the pwm curve "
+                              f"gives at {c.range_hi_us:g} us ({f_fwd:g} N)")
+        if thrusters.max_reverse_n > f_rev * (1 + 1e-9):
+            raise ConfigError(f"{w_th}.max_reverse_n: {thrusters.max_reverse_n:g} N is more than the pwm curve "
+                              f"gives at {c.range_lo_us:g} us ({f_rev:g} N)")
     return VehicleParams(
         name=str(d.get("name", "vehicle")),
         provenance=str(d.get("provenance", "")),
@@ -134,10 +243,11 @@ def vehicle_from_dict(d: dict, source: str = "vehicle") -> VehicleParams:
 
 
 def load_vehicle(path: str | Path | None = None) -> VehicleParams:
-    """Load a vehicle file; None or 'odin' gives the built-in ODIN-class set."""
-    if path is None or str(path) == "odin":
-        text = resources.files("vehicle").joinpath("data/odin.toml").read_text()
-        source = "odin.toml"
+    """Load a vehicle file; None gives the built-in ODIN-class set, a name of `BUILTIN_VEHICLES`
+    ('odin', 'bluerov2_heavy') the shipped file of that name."""
+    if path is None or str(path) in BUILTIN_VEHICLES:
+        source = BUILTIN_VEHICLES["odin" if path is None else str(path)]
+        text = resources.files("vehicle").joinpath(f"data/{source}").read_text()
     else:
         p = Path(path)
         try:
