@@ -32,6 +32,7 @@ class StepStatus(enum.IntEnum):
     MISSING = 1      # lockstep: ODOMETRY sent, no answer within the timeout; the last command held
     DROPPED = 2      # the scenario's [sensors] dropout: no ODOMETRY sent; the last command held
     HELD = 3         # realtime: ODOMETRY sent, no answer in the period; the newest command held
+    IDLE = 4         # --autopilot: the step sent no odometry pair (none requested / no EKF origin yet)
 
 
 class Lockstep:

@@ -52,8 +52,8 @@ from sitl.sources import CanCommands, MavlinkCommands
 
 log = logging.getLogger("sitl.serve")
 
-ST_OK, ST_MISSING, ST_DROPPED, ST_HELD = (StepStatus.OK, StepStatus.MISSING, StepStatus.DROPPED,
-                                          StepStatus.HELD)
+ST_OK, ST_MISSING, ST_DROPPED, ST_HELD, ST_IDLE = (StepStatus.OK, StepStatus.MISSING, StepStatus.DROPPED,
+                                                   StepStatus.HELD, StepStatus.IDLE)
 
 
 class SitlServer:
@@ -63,7 +63,7 @@ class SitlServer:
 
     def __init__(self, sc, link: Link, mode: str = "lockstep", rate_hz: float | None = None,
                  timeout_s: float = 0.5, connect_timeout_s: float = 30.0, sensor_errors: bool = True,
-                 frame: str = "ned", clock=time.perf_counter, can=None):
+                 frame: str = "ned", clock=time.perf_counter, can=None, autopilot: dict | None = None):
         if mode not in MODES:
             raise ConfigError(f"mode: expected lockstep or realtime, got {mode!r}")
         self.sc = sc
@@ -102,8 +102,21 @@ class SitlServer:
         self.dropped = 0
         self.pacing = make_pacing(mode, self.dt, self.timeout_s)
         self.can = can                               # CanCommandPort: commands over CAN (None: MAVLink)
-        self.source = CanCommands(can) if can is not None else \
-            MavlinkCommands(self.n_thr, link, self._read_link, self.pacing.keeps_newest, clock)
+        self.autopilot = None                        # sitl.ardusub.ArduSubEmulation (None: rt-sitl's own surface)
+        if autopilot is not None:
+            if can is not None:
+                raise ConfigError("autopilot: --commands can and --autopilot cannot be combined")
+            if self.plant.params.thrusters.pwm is None:
+                raise ConfigError(f"autopilot: the scenario's vehicle {self.plant.params.name!r} has no "
+                                  "[thrusters.pwm] curve (the autopilot drives its thrusters by PWM)")
+            from sitl.ardusub import ArduSubEmulation
+            self.autopilot = ArduSubEmulation(link, self.n_thr, 1e6 / self.rate, self.pacing.keeps_newest,
+                                              clock=clock, **autopilot)
+            self.source = self.autopilot
+        elif can is not None:
+            self.source = CanCommands(can)
+        else:
+            self.source = MavlinkCommands(self.n_thr, link, self._read_link, self.pacing.keeps_newest, clock)
         self.mavlink_commands_ignored = 0
         self.statustexts: list[str] = []
         self._stop = False
@@ -140,6 +153,9 @@ class SitlServer:
 
     # ---- messages -----------------------------------------------------------------------------------
     def _heartbeat_if_due(self, now: float):
+        if self.autopilot is not None:
+            self.autopilot.heartbeat_if_due(now)
+            return
         if now >= self._next_hb:
             self.link.send(heartbeat(M.MAV_TYPE_SUBMARINE, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE))
             self._next_hb = now + 1.0
@@ -182,12 +198,17 @@ class SitlServer:
             now = self.clock()
             if now >= t_end:
                 return False
-            if now >= next_hb:
+            if self.autopilot is not None:
+                self.autopilot.heartbeat_if_due(now)     # an autopilot answers parameters etc. while it waits
+            elif now >= next_hb:
                 self.link.send(heartbeat(M.MAV_TYPE_SUBMARINE, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_STANDBY))
                 next_hb = now + 0.1
             if wait_readable([self.link], min(0.05, t_end - now)):
                 before = self.link.rx_msgs
-                self._read_link(count=False)
+                if self.autopilot is not None:
+                    self.autopilot.service()
+                else:
+                    self._read_link(count=False)
                 if self.link.rx_msgs > before:
                     # CAN: the daemon opens its bus before it sends its first frame; give the adapter
                     # emulation the rest of the connect budget to see the channel opened
@@ -219,6 +240,18 @@ class SitlServer:
         t_us = self.t_usec(k)
         eta, nu = p.eta, p.nu
         drop = self.p_drop > 0 and self.rng.random() < self.p_drop
+        if self.autopilot is not None:
+            if np.any(self.noise):
+                e = self.rng.standard_normal(12) * self.noise
+                eta_m, nu_m = eta + e[:6], nu + e[6:]
+            else:
+                eta_m, nu_m = eta, nu
+            t_sent = self.clock()
+            question = self.autopilot.begin_step(t_us, eta_m, nu_m, drop)
+            if drop:
+                self.dropped += 1
+            self._record(k, t_us * 1e-6, eta, nu, ST_OK if question else ST_DROPPED if drop else ST_IDLE)
+            return t_us, (t_sent if question else None)
         if drop:
             self.dropped += 1
             self._record(k, t_us * 1e-6, eta, nu, ST_DROPPED)
@@ -241,7 +274,8 @@ class SitlServer:
             t_us, t_sent = self._begin_step(k)
             sent = t_sent is not None
             answered = sent and src.answer(t_us, t_sent, pace.answer_wait_s, self._stopped)
-            if not answered:
+            idle = self.rec_status[k] == ST_IDLE      # no question asked: nothing is missing
+            if not answered and not idle:
                 counts, status = pace.no_answer(sent, StepStatus(self.rec_status[k]))
                 self.missing += counts
                 self.rec_status[k] = status
@@ -252,7 +286,10 @@ class SitlServer:
                 self.rec_latency_us[k] = (src.answered_at - t_sent) * 1e6
             self.rec_u[k] = self.cmd
             self.rec_armed[k] = self.cmd_armed
-            self.plant.advance(self.cmd, self.dt)
+            if self.autopilot is not None:           # servo PWM through the vehicle's thruster curve
+                self.plant.advance_thrust(self.plant.pwm_thrust(self.cmd), self.dt)
+            else:
+                self.plant.advance(self.cmd, self.dt)
             src.after_advance(self.plant.thrust)
             self.k = k + 1
             self._heartbeat_if_due(clock())
@@ -274,13 +311,16 @@ class SitlServer:
             "rx_errors": dict(self.link.rx_errors),
             "commands": self.source.name,
             "mavlink_commands_ignored": self.mavlink_commands_ignored,
-            "can": self.source.stats(),
+            "can": self.source.stats() if self.can is not None else {},
+            "autopilot": self.autopilot.stats() if self.autopilot is not None else {},
             "statustexts": self.statustexts[-20:],
         }
 
     def save(self, path: Path, extra: dict | None = None):
         k = self.k
         meta = {"scenario": self.sc.name, "seed": self.sc.seed, "dt": self.dt, "mode": self.mode,
+                "autopilot": "ardusub" if self.autopilot is not None else "",
+                "command_unit": "pwm_us" if self.autopilot is not None else "normalised",
                 "status_codes": {st.name.lower(): int(st) for st in StepStatus}}
         meta.update(extra or {})
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -327,6 +367,16 @@ def add_parser(sub):
                    help="accept RawCommand only from this node id (rtd's can.node_id); 0 = any")
     p.add_argument("--can-capture", type=Path, default=None,
                    help="write every CAN frame received from the daemon to this .npz")
+    p.add_argument("--autopilot", choices=("none", "ardusub"), default="none",
+                   help="ardusub: emulate ArduSub's MAVLink surface (streams on request, parameters, "
+                        "RC_CHANNELS_OVERRIDE to RCIN-passthrough outputs) in front of the plant")
+    p.add_argument("--origin-delay", type=float, default=5.0,
+                   help="ardusub: simulated seconds until the EKF has an origin (LOCAL_POSITION_NED); "
+                        "real ArduSub SITL: 19-30 s")
+    p.add_argument("--passthrough", action="store_true",
+                   help="ardusub: start with SERVO1..8_FUNCTION = 59..66 (RCIN9..16) instead of 33..40 (motors)")
+    p.add_argument("--gcs-sysid", type=int, default=255, help="ardusub: MAV_GCS_SYSID at start")
+    p.add_argument("--rc-override-time", type=float, default=3.0, help="ardusub: RC_OVERRIDE_TIME at start, s")
     p.set_defaults(func=cmd_serve)
 
 
@@ -337,8 +387,9 @@ def cmd_serve(args) -> int:
     for h in logging.getLogger().handlers:     # one event per line, key=value, as rtd
         h.setFormatter(KeyValueFormatter())
     sc = load_scenario(args.scenario).with_overrides(seed=args.seed, duration_s=args.duration)
+    ardusub = getattr(args, "autopilot", "none") == "ardusub"
     try:
-        link = Link(args.url, "sitl", 1, MAV_COMP_ID_VIO)
+        link = Link(args.url, "sitl", 1, M.MAV_COMP_ID_AUTOPILOT1 if ardusub else MAV_COMP_ID_VIO)
     except (LinkError, ValueError) as e:
         raise ConfigError(f"url: {e}") from None
     can = None
@@ -354,12 +405,22 @@ def cmd_serve(args) -> int:
         except (OSError, ValueError) as e:
             link.close()
             raise ConfigError(f"can: {e}") from None
-    srv = SitlServer(sc, link, args.mode, args.rate, args.timeout, args.connect_timeout,
-                     not args.no_sensor_errors, args.frame, can=can)
+    autopilot = None
+    if ardusub:
+        autopilot = {"origin_delay_s": args.origin_delay, "passthrough": args.passthrough,
+                     "gcs_sysid": args.gcs_sysid, "rc_override_time_s": args.rc_override_time}
+    try:
+        srv = SitlServer(sc, link, args.mode, args.rate, args.timeout, args.connect_timeout,
+                         not args.no_sensor_errors, args.frame, can=can, autopilot=autopilot)
+    except ConfigError:
+        link.close()
+        raise
     signal.signal(signal.SIGTERM, srv.stop)
     signal.signal(signal.SIGINT, srv.stop)
     if args.ready:
         info = {"local": link.local_address, "url": args.url, "commands": args.commands}
+        if srv.autopilot is not None:
+            info.update(srv.autopilot.info())
         if can is not None:
             info.update(can.info())
         sys.stdout.write("READY " + json.dumps(info) + "\n")
