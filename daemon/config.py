@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
 
-from vehicle.params import ConfigError, VehicleParams, load_vehicle
+from vehicle.params import BUILTIN_VEHICLES, ConfigError, VehicleParams, load_vehicle
 
 from tracking.tables import dataclass_from_table
 from tracking.controller import Boundaries
@@ -215,7 +215,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
     vfile = d.get("vehicle", "odin")
     if not isinstance(vfile, str):
         raise ConfigError("vehicle: expected a vehicle file path or 'odin'")
-    if vfile != "odin" and base_dir is not None and not Path(vfile).is_absolute():
+    if vfile not in BUILTIN_VEHICLES and base_dir is not None and not Path(vfile).is_absolute():
         vfile = str((base_dir / vfile))
     try:
         vehicle = load_vehicle(vfile)

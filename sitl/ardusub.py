@@ -38,6 +38,8 @@ S = ArduPilot source file):
 * HIL_ACTUATOR_CONTROLS: no handler, no ACK, no effect (M), counted. MAV_CMD_DO_SET_ACTUATOR: UNSUPPORTED
   (M). MAV_CMD_DO_SET_SERVO on a motor channel: FAILED + "ServoRelayEvent: Channel n is already in use"
   (M); on a channel with function 0 it sets that output (M: accepted).
+* `arm_after_s` (`--arm-after S`) arms the vehicle once at that simulated time, standing in for the pilot
+  who arms it from the ground station.
 * Messages addressed to another system or component (target_system not 0 / MAV_SYSID, target_component
   not 0 / 1) are not processed (S: libraries/GCS_MAVLink/MAVLink_routing.cpp), counted `not_for_us`.
 
@@ -141,7 +143,7 @@ class ArduSubEmulation:
 
     def __init__(self, link, n_thrusters: int, step_us: float, keeps_newest: bool, origin_delay_s: float = 5.0,
                  passthrough: bool = False, gcs_sysid: int = 255, rc_override_time_s: float = 3.0,
-                 sysid: int = 1, clock=time.perf_counter):
+                 sysid: int = 1, arm_after_s: float | None = None, clock=time.perf_counter):
         if not 1 <= n_thrusters <= 8:
             raise ConfigError(f"vehicle: the ArduSub emulation drives SERVO1..8, got {n_thrusters} thrusters")
         if not (origin_delay_s >= 0 and math.isfinite(origin_delay_s)):
@@ -153,6 +155,9 @@ class ArduSubEmulation:
         self.step_us = float(step_us)
         self.keeps_newest = bool(keeps_newest)
         self.origin_delay_us = origin_delay_s * 1e6
+        if arm_after_s is not None and not (arm_after_s >= 0 and math.isfinite(arm_after_s)):
+            raise ConfigError("arm-after: must be >= 0")
+        self.arm_after_us = None if arm_after_s is None else arm_after_s * 1e6   # the pilot arms (GCS)
         self.sysid = int(sysid)
         self.clock = clock
         self.params = default_parameters(sysid, gcs_sysid, passthrough, rc_override_time_s)
@@ -421,6 +426,12 @@ class ArduSubEmulation:
         if not self.origin_set and self.now_us >= self.origin_delay_us:
             self.origin_set = True
             self.statustext(M.MAV_SEVERITY_INFO, "EKF3 IMU0 origin set")
+        if self.arm_after_us is not None and self.now_us >= self.arm_after_us:
+            self.arm_after_us = None                     # once: later disarms stand
+            if not self.armed:
+                self.armed = True
+                self._next_hb = 0.0
+                event(log, "ardusub_armed", by="arm-after", t=self.now_us * 1e-6)
 
     def _latlng(self) -> tuple[int, int]:
         if not self.origin_set:

@@ -1,7 +1,8 @@
 """`rt-sitl demo --out DIR`: `rt-sitl serve` and `rtd` as two OS processes over UDP on 127.0.0.1.
 
     rt-sitl demo --out DIR [--scenario paper|PATH] [--seed N] [--duration S] [--controller blf|a|b]
-                 [--realtime] [--gcs-port P] [--output mavlink|can|both] [--no-plot]
+                 [--realtime] [--gcs-port P] [--output mavlink|can|both] [--autopilot none|ardusub]
+                 [--no-plot]
 
 1. starts ``rt-sitl serve --url udpin:127.0.0.1:0 --ready`` (the SITL binds a free port and says which),
 2. writes DIR/rtd.toml from the scenario (vehicle, reference, boundaries, gains, control rate; lockstep
@@ -19,6 +20,15 @@ statistics, `rtd --stats`), rtd.log and sitl.log (events).
 ESCs behind an slcan adapter emulation on 127.0.0.1 (``rt-sitl serve --commands can``), rtd gets
 ``output = "can"`` and a ``[can]`` table pointing at it; odometry, telemetry and the GCS link stay MAVLink.
 Every CAN frame rtd sent is kept in DIR/can-frames.npz (`sitl.can_commands.load_capture`).
+
+``--autopilot ardusub`` (use ``--scenario bluerov2``: a vehicle with a [thrusters.pwm] curve): the SITL
+emulates ArduSub in front of the plant (``rt-sitl serve --autopilot ardusub --passthrough``: SERVO1..8 =
+RCIN9..16 as a field team sets them, EKF origin after ``ARDUSUB_ORIGIN_DELAY_S``, armed by "the pilot" at
+once), and rtd gets the ArduPilot odometry source and the RC-override output:
+``[odometry] source = "ardupilot"``, ``output = "rc_override"``, ``[rc_override] channels = [9, ..., 16]``,
+``system_id = 255``. Both run on the wall clock (the autopilot is real time; rtd's ArduPilot source needs
+``loop.clock = "wall"``). An rtd without those keys exits at once; the demo then fails and says so. The
+reference time starts at the first live (non-neutral) RC override the SITL applied.
 """
 from __future__ import annotations
 
@@ -37,9 +47,9 @@ import numpy as np
 from runtime.events import parse_kv_line
 from runtime.procs import ChildProcess, child_env
 from tracking.record import columns, load_log
-from vehicle.params import ConfigError
+from vehicle.params import BUILTIN_VEHICLES, ConfigError
 
-from sitl.scenario import load_scenario
+from sitl.scenario import BUILTIN, load_scenario
 from analysis.summary import summarize
 
 
@@ -80,19 +90,25 @@ def toml_dumps(d: dict, _prefix: str = "") -> str:
 
 
 def scenario_vehicle_file(name_or_path: str) -> str:
-    if name_or_path == "paper":
-        text = resources.files("sitl").joinpath("scenarios/paper.toml").read_text()
+    if name_or_path in BUILTIN:
+        text = resources.files("sitl").joinpath(f"scenarios/{name_or_path}.toml").read_text()
     else:
         text = Path(name_or_path).read_text()
     v = tomllib.loads(text).get("vehicle", "odin")
-    if v != "odin" and name_or_path != "paper" and not Path(v).is_absolute():
+    if v not in BUILTIN_VEHICLES and name_or_path not in BUILTIN and not Path(v).is_absolute():
         # scenario vehicle paths are used as given (relative to the working directory)
         v = str(Path(v).resolve())
     return v
 
 
+#: `--autopilot ardusub`: simulated seconds until the emulated EKF has an origin (real ArduSub SITL: 19-30 s)
+ARDUSUB_ORIGIN_DELAY_S = 3.0
+AUTOPILOTS = ("none", "ardusub")
+
+
 def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int, gcs_port: int,
-                      log_path: Path, realtime: bool, output: str = "mavlink", can_url: str = "") -> dict:
+                      log_path: Path, realtime: bool, output: str = "mavlink", can_url: str = "",
+                      autopilot: str = "none") -> dict:
     tables = {k: dict(v) for k, v in sc.controller_tables.items()}
     cfg = {
         "vehicle": scenario_vehicle_file(scenario_arg),
@@ -107,6 +123,14 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
         "boundaries": dataclasses.asdict(sc.boundaries),
         "reference": dict(sc.reference_table),
     }
+    if autopilot == "ardusub":
+        # ArduSub: odometry from ATTITUDE_QUATERNION + LOCAL_POSITION_NED, thrusters by RC_CHANNELS_OVERRIDE
+        # to the RCIN9..16 passthrough of SERVO1..n, sent as the GCS system id ArduSub accepts
+        n = sc.vehicle.thrusters.count
+        cfg["output"] = "rc_override"
+        cfg["loop"]["clock"] = "wall"
+        cfg["odometry"] = {"source": "ardupilot"}
+        cfg["rc_override"] = {"channels": list(range(9, 9 + n)), "system_id": 255}
     if output in ("can", "both"):
         cfg["can"] = {"interface": "slcan", "channel": can_url, "bitrate": 1000000, "sleep_after_open": 0.0,
                       "node_id": 10, "priority": 8, "status_timeout_s": 0.5}
@@ -193,9 +217,20 @@ def _num(s, default=math.nan):
 
 def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, duration: float | None = None,
              controller: str = "blf", realtime: bool = False, gcs_port: int = 0, plot: bool = True,
-             sensor_errors: bool = True, on_ready=None, output: str = "mavlink") -> dict:
+             sensor_errors: bool = True, on_ready=None, output: str = "mavlink", autopilot: str = "none") -> dict:
     """Run the two-process demo; returns the summary dict (also written to out/summary.json)."""
     sc = load_scenario(scenario).with_overrides(seed=seed, duration_s=duration)
+    if autopilot not in AUTOPILOTS:
+        raise ConfigError(f"autopilot: expected one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
+    ardusub = autopilot == "ardusub"
+    if ardusub:
+        if output != "mavlink":
+            raise ConfigError("autopilot: with --autopilot ardusub the thrusters are driven by RC override "
+                              "(leave --output at its default)")
+        if sc.vehicle.thrusters.pwm is None:
+            raise ConfigError(f"autopilot: the scenario's vehicle {sc.vehicle.name!r} has no [thrusters.pwm] "
+                              "curve (try --scenario bluerov2)")
+        realtime = True                        # ArduSub and rtd's ArduPilot source run on the wall clock
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if output not in ("mavlink", "can", "both"):
@@ -217,6 +252,9 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         sitl_argv.append("--no-sensor-errors")
     if use_can:
         sitl_argv += ["--commands", "can", "--can-capture", str(cap_path)]
+    if ardusub:
+        sitl_argv += ["--autopilot", "ardusub", "--passthrough", "--origin-delay", repr(ARDUSUB_ORIGIN_DELAY_S),
+                      "--arm-after", "0"]
     sitl = ChildProcess(sitl_argv, env=env, stderr_path=out / "sitl.log")
     rtd = None
     try:
@@ -227,7 +265,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         port = int(ready_info["local"].rsplit(":", 1)[1])
         gport = gcs_port or _free_udp_port()
         cfg = daemon_config_for(sc, scenario, controller, port, gport, dlog_path, realtime, output,
-                                ready_info.get("can_url", ""))
+                                ready_info.get("can_url", ""), autopilot)
         (out / "rtd.toml").write_text("# written by rt-sitl demo\n" + toml_dumps(cfg))
         rtd = ChildProcess([py, "-m", "daemon.main", "--config", str(out / "rtd.toml"), "--stats", str(stats_path)],
                            env=env, stderr_path=out / "rtd.log")
@@ -235,7 +273,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             on_ready({"sitl_port": port, "gcs_url": f"udpout:127.0.0.1:{gport}", "rtd_pid": rtd.p.pid,
                       "sitl_pid": sitl.p.pid, "can_url": ready_info.get("can_url")})
         budget = 60.0 + (sc.duration_s * 1.5 if realtime else sc.duration_s)   # lockstep rtf >= 1 assumed
-        end = sitl.wait_out("END ", budget)
+        end = _wait_end(sitl, rtd, budget, out, ardusub)
         if end is None:
             raise RuntimeError(f"rt-sitl serve did not finish in {budget:.0f} s (see {out / 'sitl.log'}, "
                                f"{out / 'rtd.log'})")
@@ -260,7 +298,11 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     truth = load_truth(truth_path)
     dlog = load_log(dlog_path) if dlog_path.exists() else None
     t_offset = 0.0
-    if realtime:
+    if ardusub:
+        pwm = truth["command"]                 # servo PWM: the reference starts with rtd's first live override
+        live = np.flatnonzero(np.any((pwm != 1500) & (pwm != 0), axis=1))
+        t_offset = float(truth["t"][live[0]]) if live.size else 0.0
+    elif realtime:
         armed = np.flatnonzero(truth["armed"])
         t_offset = float(truth["t"][armed[0]]) if armed.size else 0.0
     data, cols, matched = merge_truth(sc, controller, truth, dlog, t_offset)
@@ -300,6 +342,20 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         "reference_time_offset_s": t_offset,
         "demo_wall_s": round(demo_wall, 3),
     })
+    if ardusub:
+        ap = sitl_stats.get("autopilot", {})
+        summary["run"] = ("demo (rt-sitl serve --autopilot ardusub + rtd, separate processes, MAVLink 2 over UDP "
+                          "127.0.0.1; odometry ATTITUDE_QUATERNION + LOCAL_POSITION_NED, thrusters RC_CHANNELS_OVERRIDE)")
+        summary.update({
+            "autopilot": "ardusub",
+            "overrides_rx": ap.get("overrides_rx"),
+            "overrides_accepted": ap.get("overrides_accepted"),
+            "overrides_refused_wrong_sysid": ap.get("overrides_refused"),
+            "override_fields_ignored": ap.get("override_fields_ignored"),
+            "override_lapses": ap.get("lapses"),
+            "hil_actuator_controls_ignored": ap.get("hil_actuator_controls_ignored"),
+            "ardusub_statustexts": ap.get("statustexts_sent"),
+        })
     if use_can:
         cs = sitl_stats.get("can", {})
         summary.update({
@@ -327,6 +383,27 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     return summary
 
 
+def _wait_end(sitl, rtd, budget: float, out: Path, ardusub: bool) -> str | None:
+    """The SITL's END line, or None after `budget` s. With --autopilot ardusub an rtd that exits first
+    (typically: it does not know the ArduPilot configuration keys) ends the demo with a clear error."""
+    if not ardusub:
+        return sitl.wait_out("END ", budget)
+    t_end = time.monotonic() + budget
+    while time.monotonic() < t_end:
+        end = sitl.wait_out("END ", min(0.5, max(0.0, t_end - time.monotonic())))
+        if end is not None:
+            return end
+        rc = rtd.poll()
+        if rc is not None:
+            errs = [ln for ln in (out / "rtd.log").read_text(errors="replace").splitlines()
+                    if "error" in ln.lower()] if (out / "rtd.log").exists() else []
+            hint = errs[-1] if errs else f"exit status {rc}"
+            raise RuntimeError(f"rtd exited (status {rc}) before the ArduSub run ended: {hint}. rtd needs the "
+                               f"ArduPilot odometry source and the RC-override output (odometry.source = "
+                               f"\"ardupilot\", output = \"rc_override\", [rc_override]); see {out / 'rtd.log'}")
+    return None
+
+
 def _free_udp_port() -> int:
     import socket
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -350,6 +427,9 @@ def add_parser(sub):
     p.add_argument("--no-sensor-errors", action="store_true", help="ignore the scenario's [sensors] table")
     p.add_argument("--output", choices=("mavlink", "can", "both"), default="mavlink",
                    help="thruster commands: MAVLink (default), DroneCAN over an emulated slcan adapter, or both")
+    p.add_argument("--autopilot", choices=AUTOPILOTS, default="none",
+                   help="ardusub: the SITL emulates ArduSub (use --scenario bluerov2); rtd reads its streams "
+                        "and drives the thrusters by RC override; wall clock")
     p.add_argument("--no-plot", action="store_true")
     p.set_defaults(func=cmd_demo)
 
@@ -361,7 +441,7 @@ def cmd_demo(args) -> int:
     try:
         s = run_demo(args.out, args.scenario, args.seed, args.duration, args.controller, args.realtime,
                      args.gcs_port, not args.no_plot, not args.no_sensor_errors, on_ready=ready,
-                     output=args.output)
+                     output=args.output, autopilot=args.autopilot)
     except RuntimeError as e:
         sys.stderr.write(f"rt-sitl demo: {e}\n")
         return 1
@@ -377,6 +457,7 @@ def cmd_demo(args) -> int:
             "steady_yaw_max_rad", "min_outer_margin_m", "min_yaw_margin_rad", "thrust_rms_n",
             "late_commands", "missing_commands", "dropped_odometry", "latency_us_p50", "latency_us_p99",
             "sitl_rtf", "wall_s", "demo_wall_s", "daemon_failsafes", "daemon_maxrss_mb", "can_commands_rx",
-            "daemon_can_send_us_p50", "daemon_can_send_us_p99")
+            "daemon_can_send_us_p50", "daemon_can_send_us_p99", "overrides_accepted",
+            "overrides_refused_wrong_sysid", "override_lapses")
     print(json.dumps({k: s.get(k) for k in keys}, indent=2))
     return 0

@@ -19,7 +19,7 @@ from vehicle.params import ConfigError, VehicleParams, load_vehicle, perturb
 from sitl.environment import Current, CurrentSpec, Disturbance, DisturbanceSpec
 from sitl.plant import Plant
 
-BUILTIN = ("paper",)
+BUILTIN = ("paper", "bluerov2")
 _TOP_KEYS = {"name", "description", "duration_s", "seed", "vehicle", "control_rate_hz", "plant_step_s",
              "thrust_scale", "initial", "reference", "boundaries", "current", "disturbance",
              "model_error", "controller", "sensors"}

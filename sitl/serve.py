@@ -377,6 +377,8 @@ def add_parser(sub):
                    help="ardusub: start with SERVO1..8_FUNCTION = 59..66 (RCIN9..16) instead of 33..40 (motors)")
     p.add_argument("--gcs-sysid", type=int, default=255, help="ardusub: MAV_GCS_SYSID at start")
     p.add_argument("--rc-override-time", type=float, default=3.0, help="ardusub: RC_OVERRIDE_TIME at start, s")
+    p.add_argument("--arm-after", type=float, default=None,
+                   help="ardusub: arm the vehicle at this simulated time, s (the pilot arming it; default never)")
     p.set_defaults(func=cmd_serve)
 
 
@@ -408,7 +410,8 @@ def cmd_serve(args) -> int:
     autopilot = None
     if ardusub:
         autopilot = {"origin_delay_s": args.origin_delay, "passthrough": args.passthrough,
-                     "gcs_sysid": args.gcs_sysid, "rc_override_time_s": args.rc_override_time}
+                     "gcs_sysid": args.gcs_sysid, "rc_override_time_s": args.rc_override_time,
+                     "arm_after_s": args.arm_after}
     try:
         srv = SitlServer(sc, link, args.mode, args.rate, args.timeout, args.connect_timeout,
                          not args.no_sensor_errors, args.frame, can=can, autopilot=autopilot)
