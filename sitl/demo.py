@@ -131,6 +131,7 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
         cfg["loop"]["clock"] = "wall"
         cfg["odometry"] = {"source": "ardupilot"}
         cfg["rc_override"] = {"channels": list(range(9, 9 + n)), "system_id": 255}
+        cfg["reference"] = armed_pose_reference(sc.reference_table, sc.eta0)
     if output in ("can", "both"):
         cfg["can"] = {"interface": "slcan", "channel": can_url, "bitrate": 1000000, "sleep_after_open": 0.0,
                       "node_id": 10, "priority": 8, "status_timeout_s": 0.5}
@@ -139,15 +140,60 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
 
 # ---- merge + summary -------------------------------------------------------------------------------------
 
-def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: float = 0.0):
+def _rz(psi: float) -> np.ndarray:
+    c, s_ = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def armed_pose_reference(table: dict, eta0) -> dict:
+    """The scenario's NED waypoints reference (which starts at the initial pose eta0) as rtd's
+    ``frame = "armed_pose"`` table: points relative to eta0 in the frame of its heading, numeric yaw
+    relative to it; rtd anchors it where the vehicle is when it arms."""
+    if table.get("type") != "waypoints" or table.get("frame", "ned") != "ned":
+        raise ConfigError("reference: --autopilot ardusub needs a NED waypoints reference in the scenario "
+                          "(it is given to rtd relative to the pose at arm)")
+    e0 = np.asarray(eta0, dtype=float)
+    R = _rz(-float(e0[5]))
+    t = dict(table)
+    t["frame"] = "armed_pose"
+    t["points"] = [[round(float(v), 9) for v in R @ (np.asarray(p, float) - e0[:3])] for p in table["points"]]
+    if t.get("yaw", "path") != "path":
+        t["yaw"] = float(t["yaw"]) - float(e0[5])
+    return t
+
+
+class _AnchoredTruthReference:
+    """The scenario's reference moved to the true pose at arm (what rtd's armed_pose reference is)."""
+
+    def __init__(self, inner, eta0, eta_arm):
+        self.inner = inner
+        self.e0 = np.asarray(eta0, float)
+        self.ea = np.asarray(eta_arm, float)
+        self.dpsi = float(self.ea[5] - self.e0[5])
+        self.R = _rz(self.dpsi)
+
+    def sample(self, t: float):
+        from tracking.reference import RefSample
+        r = self.inner.sample(t)
+        return RefSample(self.ea[:3] + self.R @ (r.p - self.e0[:3]), self.R @ r.v, self.R @ r.a,
+                         r.psi + self.dpsi, r.psi_dot, r.psi_ddot, r.segment)
+
+
+def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: float = 0.0,
+                anchored: bool = False):
     """The demo's log in the record schema: the daemon's rows (observer, wrench, thrust, commands, flags)
     at each SITL step, with the state, errors and funnel columns recomputed from the *true* state by the
     same `Controller.report` the in-process run uses. Steps without a daemon row hold the previous row
-    (the command was held). Returns (data array, columns, rows matched)."""
+    (the command was held). `anchored`: the reference is moved to the true pose at t_offset (rtd's
+    armed_pose reference). Returns (data array, columns, rows matched)."""
     from tracking.laws import make_controller
 
     ctrl = make_controller(controller, sc.vehicle, sc.reference(), sc.boundaries, sc.controller_tables,
                            period=sc.dt)
+    reference = ctrl.reference
+    if anchored:
+        k0 = int(np.searchsorted(truth["t"], t_offset - 1e-9))
+        reference = _AnchoredTruthReference(reference, sc.eta0, truth["eta"][min(k0, len(truth["t"]) - 1)])
     n_thr = sc.vehicle.thrusters.count
     cols = columns(n_thr)
     ix = {c: i for i, c in enumerate(cols)}
@@ -175,7 +221,7 @@ def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: f
             matched += 1
         row = prev.copy()
         eta, nu = eta_all[k], nu_all[k]
-        ref = ctrl.reference.sample(t_ref)
+        ref = reference.sample(t_ref)
         rep = ctrl.report(t_ref, eta, ref)
         row[ix["t"]] = t_ref
         row[ix["ref_x"]:ix["ref_x"] + 3] = ref.p
@@ -305,7 +351,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     elif realtime:
         armed = np.flatnonzero(truth["armed"])
         t_offset = float(truth["t"][armed[0]]) if armed.size else 0.0
-    data, cols, matched = merge_truth(sc, controller, truth, dlog, t_offset)
+    data, cols, matched = merge_truth(sc, controller, truth, dlog, t_offset, anchored=ardusub)
     np.savez_compressed(out / "log.npz", data=data, columns=np.array(cols))
     logd = {c: data[:, i] for i, c in enumerate(cols)}
     stats = _daemon_stats(stats_path)
