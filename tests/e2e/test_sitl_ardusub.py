@@ -211,3 +211,37 @@ def test_motor_functions_odometry_denied_rates_capped_commands():
     u = srv.rec_u[: srv.k]
     assert np.all(u == 1500) and np.all(srv.rec_f[: srv.k] == 0.0)
     assert st["overrides_accepted"] >= 90 and st["override_fields_ignored"] == 8 * st["overrides_accepted"]
+
+
+def test_cli_serve_ardusub(procs):
+    """`rt-sitl serve --autopilot ardusub` as a process: READY names the emulation, --passthrough sets
+    SERVO1..8_FUNCTION = 59..66, --arm-after arms it, the GCS's overrides are accepted (DONE statistics)."""
+    import json
+
+    from procs import PY
+    sitl = procs([PY, "-m", "sitl.cli", "serve", "--scenario", "bluerov2", "--url", "udpin:127.0.0.1:0",
+                  "--duration", "1.0", "--autopilot", "ardusub", "--passthrough", "--origin-delay", "0.1",
+                  "--arm-after", "0.5", "--no-sensor-errors", "--ready", "--connect-timeout", "20"])
+    ready = sitl.wait_out("READY ", 30.0)
+    assert ready is not None, sitl.err
+    info = json.loads(ready)
+    assert info["autopilot"] == "ardusub" and info["servo_functions"] == list(range(59, 67))
+    port = int(info["local"].rsplit(":", 1)[1])
+    c = Link(f"udpout:127.0.0.1:{port}", "gcs", GCS, 190)
+    c.mav = APM.MAVLink(None, srcSystem=GCS, srcComponent=190)
+    try:
+        c.send(APM.MAVLink_heartbeat_message(6, 8, 0, 0, 4, 3))
+        c.send(interval(31, 10000))
+        c.send(interval(32, 10000))
+        t_end = time.monotonic() + 30.0
+        done = None
+        while done is None and time.monotonic() < t_end:
+            for m in c.read():
+                if m.get_type() == "LOCAL_POSITION_NED":
+                    c.send(override([1600] * 8))
+            done = sitl.wait_out("DONE ", 0.001)
+    finally:
+        c.close()
+    assert done is not None, sitl.err
+    ap = json.loads(done)["autopilot"]
+    assert ap["armed"] and ap["origin_set"] and ap["overrides_accepted"] >= 50 and ap["overrides_refused"] == 0

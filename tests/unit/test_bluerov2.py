@@ -178,3 +178,22 @@ def test_pwm_drive_needs_a_curve():
               Disturbance(DisturbanceSpec(enabled=False), np.random.default_rng(0)))
     with pytest.raises(ValueError, match="pwm"):
         p.pwm_thrust([1500] * 8)
+
+
+def test_demo_writes_the_agreed_ardupilot_keys():
+    """rt-sitl demo --autopilot ardusub: rtd's config has exactly the keys agreed with the daemon side, the
+    scenario's waypoints relative to the start pose as an armed_pose reference."""
+    from sitl.demo import daemon_config_for
+    from sitl.scenario import load_scenario
+    from pathlib import Path
+    sc = load_scenario("bluerov2")
+    cfg = daemon_config_for(sc, "bluerov2", "blf", 14560, 14551, Path("log.npz"), True, autopilot="ardusub")
+    assert cfg["vehicle"] == "bluerov2_heavy" and cfg["output"] == "rc_override"
+    assert cfg["odometry"] == {"source": "ardupilot"}
+    assert cfg["rc_override"] == {"channels": list(range(9, 17)), "system_id": 255}
+    assert cfg["loop"]["clock"] == "wall"
+    ref = cfg["reference"]
+    assert ref["frame"] == "armed_pose"
+    p0 = np.asarray(sc.reference_table["points"], float) - sc.eta0[:3]
+    np.testing.assert_allclose(ref["points"], p0)
+    assert daemon_config_for(sc, "bluerov2", "blf", 1, 2, Path("l"), True)["output"] == "mavlink"
