@@ -163,6 +163,8 @@ class ArduSubEmulation:
         self.params = default_parameters(sysid, gcs_sysid, passthrough, rc_override_time_s)
         self.armed = False
         self.now_us = 0                        # simulated time of the current step (time_boot = 0 at step 0)
+        self._eta = np.zeros(6)                # the state the streams report (set_state)
+        self._nu = np.zeros(6)
         self.origin_set = False
         self.intervals: dict[int, int] = dict(DEFAULT_INTERVAL_US)   # msg id -> interval us (absent: off)
         self._next_due: dict[int, float] = {}

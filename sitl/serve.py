@@ -112,6 +112,7 @@ class SitlServer:
             from sitl.ardusub import ArduSubEmulation
             self.autopilot = ArduSubEmulation(link, self.n_thr, 1e6 / self.rate, self.pacing.keeps_newest,
                                               clock=clock, **autopilot)
+            self.autopilot.set_state(0, self.plant.eta, self.plant.nu)   # what it reports before the first step
             self.source = self.autopilot
         elif can is not None:
             self.source = CanCommands(can)

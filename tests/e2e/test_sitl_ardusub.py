@@ -176,7 +176,8 @@ def test_motor_functions_odometry_denied_rates_capped_commands():
     s = Session(1.5, origin_delay_s=0.5)
 
     def setup():
-        return [interval(31, 2500), interval(32, 10000), interval(331, 10000),
+        return [cmd(APM.MAV_CMD_REQUEST_MESSAGE, 30),                # answered even before the first step
+                interval(31, 2500), interval(32, 10000), interval(331, 10000),
                 cmd(APM.MAV_CMD_REQUEST_MESSAGE, 331), cmd(APM.MAV_CMD_DO_SET_ACTUATOR, 0.5),
                 cmd(APM.MAV_CMD_DO_SET_SERVO, 1, 1700), cmd(APM.MAV_CMD_COMPONENT_ARM_DISARM, 1),
                 APM.MAVLink_param_request_read_message(1, 1, b"MAV_GCS_SYSID", -1),
@@ -187,7 +188,8 @@ def test_motor_functions_odometry_denied_rates_capped_commands():
     acks = s.acks()
     interval_acks = [m.result for m in s.of("COMMAND_ACK") if m.command == APM.MAV_CMD_SET_MESSAGE_INTERVAL]
     assert interval_acks == [APM.MAV_RESULT_ACCEPTED, APM.MAV_RESULT_ACCEPTED, APM.MAV_RESULT_DENIED]
-    assert acks[APM.MAV_CMD_REQUEST_MESSAGE] == APM.MAV_RESULT_FAILED
+    request_acks = [m.result for m in s.of("COMMAND_ACK") if m.command == APM.MAV_CMD_REQUEST_MESSAGE]
+    assert request_acks == [APM.MAV_RESULT_ACCEPTED, APM.MAV_RESULT_FAILED]     # ATTITUDE yes, ODOMETRY no
     assert acks[APM.MAV_CMD_DO_SET_ACTUATOR] == APM.MAV_RESULT_UNSUPPORTED
     assert acks[APM.MAV_CMD_DO_SET_SERVO] == APM.MAV_RESULT_FAILED
     assert acks[APM.MAV_CMD_COMPONENT_ARM_DISARM] == APM.MAV_RESULT_ACCEPTED
