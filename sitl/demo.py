@@ -28,7 +28,8 @@ once), and rtd gets the ArduPilot odometry source and the RC-override output:
 ``[odometry] source = "ardupilot"``, ``output = "rc_override"``, ``[rc_override] channels = [9, ..., 16]``,
 ``system_id = 255``. Both run on the wall clock (the autopilot is real time; rtd's ArduPilot source needs
 ``loop.clock = "wall"``). An rtd without those keys exits at once; the demo then fails and says so. The
-reference time starts at the first live (non-neutral) RC override the SITL applied.
+reference time starts at the first live (non-neutral) RC override the SITL applied. ``--rtd-vehicle odin``
+gives rtd a wrong model on purpose (the plant keeps the scenario's vehicle).
 """
 from __future__ import annotations
 
@@ -263,7 +264,8 @@ def _num(s, default=math.nan):
 
 def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, duration: float | None = None,
              controller: str = "blf", realtime: bool = False, gcs_port: int = 0, plot: bool = True,
-             sensor_errors: bool = True, on_ready=None, output: str = "mavlink", autopilot: str = "none") -> dict:
+             sensor_errors: bool = True, on_ready=None, output: str = "mavlink", autopilot: str = "none",
+             rtd_vehicle: str | None = None) -> dict:
     """Run the two-process demo; returns the summary dict (also written to out/summary.json)."""
     sc = load_scenario(scenario).with_overrides(seed=seed, duration_s=duration)
     if autopilot not in AUTOPILOTS:
@@ -312,6 +314,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         gport = gcs_port or _free_udp_port()
         cfg = daemon_config_for(sc, scenario, controller, port, gport, dlog_path, realtime, output,
                                 ready_info.get("can_url", ""), autopilot)
+        if rtd_vehicle:                        # rtd's nominal model differs from the plant (e.g. odin on a BlueROV2)
+            cfg["vehicle"] = rtd_vehicle if rtd_vehicle in BUILTIN_VEHICLES else str(Path(rtd_vehicle).resolve())
         (out / "rtd.toml").write_text("# written by rt-sitl demo\n" + toml_dumps(cfg))
         rtd = ChildProcess([py, "-m", "daemon.main", "--config", str(out / "rtd.toml"), "--stats", str(stats_path)],
                            env=env, stderr_path=out / "rtd.log")
@@ -476,6 +480,9 @@ def add_parser(sub):
     p.add_argument("--autopilot", choices=AUTOPILOTS, default="none",
                    help="ardusub: the SITL emulates ArduSub (use --scenario bluerov2); rtd reads its streams "
                         "and drives the thrusters by RC override; wall clock")
+    p.add_argument("--rtd-vehicle", default=None,
+                   help="rtd's vehicle file (name or path) instead of the scenario's: a wrong model on purpose, "
+                        "e.g. odin on the bluerov2 plant")
     p.add_argument("--no-plot", action="store_true")
     p.set_defaults(func=cmd_demo)
 
@@ -487,7 +494,7 @@ def cmd_demo(args) -> int:
     try:
         s = run_demo(args.out, args.scenario, args.seed, args.duration, args.controller, args.realtime,
                      args.gcs_port, not args.no_plot, not args.no_sensor_errors, on_ready=ready,
-                     output=args.output, autopilot=args.autopilot)
+                     output=args.output, autopilot=args.autopilot, rtd_vehicle=args.rtd_vehicle)
     except RuntimeError as e:
         sys.stderr.write(f"rt-sitl demo: {e}\n")
         return 1
