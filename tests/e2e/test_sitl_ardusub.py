@@ -36,11 +36,11 @@ def scenario(duration_s: float):
 class Session:
     """An emulated ArduSub (server thread) and a client link; `run(script)` plays the script."""
 
-    def __init__(self, duration_s: float, **autopilot):
+    def __init__(self, duration_s: float, mode: str = "lockstep", **autopilot):
         self.link = Link("udpin:127.0.0.1:0", "sitl", 1, 1)
         ap = {"origin_delay_s": 0.2, "passthrough": False, "gcs_sysid": GCS}
         ap.update(autopilot)
-        self.srv = SitlServer(scenario(duration_s), self.link, "lockstep", RATE, timeout_s=0.3,
+        self.srv = SitlServer(scenario(duration_s), self.link, mode, RATE, timeout_s=0.3,
                               connect_timeout_s=5.0, sensor_errors=False, autopilot=ap)
         port = int(self.link.local_address.rsplit(":", 1)[1])
         self.clients = {}
@@ -167,6 +167,23 @@ def test_passthrough_overrides_sysid_lapse_and_field_semantics():
     assert st["override_fields_ignored"] == 0                       # every channel passed through
     values = {m.param_id: m.param_value for m in s.of("PARAM_VALUE")}
     assert values["RC_OVERRIDE_TIME"] == pytest.approx(0.5)
+
+
+def test_realtime_overrides_as_they_arrive():
+    """Realtime pacing: overrides are applied as they arrive; the GCS's until 0.5 s, then sysid 42's
+    (refused), so the GCS's lapse RC_OVERRIDE_TIME = 0.3 s later."""
+    s = Session(1.4, mode="realtime", passthrough=True, rc_override_time_s=0.3)
+
+    def answer(tb):
+        return [(override([1700] * 8), GCS)] if tb < 500 else [(override([1300] * 8), 42)]
+
+    s.run(lambda: [interval(31, 10000), interval(32, 10000)], answer)
+    srv, st = s.srv, s.srv.autopilot.stats()
+    u = srv.rec_u[: srv.k]
+    assert np.all(u[s.window(0.3, 0.5)] == 1700)
+    assert not np.any(u == 1300)
+    assert np.all(u[s.window(0.9, 1.4)] == 0) and st["lapses"] == 8
+    assert st["overrides_refused"] > 0 and set(st["refused_sysids"]) == {"42"}
 
 
 def test_motor_functions_odometry_denied_rates_capped_commands():
