@@ -1,9 +1,10 @@
-"""The SITL plant: the true ODIN-class vehicle, its thrusters, current and disturbances.
+"""The SITL plant: the true vehicle (ODIN-class, BlueROV2 Heavy-class, ...), its thrusters, current and disturbances.
 
 State x = [eta (6), nu (6)], integrated by classical RK4 at a fixed step `step_s` (default 5 ms, two
 steps per 10 ms control period). Between calls to `advance` the thruster commands are held
 (zero-order hold). Thrusters: signed-square map to a demanded force, saturated at the asymmetric
-limits, dead band, first-order lag f_dot = (f_cmd - f)/T, solved exactly over each step
+limits, dead band (or, driven by servo PWM, the vehicle file's [thrusters.pwm] curve: `advance_thrust`),
+first-order lag f_dot = (f_cmd - f)/T, solved exactly over each step
 (f(t0 + s) = f_cmd + (f(t0) - f_cmd) e^{-s/T}) and fed to the RK4 stages at their times. Current and the disturbance's
 random part are held over each step and re-drawn on the step grid from their own seeded generators.
 
@@ -19,7 +20,7 @@ import math
 
 import numpy as np
 
-from allocation import command_to_thrust, effectiveness
+from allocation import command_to_thrust, effectiveness, pwm_to_thrust
 from vehicle.dynamics import N_MODEL_CONSTANTS, FastModel, model_constants, nu_dot_f
 from vehicle.jit import JIT_ENABLED, maybe_njit
 from vehicle.params import VehicleParams
@@ -109,8 +110,9 @@ def disturbance_at(P, oe, S, t, out, oo):
 
 
 @maybe_njit
-def advance_kernel(P, S, W, u, n, h, ns, na, nb, og, unif, ou):
-    """n RK4 steps of length h with the normalised thruster command u held; returns the number of
+def advance_kernel(P, S, W, u, thrust_in, n, h, ns, na, nb, og, unif, ou):
+    """n RK4 steps of length h with the normalised thruster command u held (or, when `thrust_in`, the
+    demanded thrust u in N, already mapped e.g. from servo PWM: only the limits apply); returns the number of
     uniform draws used from unif[ou:] (6 per disturbance sample). ns, na, nb from offset og: the next n
     N(0,1) draws of the current's speed, alpha and beta processes (which draw in lockstep)."""
     nt = len(u)
@@ -123,10 +125,13 @@ def advance_kernel(P, S, W, u, n, h, ns, na, nb, og, unif, ou):
         c = u[j]
         if not math.isfinite(c):
             c = 0.0
-        c = min(max(c, -1.0), 1.0)
-        fj = (fmax if c >= 0.0 else frev) * c * abs(c)
-        if abs(fj) < dband:
-            fj = 0.0
+        if thrust_in:
+            fj = min(max(c, -frev), fmax)
+        else:
+            c = min(max(c, -1.0), 1.0)
+            fj = (fmax if c >= 0.0 else frev) * c * abs(c)
+            if abs(fj) < dband:
+                fj = 0.0
         W[W_FC + j] = fj
     # the lag is linear, so the thrusters' wrench is B f(t) = B f_cmd + (B f0 - B f_cmd) e^{-t/T}
     for i in range(6):
@@ -221,6 +226,7 @@ class Plant:
         th = params.thrusters
         self.B = effectiveness(th.positions, th.directions)
         self.n_thr = th.count
+        self.thrust_scale = float(thrust_scale)
         self.fmax = th.max_forward_n * thrust_scale
         self.frev = th.max_reverse_n * thrust_scale
         self.T = th.time_constant_s
@@ -296,9 +302,24 @@ class Plant:
         f[np.abs(f) < self.dead_band] = 0.0
         return f
 
+    def pwm_thrust(self, pwm: np.ndarray) -> np.ndarray:
+        """Demanded thrust per thruster from servo PWM (us) through the vehicle file's [thrusters.pwm]
+        curve (its own dead band; PWM 0 = no pulse = no thrust), times the scenario's thrust_scale."""
+        curve = self.params.thrusters.pwm
+        if curve is None:
+            raise ValueError(f"vehicle {self.params.name!r} has no [thrusters.pwm] curve: it cannot be driven by PWM")
+        return pwm_to_thrust(np.asarray(pwm, dtype=float), curve) * self.thrust_scale
+
     # ---- dynamics ---------------------------------------------------------------------------------
     def advance(self, command: np.ndarray, duration: float) -> None:
         """Hold `command` (normalised, per thruster) for `duration` seconds."""
+        self._advance(command, duration, False)
+
+    def advance_thrust(self, f_cmd: np.ndarray, duration: float) -> None:
+        """Hold the demanded thrust `f_cmd` (N, per thruster, e.g. `pwm_thrust`) for `duration` seconds."""
+        self._advance(f_cmd, duration, True)
+
+    def _advance(self, command, duration: float, thrust_in: bool) -> None:
         if len(command) != self.n_thr:
             raise ValueError(f"command: expected {self.n_thr} values, got {len(command)}")
         n = max(1, int(round(duration / self.h)))
@@ -311,10 +332,10 @@ class Plant:
             dist.ensure_uniform(6 * n)
         og, ou = s.i, dist.ui
         if self.compiled:
-            used = advance_kernel(self._P, self._S, self._W, np.asarray(command, dtype=float), n, h,
+            used = advance_kernel(self._P, self._S, self._W, np.asarray(command, dtype=float), thrust_in, n, h,
                                   s.noise, a.noise, b.noise, og, dist.uniform, ou)
         else:
-            used = advance_kernel(self._P, self._S, self._W, np.asarray(command, dtype=float).tolist(), n, h,
+            used = advance_kernel(self._P, self._S, self._W, np.asarray(command, dtype=float).tolist(), thrust_in, n, h,
                                   s.noise[og:og + n].tolist(), a.noise[og:og + n].tolist(),
                                   b.noise[og:og + n].tolist(), 0, dist.uniform[ou:ou + 6 * n].tolist(), 0)
         s.i = a.i = b.i = og + n
