@@ -9,14 +9,17 @@ from vehicle.params import ConfigError
 
 from daemon.config import DaemonConfig
 from daemon.link_set import LinkSet
-from daemon.outputs import build_outputs
+from daemon.ardupilot import AutopilotSession
+from daemon.outputs import RcOverrideOutput, build_outputs, pwm_curve_for
 from wire.mavlink import Link, LinkError
 
 
 def open_link(cfg: DaemonConfig, key: str) -> Link:
     L = cfg.links
+    dialect = "ardupilotmega" if key == "vehicle" and cfg.ardupilot else "common"
     try:
-        return Link(getattr(L, key), key, L.source_system, L.source_component, L.client_timeout_s, L.baud)
+        return Link(getattr(L, key), key, L.source_system, L.source_component, L.client_timeout_s, L.baud,
+                    dialect=dialect)
     except LinkError as e:
         raise ConfigError(f"links.{key}: cannot open: {e}") from None
 
@@ -34,5 +37,16 @@ def open_links(cfg: DaemonConfig) -> LinkSet:
 
 
 def open_outputs(cfg: DaemonConfig, vehicle_link: Link) -> list:
-    """The outputs of ``output`` (mavlink: HIL_ACTUATOR_CONTROLS on `vehicle_link`; can: DroneCAN)."""
-    return build_outputs(cfg.output, vehicle_link, cfg.lockstep, cfg.can_settings, cfg.vehicle.thrusters.count)
+    """The outputs of ``output`` (mavlink: HIL_ACTUATOR_CONTROLS on `vehicle_link`; rc_override:
+    RC_CHANNELS_OVERRIDE on `vehicle_link`, with its autopilot session; can: DroneCAN)."""
+    return build_outputs(cfg.outputs, vehicle_link, cfg.lockstep, cfg.can_settings, cfg.vehicle.thrusters.count,
+                         rc_override=lambda: make_rc_output(cfg, vehicle_link))
+
+
+def make_rc_output(cfg: DaemonConfig, vehicle_link: Link, session=None) -> RcOverrideOutput:
+    """The RC-override output of `cfg` on `vehicle_link` (a new AutopilotSession unless given)."""
+    session = session or AutopilotSession.from_config(cfg, vehicle_link)
+    th = cfg.vehicle.thrusters
+    return RcOverrideOutput(vehicle_link, session, cfg.rc_override.channels, cfg.rc_override.system_id,
+                            cfg.links.source_component, th.max_forward_n, th.max_reverse_n,
+                            pwm_curve_for(cfg.vehicle))

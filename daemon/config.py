@@ -22,10 +22,39 @@ from tracking.reference import reference_from_table
 if TYPE_CHECKING:
     from wire.dronecan import CanSettings
 
-OUTPUTS = ("mavlink", "can", "both")
+OUTPUT_KINDS = ("mavlink", "rc_override", "can")      # in the order they are built and named
+OUTPUTS = ("mavlink", "can", "both", "rc_override", "rc_override+can")   # the usual spellings of `output`
 CLOCKS = ("wall", "lockstep")
+SOURCES = ("odometry", "ardupilot")
+BREACH_POLICIES = ("neutral", "hold", "disarm")
 TOP_KEYS = ("vehicle", "output", "links", "loop", "safety", "arming", "telemetry", "log", "controller",
-            "boundaries", "reference", "can")
+            "boundaries", "reference", "can", "odometry", "rc_override")
+
+
+def parse_output(value) -> tuple[str, ...]:
+    """`output` -> the output kinds, in OUTPUT_KINDS order: "mavlink", "can", "both" (= mavlink + can),
+    "rc_override", "A+B" or a list of kinds. ValueError names what is wrong."""
+    if isinstance(value, str):
+        parts = ["mavlink", "can"] if value == "both" else value.split("+")
+    elif isinstance(value, list) and value and all(isinstance(v, str) for v in value):
+        parts = list(value)
+    else:
+        raise ValueError(f"expected one of {', '.join(OUTPUTS)} or a list of {', '.join(OUTPUT_KINDS)}, "
+                         f"got {value!r}")
+    parts = [p.strip() for p in parts]
+    for p in parts:
+        if p not in OUTPUT_KINDS:
+            raise ValueError(f"unknown output {p!r} (known: {', '.join(OUTPUT_KINDS)}; \"both\" = mavlink+can)")
+    if len(set(parts)) != len(parts):
+        raise ValueError(f"output {value!r} names an output twice")
+    return tuple(k for k in OUTPUT_KINDS if k in parts)
+
+
+def output_name(kinds: tuple[str, ...]) -> str:
+    """The canonical spelling of a set of output kinds ("both" for mavlink + can, else "a+b")."""
+    if kinds == ("mavlink", "can"):
+        return "both"
+    return "+".join(kinds)
 
 
 @dataclass(frozen=True)
@@ -84,8 +113,23 @@ class SafetyConfig:
     quaternion_tolerance: float = 0.01          # | |q| - 1 | above -> insane
     frame_ids: tuple[int, ...] = (1, 20)        # MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD
     child_frame_ids: tuple[int, ...] = (12,)    # MAV_FRAME_BODY_FRD
+    breach_policy: str = "neutral"              # guarantee lost: "neutral" | "hold" | "disarm"
+    breach_grace_s: float = 0.5                 # outside the outer bound / yaw funnel this long -> policy
+    divergence_window_s: float = 2.0            # divergence guard window
+    divergence_growth_m: float = 0.3            # distance growth over the window (with saturation) -> policy
+    divergence_saturation: float = 0.9          # fraction of the window's ticks saturated
 
     def validate(self):
+        if self.breach_policy not in BREACH_POLICIES:
+            raise ValueError(f"breach_policy: expected one of {', '.join(BREACH_POLICIES)}, got {self.breach_policy!r}")
+        if not (math.isfinite(self.breach_grace_s) and 0 <= self.breach_grace_s <= 10):
+            raise ValueError("breach_grace_s: must be in [0, 10] s")
+        if not (math.isfinite(self.divergence_window_s) and 0.1 <= self.divergence_window_s <= 60):
+            raise ValueError("divergence_window_s: must be in [0.1, 60] s")
+        if not (math.isfinite(self.divergence_growth_m) and self.divergence_growth_m > 0):
+            raise ValueError("divergence_growth_m: must be > 0")
+        if not (math.isfinite(self.divergence_saturation) and 0 < self.divergence_saturation <= 1):
+            raise ValueError("divergence_saturation: must be in (0, 1]")
         for k in ("freshness_timeout_s", "max_speed_m_s", "max_rate_rad_s", "max_position_m",
                   "quaternion_tolerance", "max_time_jump_s"):
             v = getattr(self, k)
@@ -109,10 +153,58 @@ class ArmingConfig:
     auto_arm: bool = False                      # arm once, by itself, when odometry is healthy (SITL)
     arm_healthy_s: float = 1.0                  # odometry healthy this long before an arm is accepted
     failsafe_disarms: bool = False              # a fail-safe also disarms: recovery needs a new arm
+    check_funnel: bool = True                   # refuse an arm while the error is outside the funnels
 
     def validate(self):
         if not (math.isfinite(self.arm_healthy_s) and self.arm_healthy_s >= 0):
             raise ValueError("arm_healthy_s: must be >= 0")
+
+
+@dataclass(frozen=True)
+class OdometryConfig:
+    source: str = "odometry"                    # "odometry" (ODOMETRY #331) | "ardupilot" (#31 + #32 joined)
+    join_tolerance_ms: int = 5                  # ardupilot: pair samples whose time_boot_ms differ by <= this
+    stream_rate_hz: float = 0.0                 # ardupilot: rate requested for #31/#32; 0 = loop.rate_hz (<= 200)
+    restream_after_s: float = 0.5               # ardupilot: a stream silent this long is requested again
+
+    def validate(self):
+        if self.source not in SOURCES:
+            raise ValueError(f"source: expected one of {', '.join(SOURCES)}, got {self.source!r}")
+        if not 0 <= self.join_tolerance_ms <= 100:
+            raise ValueError("join_tolerance_ms: must be in [0, 100]")
+        if not (math.isfinite(self.stream_rate_hz) and 0 <= self.stream_rate_hz <= 200):
+            raise ValueError("stream_rate_hz: must be in [0, 200] (0 = loop.rate_hz; ArduPilot caps at 200)")
+        if not (math.isfinite(self.restream_after_s) and 0.05 <= self.restream_after_s <= 10):
+            raise ValueError("restream_after_s: must be in [0.05, 10] s")
+
+
+@dataclass(frozen=True)
+class RcOverrideConfig:
+    channels: tuple[int, ...] = ()              # RC channel (1..16) of each thruster, e.g. [9, ..., 16]
+    servo_outputs: tuple[int, ...] = ()         # autopilot output (SERVOn) of each thruster; () = 1..count
+    system_id: int = 255                        # the GCS system id the autopilot accepts (MAV_GCS_SYSID)
+    verify_params: bool = True                  # read SERVOn_FUNCTION / MAV_GCS_SYSID before an arm
+    heartbeat_timeout_s: float = 3.0            # autopilot HEARTBEAT older than this: not heard (fail-safe)
+    backup_file: str = "rtd-autopilot-params.json"   # rtd --setup-autopilot records the old values here
+
+    def validate(self):
+        if any(not 1 <= c <= 16 for c in self.channels):
+            raise ValueError("channels: RC channels are 1..16 (ArduPilot's passthrough RCIN1..RCIN16)")
+        if len(set(self.channels)) != len(self.channels):
+            raise ValueError("channels: a channel is given twice")
+        if any(not 1 <= o <= 32 for o in self.servo_outputs):
+            raise ValueError("servo_outputs: autopilot outputs are SERVO1..SERVO32")
+        if len(set(self.servo_outputs)) != len(self.servo_outputs):
+            raise ValueError("servo_outputs: an output is given twice")
+        if not 1 <= self.system_id <= 255:
+            raise ValueError("system_id: must be in 1..255")
+        if not (math.isfinite(self.heartbeat_timeout_s) and 0.5 <= self.heartbeat_timeout_s <= 30):
+            raise ValueError("heartbeat_timeout_s: must be in [0.5, 30] s")
+        if not self.backup_file:
+            raise ValueError("backup_file: must not be empty")
+
+    def outputs_for(self, n: int) -> tuple[int, ...]:
+        return self.servo_outputs or tuple(range(1, n + 1))
 
 
 @dataclass(frozen=True)
@@ -164,6 +256,9 @@ class DaemonConfig:
     reference_table: dict
     can: dict = field(default_factory=dict)     # raw [can] table (as written)
     source: str = ""
+    outputs: tuple = ("mavlink",)               # the output kinds of `output` (parse_output)
+    odometry: OdometryConfig = field(default_factory=OdometryConfig)
+    rc_override: RcOverrideConfig = field(default_factory=RcOverrideConfig)
     can_settings: "CanSettings | None" = None   # parsed from `can` by wire.dronecan.parse_can_table (CAN outputs)
 
     @property
@@ -173,6 +268,15 @@ class DaemonConfig:
     @property
     def lockstep(self) -> bool:
         return self.loop.clock == "lockstep"
+
+    @property
+    def ardupilot(self) -> bool:
+        """An ArduPilot autopilot on the vehicle link (odometry source or RC-override output)."""
+        return self.odometry.source == "ardupilot" or "rc_override" in self.outputs
+
+    @property
+    def stream_rate_hz(self) -> float:
+        return self.odometry.stream_rate_hz or min(self.loop.rate_hz, 200.0)
 
     def reference(self):
         return reference_from_table(self.reference_table, "reference")
@@ -221,9 +325,11 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         vehicle = load_vehicle(vfile)
     except ConfigError as e:
         raise ConfigError(f"vehicle: {e}") from None
-    output = d.get("output", "mavlink")
-    if output not in OUTPUTS:
-        raise ConfigError(f"output: expected one of {', '.join(OUTPUTS)}, got {output!r}")
+    try:
+        kinds = parse_output(d.get("output", "mavlink"))
+    except ValueError as e:
+        raise ConfigError(f"output: {e}") from None
+    output = output_name(kinds)
     ctrl = _table(d, "controller")
     kind = ctrl.get("type", "blf")
     from tracking.laws import CONTROLLERS
@@ -259,12 +365,31 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         reference_table=ref_table,
         can=_table(d, "can"),
         source=source,
+        outputs=kinds,
+        odometry=dataclass_from_table(OdometryConfig, _table(d, "odometry"), "odometry"),
+        rc_override=dataclass_from_table(RcOverrideConfig, _table(d, "rc_override"), "rc_override"),
     )
     if cfg.safety.freshness_timeout_s < cfg.period_s:
         raise ConfigError("safety.freshness_timeout_s: must be at least one control period (1/loop.rate_hz)")
-    if output == "mavlink" and cfg.can:
+    if "can" not in kinds and cfg.can:
         raise ConfigError("can: a [can] table needs output = \"can\" or \"both\"")
-    if output in ("can", "both"):
+    n = cfg.vehicle.thrusters.count
+    if "rc_override" in kinds:
+        rc = cfg.rc_override
+        if len(rc.channels) != n:
+            raise ConfigError(f"rc_override.channels: need one RC channel per thruster ({n}), got {len(rc.channels)}")
+        if len(rc.outputs_for(n)) != n:
+            raise ConfigError(f"rc_override.servo_outputs: need one autopilot output per thruster ({n}), "
+                              f"got {len(rc.servo_outputs)}")
+        if cfg.lockstep:
+            raise ConfigError("loop.clock: the rc_override output needs \"wall\" (the autopilot runs in real time)")
+    elif "rc_override" in d:
+        raise ConfigError("rc_override: an [rc_override] table needs output = \"rc_override\" (or with +can)")
+    if cfg.odometry.source == "ardupilot" and cfg.lockstep:
+        raise ConfigError("odometry.source: \"ardupilot\" needs loop.clock = \"wall\" (the autopilot streams in real time)")
+    if "mavlink" in kinds and "rc_override" in kinds:
+        raise ConfigError("output: mavlink (HIL_ACTUATOR_CONTROLS) and rc_override both on the vehicle link: pick one")
+    if "can" in kinds:
         from wire.dronecan import parse_can_table    # validates every can.<key> (opens nothing)
         cfg.can_settings = parse_can_table(cfg.can, cfg.vehicle.thrusters.count)
     if cfg.vehicle.thrusters.count > 16:

@@ -7,8 +7,15 @@ Clocks
   lockstep  a tick on every accepted (or insane) ODOMETRY, reference time = its time_usec. If no
             odometry arrives for freshness_timeout_s (wall), watchdog ticks send neutral every period.
 
-Each tick: freshness + sanity (`OdometryInput.fault`) -> `SafetyMachine.observe` -> (ACTIVE) law step ->
-commands to every output (neutral unless ACTIVE) -> per-tick log row -> statistics (`TickStats`).
+Each tick: freshness + sanity (`OdometryInput.fault`, then the outputs' faults: CAN link, autopilot not
+armed) -> `SafetyMachine.observe` -> (ACTIVE) law step -> breach policy (`GuaranteeMonitor`) -> commands
+to every output (neutral unless ACTIVE) -> per-tick log row -> statistics (`TickStats`).
+
+With an ArduPilot autopilot on the vehicle link (odometry.source = "ardupilot" or the rc_override
+output) an `AutopilotSession` (daemon.ardupilot) reads its HEARTBEAT and parameters and requests its
+streams; an arm is refused while the passthrough is not set up, and (arming.check_funnel) while the
+vehicle is outside the funnels of its reference. A reference with frame = "armed_pose" is anchored at
+the pose of the first law tick after each arm; its time is the time since that arm, also in lockstep.
 Telemetry and HEARTBEAT go out on wall time (`TelemetryFeed`); COMMAND_LONG: `CommandHandler`; links and
 STATUSTEXT: `LinkSet`; outputs: `OutputSet`. `Daemon.from_config` (daemon.assemble) opens links and outputs.
 """
@@ -26,16 +33,18 @@ from vehicle.params import ConfigError
 from daemon.commands import CommandHandler
 from daemon.config import DaemonConfig
 from daemon.link_set import LinkSet
-from daemon.odometry_input import INSANE_TICK, OdometryInput
+from daemon.odometry_input import INSANE_TICK, OdometryInput, SourceState
 from daemon.output_set import OutputSet
-from daemon.safety import SEV_NOTICE, SEV_WARNING, FaultReport, SafetyMachine
+from daemon.ardupilot import AutopilotSession
+from daemon.safety import SEV_NOTICE, SEV_WARNING, FaultReport, GuaranteeMonitor, SafetyMachine
+from tracking.reference import is_anchored
 from daemon.telemetry_feed import TelemetryFeed
 from daemon.tick_stats import LoopErrors, TickStats
 from daemon.ticklog import TickLogger
 from runtime.events import dropped as events_dropped, event
 from runtime.scheduler import DeadlineScheduler
 from wire.mavlink import M, wait_readable
-from wire.telemetry import Fault
+from wire.telemetry import BreachPolicy, Fault
 
 log = logging.getLogger("rtd")
 MAX_LOOP_ERRORS = 100            # consecutive internal errors of one part of the loop -> exit 1
@@ -57,13 +66,26 @@ class Daemon:
         self.safety = SafetyMachine.from_config(cfg.safety, cfg.arming)
         self.odom = OdometryInput.from_config(cfg)
         self.links = links
-        self.outputs = OutputSet(outputs, can_only=(cfg.output == "can"))
+        self.outputs = OutputSet(outputs, can_only=(cfg.outputs == ("can",)))
         mode = lambda: self.safety.mode.name.lower()    # noqa: E731
         self.links.mode_name = self.outputs.mode_name = mode
+        self.autopilot: AutopilotSession | None = None
+        if cfg.ardupilot:
+            rc = self.outputs.rc
+            self.autopilot = rc[0].session if rc else AutopilotSession.from_config(cfg, links.vehicle)
+        for o in self.outputs.rc:
+            o.mode = lambda: self.safety.mode
+        self.monitor = GuaranteeMonitor.from_config(cfg.safety)
+        self.breach_policy = BreachPolicy[cfg.safety.breach_policy.upper()]
+        self.anchored = is_anchored(self.ctrl.reference)
+        self._anchor_pending = self.anchored
+        self.safety.arm_check = self.arm_check
         self.commands = CommandHandler(self.safety, cfg.links.source_system, cfg.links.source_component)
         self.stats = TickStats(self.period)
         self.feed = TelemetryFeed(cfg.telemetry, clock(), self.safety, self.odom, self.stats, links, self.outputs)
         self.feed.last_cmd = self.neutral
+        self.feed.monitor, self.feed.breach_policy, self.feed.autopilot = self.monitor, self.breach_policy, \
+            (self.autopilot if self.outputs.rc else None)
         self.ticklog = None
         if cfg.log.path:
             try:
@@ -213,18 +235,27 @@ class Daemon:
     def service_links(self, tick_on_odometry: bool):
         """Read every link once: ODOMETRY of the vehicle link to `on_odometry`, COMMAND_LONG to `on_command`."""
         vlink = self.links.vehicle
+        odom_ids, tick_id = self.odom.msg_ids, self.odom.tick_msg_id
+        source, autopilot = self.odom.source, self.autopilot
         for lk in self.links:
             msgs = lk.read()
             if not msgs:
                 continue
             rx = self.clock()
-            backlog = lk is vlink and self.odom.read_backlog(
-                rx, sum(1 for m in msgs if m.get_msgId() == M.MAVLINK_MSG_ID_ODOMETRY))
+            backlog = lk is vlink and self.odom.read_backlog(rx, sum(1 for m in msgs if m.get_msgId() == tick_id))
             for m in msgs:
                 mid = m.get_msgId()
-                if mid == M.MAVLINK_MSG_ID_ODOMETRY and lk is vlink:
-                    self.on_odometry(m, rx, backlog, tick_on_odometry)
-                elif mid == M.MAVLINK_MSG_ID_COMMAND_LONG:
+                if lk is vlink:
+                    if autopilot is not None:
+                        autopilot.on_message(m, rx)
+                    if mid in odom_ids:
+                        if source is not None:
+                            m = source.on_message(m)          # ArduPilot: a joined ODOMETRY or None
+                            if m is None:
+                                continue
+                        self.on_odometry(m, rx, backlog, tick_on_odometry)
+                        continue
+                if mid == M.MAVLINK_MSG_ID_COMMAND_LONG:
                     self.on_command(lk, m)
 
     def on_odometry(self, m, rx: float, backlog: bool = False, tick: bool = False) -> tuple[bool, bool]:
@@ -293,7 +324,7 @@ class Daemon:
         sm = self.safety
         fault = self.odom.fault(c0) if t_ref is not None else (self.odom.fault(c0) or INSANE_TICK)
         if fault is None:
-            fault = self.outputs.link_fault()
+            fault = self.outputs.link_fault(c0)
         events = sm.observe(safety_now, fault)
         self._prepare(events)
         cmd = self.neutral
@@ -301,12 +332,18 @@ class Daemon:
         if sm.output_enabled:
             if self._reset_pending:
                 self.ctrl.reset()
+                self.monitor.reset()
                 self._reset_pending = False
             if self._mission_start is None:
                 self._mission_start = t_ref
-            t = t_ref if self.lockstep else t_ref - self._mission_start
+            t = t_ref if (self.lockstep and not self.anchored) else t_ref - self._mission_start
             try:
                 eta, nu = self.odom.state()
+                if self._anchor_pending:
+                    self.ctrl.reference.anchor(eta)
+                    self._anchor_pending = False
+                    event(log, "reference_anchored", x=float(eta[0]), y=float(eta[1]), z=float(eta[2]),
+                          psi=float(eta[5]))
                 out = self.ctrl.step(t, eta, nu)
                 c = out.command
                 mx = float(np.abs(c).max())        # NaN propagates: one reduction checks and bounds
@@ -321,8 +358,18 @@ class Daemon:
                 self._prepare(more)
                 events = events + more
         live = out is not None
+        if live:
+            breach = self.monitor.observe(safety_now, out)
+            if breach is not None:
+                event(log, "breach", logging.ERROR, text=breach.text, policy=self.breach_policy.name.lower(),
+                      state=self.monitor.state.name.lower())
+                more = sm.apply_breach(breach, self.breach_policy)
+                self._prepare(more)
+                events = events + more
+                if not sm.output_enabled:          # neutral / disarm: this tick's command is neutral already
+                    cmd = self.neutral
         c1 = self.clock()          # tick time: up to the send (a send can yield the CPU to the woken peer)
-        self._send(cmd, answer_usec, live)         # commands first, then words
+        self._send(cmd, answer_usec, live and sm.output_enabled)         # commands first, then words
         if events:
             self._announce(events)
         # bookkeeping (after the commands left)
@@ -350,6 +397,39 @@ class Daemon:
                 self._reset_pending = True
                 if ev.kind == "armed":
                     self._mission_start = None
+                    self._anchor_pending = self.anchored
+
+    # ---- arm conditions ----------------------------------------------------------------------------------
+    def arm_check(self, now: float) -> str | None:
+        """Why an arm must be refused now (SafetyMachine.arm_check), or None: the autopilot's passthrough
+        and GCS sysid (rc_override output), then the error against the funnels at t = 0 of the mission."""
+        if self.outputs.rc and self.autopilot is not None:
+            why = self.autopilot.arm_refusal(self.clock())
+            if why is not None:
+                return why
+        if self.cfg.arming.check_funnel:
+            return self.funnel_refusal()
+        return None
+
+    def funnel_refusal(self) -> str | None:
+        """The vehicle's error at the start of the mission, if an arm now would put it outside the outer
+        radius or the yaw funnel (None: inside, or no odometry yet: the health check speaks then)."""
+        if self.odom.last is None:
+            return None
+        eta, _ = self.odom.state()
+        ref = self.ctrl.reference
+        if self.anchored:
+            ref, t = ref.anchored_at(eta), 0.0
+        else:
+            t = self.odom.last_time_usec * 1e-6 if self.lockstep else 0.0
+        rep = self.ctrl.report(t, eta, ref.sample(t))
+        if not rep.distance < rep.r_outer:
+            return (f"distance to the reference {rep.distance:.2f} m is outside the outer radius "
+                    f"{rep.r_outer:.2f} m by {rep.distance - rep.r_outer:.2f} m")
+        if not abs(rep.yaw_error) < rep.yaw_bound:
+            return (f"yaw error {rep.yaw_error:+.3f} rad is outside the yaw funnel +-{rep.yaw_bound:.3f} rad "
+                    f"by {abs(rep.yaw_error) - rep.yaw_bound:.3f} rad")
+        return None
 
     def _announce(self, events):
         for ev in events:
@@ -362,6 +442,14 @@ class Daemon:
         """Link upkeep, HEARTBEAT and telemetry when due, output service, CAN link reports."""
         self.links.maintain()
         now = self.clock()
+        if self.autopilot is not None:
+            self.autopilot.service(now)
+        src = self.odom.source
+        if src is not None:
+            ch = src.state_change()
+            if ch is not None:
+                event(log, "odometry_source", state=ch)
+                self.links.statustext(SEV_WARNING if ch != SourceState.STREAMING else SEV_NOTICE, "rtd: " + ch)
         self.feed.service(now)
         self.outputs.service(now)
         if self.outputs.can:
@@ -387,7 +475,10 @@ class Daemon:
             "log_dropped": events_dropped(),
             "time_in_bounds_s": round(st.time_in_bounds, 6),
             "outputs": self.outputs.counters(),
+            "breach_policy": self.breach_policy.name.lower(),
         })
+        if self.autopilot is not None:
+            c["autopilot"] = self.autopilot.counters()
         return c
 
     def _shutdown(self):

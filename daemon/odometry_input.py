@@ -5,6 +5,12 @@ of a tick's fault (None when fresh and sane); `state()` the accepted (eta, nu). 
 
 Clocks: in lockstep the receipt time is the freshness base as received; on the wall clock it is
 backlog-corrected (`_backlog_corrected`), so messages that waited in a queue on our side are never fresh.
+
+Sources (``odometry.source``): "odometry" takes ODOMETRY (#331) as it arrives (PX4, DVL/INS bridges, the
+SITL). "ardupilot" (`ArduPilotOdometry`) joins ATTITUDE_QUATERNION (#31) and LOCAL_POSITION_NED (#32) by
+time_boot_ms (`wire.ardupilot.OdometryJoin`) into an ODOMETRY with the velocity in the body frame, which
+then takes exactly the ODOMETRY path (same checks, freshness, time base). While attitude arrives but no
+LOCAL_POSITION_NED ever did, the odometry fault says the autopilot has no EKF origin yet.
 """
 from __future__ import annotations
 
@@ -13,6 +19,8 @@ import math
 
 from daemon.safety import FaultReport, TimeBaseTracker
 from runtime.events import event
+from wire import ardupilot as ap
+from wire.mavlink import NAN21, M
 from wire.odometry import INSANE, REJ_TIME, REJECT_REASONS, OdometryLimits, check_odometry, odometry_state, reason_key
 from wire.telemetry import Fault
 
@@ -22,6 +30,67 @@ OFFSET_REBASE_S = 1.0            # a constant extra delay that lasts this long i
 TIME_BASE_CHANGED = FaultReport(Fault.ODOM_INSANE, "odometry time base changed")
 MISSING = FaultReport(Fault.ODOM_MISSING, "odometry missing")
 INSANE_TICK = FaultReport(Fault.ODOM_INSANE, "odometry rejected: insane")
+NO_EKF_ORIGIN = FaultReport(Fault.ODOM_MISSING, "odometry missing: the autopilot has no EKF origin yet "
+                                               "(no LOCAL_POSITION_NED)")
+NO_ATTITUDE = FaultReport(Fault.ODOM_MISSING, "odometry missing: no ATTITUDE_QUATERNION from the autopilot")
+
+
+class SourceState:
+    """States of the ArduPilot odometry source (also the text of their STATUSTEXT)."""
+    WAITING = "waiting for ATTITUDE_QUATERNION + LOCAL_POSITION_NED"
+    NO_ORIGIN = "autopilot has no EKF origin yet: no LOCAL_POSITION_NED, no odometry"
+    STREAMING = "odometry from ATTITUDE_QUATERNION + LOCAL_POSITION_NED"
+
+
+class ArduPilotOdometry:
+    """ATTITUDE_QUATERNION + LOCAL_POSITION_NED of the autopilot -> ODOMETRY messages (see module text).
+
+    `on_message(m)` returns the ODOMETRY of a completed pair (source system/component of the autopilot,
+    so links.odometry_system applies) or None; `state` is a `SourceState`; `state_change()` gives the
+    new state once after each change (the loop announces it)."""
+    MSG_IDS = (M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, M.MAVLINK_MSG_ID_LOCAL_POSITION_NED)
+
+    def __init__(self, tolerance_ms: int = 5):
+        self.join = ap.OdometryJoin(tolerance_ms)
+        self.attitude_rx = 0
+        self.position_rx = 0
+        self.state = SourceState.WAITING
+        self._reported = SourceState.WAITING
+
+    def missing_fault(self) -> FaultReport:
+        if self.attitude_rx and not self.position_rx:
+            return NO_EKF_ORIGIN
+        return NO_ATTITUDE if not self.attitude_rx else MISSING
+
+    def on_message(self, m):
+        if m.get_msgId() == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            self.attitude_rx += 1
+            j = self.join.add_attitude(ap.attitude_of(m))
+        else:
+            self.position_rx += 1
+            j = self.join.add_position(ap.position_of(m))
+        if self.position_rx:
+            self.state = SourceState.STREAMING
+        elif self.attitude_rx:
+            self.state = SourceState.NO_ORIGIN
+        if j is None:
+            return None
+        f = ap.odometry_fields(j)
+        o = M.MAVLink_odometry_message(f["time_usec"], f["frame_id"], f["child_frame_id"], f["x"], f["y"], f["z"],
+                                       f["q"], f["vx"], f["vy"], f["vz"], f["rollspeed"], f["pitchspeed"],
+                                       f["yawspeed"], NAN21, NAN21, 0, M.MAV_ESTIMATOR_TYPE_AUTOPILOT, 0)
+        o._header.srcSystem, o._header.srcComponent = m.get_srcSystem(), m.get_srcComponent()
+        return o
+
+    def state_change(self) -> str | None:
+        if self.state == self._reported:
+            return None
+        self._reported = self.state
+        return self.state
+
+    def counters(self) -> dict:
+        return {"attitude_rx": self.attitude_rx, "position_rx": self.position_rx, "pairs": self.join.pairs,
+                "unpaired": self.join.unpaired}
 
 
 class Ema:
@@ -61,11 +130,25 @@ class OdometryInput:
         self._reset_request = False
         self._state = None
         self._last_read = math.inf              # last read of the vehicle link (for the backlog evidence)
+        self.source: ArduPilotOdometry | None = None   # odometry.source = "ardupilot"
 
     @classmethod
     def from_config(cls, cfg) -> "OdometryInput":
-        return cls(OdometryLimits.from_config(cfg.safety, cfg.links.odometry_system), cfg.safety.freshness_timeout_s,
-                   int(cfg.safety.max_time_jump_s * 1e6), cfg.lockstep)
+        o = cls(OdometryLimits.from_config(cfg.safety, cfg.links.odometry_system), cfg.safety.freshness_timeout_s,
+                int(cfg.safety.max_time_jump_s * 1e6), cfg.lockstep)
+        if cfg.odometry.source == "ardupilot":
+            o.source = ArduPilotOdometry(cfg.odometry.join_tolerance_ms)
+        return o
+
+    @property
+    def msg_ids(self) -> tuple:
+        """The message ids of the vehicle link this input reads."""
+        return ArduPilotOdometry.MSG_IDS if self.source is not None else (M.MAVLINK_MSG_ID_ODOMETRY,)
+
+    @property
+    def tick_msg_id(self) -> int:
+        """The message that completes a sample (counted for the backlog evidence)."""
+        return M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION if self.source is not None else M.MAVLINK_MSG_ID_ODOMETRY
 
     # ---- input ----------------------------------------------------------------------------------------
     def read_backlog(self, rx: float, n_odometry: int) -> bool:
@@ -164,7 +247,7 @@ class OdometryInput:
         if self.insane is not None:
             return FaultReport(Fault.ODOM_INSANE, f"odometry rejected: {reason_key(self.insane)}")
         if self.last is None:
-            return MISSING
+            return self.source.missing_fault() if self.source is not None else MISSING
         age = now - self.last_rx
         self.last_age = age
         if age > self.timeout:
@@ -185,5 +268,8 @@ class OdometryInput:
         return self._state
 
     def counters(self) -> dict:
-        return {"odom_rx": self.rx, "rejected": dict(self.rejected), "time_base_changes": self.time_base_changes,
-                "backlog_corrections": self.backlog_corrections, "offset_rebases": self.offset_rebases}
+        c = {"odom_rx": self.rx, "rejected": dict(self.rejected), "time_base_changes": self.time_base_changes,
+             "backlog_corrections": self.backlog_corrections, "offset_rebases": self.offset_rebases}
+        if self.source is not None:
+            c["ardupilot"] = self.source.counters()
+        return c

@@ -21,6 +21,7 @@ class OutputSet:
     def __init__(self, outputs: list, can_only: bool = False):
         self.outputs = list(outputs)
         self.can = [o for o in self.outputs if o.name == "can"]
+        self.rc = [o for o in self.outputs if o.name == "rc_override"]
         self.failsafe_links = [o for o in self.can if o.failsafe_on_link_loss or can_only]
         self.mode_name = lambda: ""               # the loop sets it: safety mode for the CAN events
 
@@ -35,10 +36,19 @@ class OutputSet:
         for o in self.outputs:
             o.service(now)
 
-    def link_fault(self) -> FaultReport | None:
+    def link_fault(self, now: float | None = None) -> FaultReport | None:
+        """A lost CAN link (see the module text), else the fault of an output that reports one (the
+        RC-override output: autopilot not heard / not armed)."""
         for o in self.failsafe_links:
             if not o.link_ok:
                 return CAN_LINK_LOST
+        if now is not None:
+            for o in self.outputs:
+                f = getattr(o, "fault", None)
+                if f is not None:
+                    r = f(now)
+                    if r is not None:
+                        return r
         return None
 
     def check_can(self, statustext) -> None:

@@ -1,4 +1,5 @@
-"""Thruster command outputs selected by the config's ``output = "mavlink" | "can" | "both"``.
+"""Thruster command outputs selected by the config's ``output`` ("mavlink", "can", "both", "rc_override",
+"rc_override+can" or a list of kinds).
 
 Every output has the same small interface, called from the control thread once per tick:
 
@@ -13,6 +14,13 @@ RawCommand: `make_can_output(settings, n_thrusters)` calls ``wire.dronecan.make_
 naming ``can.<key>``) and
 adapts the returned `DroneCanOutput` (`send_commands(u)`, `tick()`, `poll()`, `status_report()`,
 `close()`); `CanOutput` adds link-change reporting, ESC status for telemetry and timing.
+
+The RC-override output (`RcOverrideOutput`) sends one RC_CHANNELS_OVERRIDE per tick to an ArduPilot
+autopilot whose thruster outputs pass RC channels through (SERVOn_FUNCTION = RCINk): PWM from the
+thrust of each command through the thruster curve, encoded with rc_override.system_id (the GCS sysid the
+autopilot accepts overrides from). Live PWM only while rtd's law runs *and* the autopilot reports armed;
+neutral (1500 us) otherwise; the override is released (ArduPilot's release values) while rtd is disarmed
+and when it closes.
 """
 from __future__ import annotations
 
@@ -23,7 +31,11 @@ import numpy as np
 
 from vehicle.params import ConfigError
 
-from wire.mavlink import Link, actuator_controls
+from allocation.thrust_map import command_to_thrust
+from daemon.safety import FaultReport, Mode
+from wire import ardupilot as ap
+from wire.mavlink import M, Link, actuator_controls, new_mav
+from wire.telemetry import Fault
 
 
 class MavlinkOutput:
@@ -188,6 +200,137 @@ class CanOutput:
         return c
 
 
+class SignedSquarePwm:
+    """Thrust (N) -> PWM (us) of a signed-square thruster: f = k out|out|, out = (pwm - neutral) / half_range,
+    no thrust inside neutral +- deadband (ArduSub's SITL thrusters: k = 51.48 N, 1500 +- 400 us, deadband
+    1475-1525 us). Pure.
+
+    Local stand-in, to be replaced by the vehicle file's [thrusters.pwm] curve (allocation.thrust_map)
+    once that is merged: `pwm_curve_for` prefers that one when it exists."""
+
+    def __init__(self, k_n: float = 51.48, neutral: float = 1500.0, half_range: float = 400.0,
+                 deadband: float = 25.0):
+        self.k, self.neutral, self.half, self.deadband = float(k_n), float(neutral), float(half_range), float(deadband)
+        self.lo, self.hi = self.neutral - self.half, self.neutral + self.half
+
+    def __call__(self, thrust) -> np.ndarray:
+        f = np.asarray(thrust, dtype=float)
+        f = np.where(np.isfinite(f), f, 0.0)
+        out = np.sign(f) * np.sqrt(np.minimum(np.abs(f) / self.k, 1.0))
+        pwm = self.neutral + self.half * out
+        pwm = np.where(np.abs(pwm - self.neutral) < self.deadband, self.neutral, pwm)   # no thrust there anyway
+        return np.rint(np.clip(pwm, self.lo, self.hi)).astype(int)
+
+
+def pwm_curve_for(vehicle):
+    """The thrust -> PWM map of `vehicle`: its [thrusters.pwm] curve through allocation.thrust_map when
+    both exist, else the signed-square stand-in."""
+    try:
+        from allocation import thrust_map
+        fn = getattr(thrust_map, "thrust_to_pwm", None)
+        curve = getattr(vehicle.thrusters, "pwm", None)
+    except ImportError:
+        fn = curve = None
+    if fn is not None and curve is not None:
+        return lambda thrust: np.rint(np.asarray(fn(np.asarray(thrust, dtype=float), curve))).astype(int)
+    return SignedSquarePwm()
+
+
+class RcOverrideOutput:
+    """RC_CHANNELS_OVERRIDE on the vehicle link, one per tick (see the module text).
+
+    `session` (daemon.ardupilot.AutopilotSession) gives the target and the autopilot's armed state;
+    `mode` (set by the loop) the safety mode: DISARMED -> release, otherwise not live -> neutral."""
+    name = "rc_override"
+
+    def __init__(self, link: Link, session, channels, system_id: int, component: int, max_forward_n: float,
+                 max_reverse_n: float, pwm_curve=None, clock=time.monotonic):
+        self.link = link
+        self.session = session
+        self.channels = tuple(int(c) for c in channels)
+        self.n = len(self.channels)
+        self.mav = new_mav(int(system_id), int(component), getattr(link, "dialect", "common"))
+        self.fmax, self.frev = float(max_forward_n), float(max_reverse_n)
+        self.curve = pwm_curve or SignedSquarePwm()
+        self.neutral_pwm = np.asarray(self.curve(np.zeros(self.n)), dtype=int)
+        self.clock = clock
+        self.mode = None                       # callable -> daemon.safety.Mode
+        self.sent = self.failed = self.live = self.neutral_sent = self.released = self.skipped = 0
+        self.last_pwm: list[int] | None = None
+        self.last_kind = ""                    # "live" | "neutral" | "release"
+
+    def pwm_for(self, commands) -> np.ndarray:
+        c = np.asarray(commands, dtype=float)
+        return np.asarray(self.curve(command_to_thrust(c, self.fmax, self.frev)), dtype=int)
+
+    def _message(self, vals: list[int]):
+        ts, tc = self.session.target
+        return ap_rc_override(ts, tc, vals)
+
+    def _write(self, vals: list[int]) -> bool:
+        ok = self.link.write(self._message(vals).pack(self.mav))
+        self.mav.seq = (self.mav.seq + 1) % 256
+        self.sent += 1
+        if not ok:
+            self.failed += 1
+        return ok
+
+    def send(self, commands, time_usec: int, armed: bool) -> bool:
+        if self.session.target is None:        # nobody to address yet
+            self.skipped += 1
+            return True
+        if armed and self.session.armed(self.clock()):
+            pwm = self.pwm_for(commands)
+            self.live += 1
+            self.last_kind = "live"
+        elif self.mode is not None and self.mode() == Mode.DISARMED:
+            self.released += 1
+            self.last_kind = "release"
+            self.last_pwm = None
+            return self._write(ap.override_channels(self.channels, (), release=True))
+        else:
+            pwm = self.neutral_pwm
+            self.neutral_sent += 1
+            self.last_kind = "neutral"
+        self.last_pwm = [int(v) for v in pwm]
+        return self._write(ap.override_channels(self.channels, self.last_pwm))
+
+    def fault(self, now: float) -> FaultReport | None:
+        """The autopilot must be heard and armed for commands to mean anything (passthrough drives the
+        thrusters even while it is disarmed, so rtd gates them itself)."""
+        s = self.session
+        if s.target is None:
+            return FaultReport(Fault.AUTOPILOT, "no autopilot HEARTBEAT")
+        if not s.heard(now):
+            return FaultReport(Fault.AUTOPILOT, "autopilot HEARTBEAT lost")
+        if not s.armed(now):
+            return FaultReport(Fault.AUTOPILOT, "autopilot disarmed")
+        return None
+
+    def service(self, now_s: float) -> None:
+        pass
+
+    def link_change(self):
+        return None
+
+    def close(self) -> None:
+        if self.session.target is None:
+            return
+        for _ in range(3):
+            self._write(ap.override_channels(self.channels, (), release=True))
+        self.released += 3
+        self.last_kind = "release"
+
+    def counters(self) -> dict:
+        return {"sent": self.sent, "failed": self.failed, "live": self.live, "neutral": self.neutral_sent,
+                "released": self.released, "skipped_no_target": self.skipped}
+
+
+def ap_rc_override(target_system: int, target_component: int, vals: list[int]):
+    """RC_CHANNELS_OVERRIDE (#70) with chan1_raw .. chan18_raw = `vals`."""
+    return M.MAVLink_rc_channels_override_message(target_system, target_component, *vals)
+
+
 def make_can_output(settings, n_thrusters: int) -> CanOutput:
     try:
         from wire import dronecan as can_io
@@ -203,11 +346,19 @@ def make_can_output(settings, n_thrusters: int) -> CanOutput:
     return CanOutput(dev)
 
 
-def build_outputs(kind: str, vehicle_link: Link, lockstep: bool, can_settings, n_thrusters: int) -> list:
+def build_outputs(kind, vehicle_link: Link, lockstep: bool, can_settings, n_thrusters: int,
+                  rc_override=None) -> list:
+    """`kind`: an output name or a tuple of kinds (daemon.config.parse_output). `rc_override`: a
+    callable returning the RcOverrideOutput (needs the autopilot session), required with that kind."""
+    kinds = ("mavlink", "can") if kind == "both" else ((kind,) if isinstance(kind, str) else tuple(kind))
     outs = []
-    if kind in ("mavlink", "both"):
+    if "mavlink" in kinds:
         outs.append(MavlinkOutput(vehicle_link, lockstep))
-    if kind in ("can", "both"):
+    if "rc_override" in kinds:
+        if rc_override is None:
+            raise ConfigError("output: 'rc_override' needs the autopilot session")
+        outs.append(rc_override())
+    if "can" in kinds:
         outs.append(make_can_output(can_settings, n_thrusters))
     return outs
 

@@ -10,15 +10,26 @@ State machine (one `SafetyMachine.observe(now, fault)` per tick; `now` is the lo
 * mode: DISARMED (not armed), FAILSAFE (armed, tripped), ACTIVE (armed, not tripped): only ACTIVE runs
   the law and sends its commands; every other tick sends neutral.
 
+* ``arm_check`` (set by the loop): extra conditions of an arm (operator or auto) that a force does not
+  override, e.g. the autopilot's passthrough set up, the vehicle inside the funnels of its reference.
+* a fault of `STICKY` kind (guarantee lost, divergence: the model or the plant is not what the law
+  assumes) does not recover by itself: it holds until the operator disarms and arms again.
+
+`GuaranteeMonitor` is the breach policy's judge: outside the outer bound or the yaw funnel for longer than
+``breach_grace_s``, or saturated with a growing error over ``divergence_window_s``, gives the fault the
+loop applies with `SafetyMachine.apply_breach` (policy neutral: a sticky fail-safe; disarm: disarm;
+hold: announce only).
+
 `observe` and `arm`/`disarm` return `Event`s; the loop turns them into STATUSTEXT and log lines.
 """
 from __future__ import annotations
 
 import math
+from collections import deque
 from dataclasses import dataclass
 from enum import IntEnum
 
-from wire.telemetry import Fault
+from wire.telemetry import BREACH_POLICY_NAMES, BreachPolicy, BreachState, Fault
 
 
 class Mode(IntEnum):
@@ -81,6 +92,7 @@ class Event:
 
 
 SEV_CRITICAL, SEV_WARNING, SEV_NOTICE, SEV_INFO = 2, 4, 5, 6
+STICKY = frozenset({Fault.BREACH, Fault.DIVERGED})    # recover only through disarm + arm
 
 
 class SafetyMachine:
@@ -96,6 +108,8 @@ class SafetyMachine:
         self.healthy_since: float | None = None
         self.failsafe_count = 0
         self.now = -math.inf
+        self.arm_check = None                 # callable(now) -> refusal text | None (set by the loop)
+        self._auto_refusal: str | None = None
 
     @classmethod
     def from_config(cls, safety, arming) -> "SafetyMachine":
@@ -139,16 +153,45 @@ class SafetyMachine:
                     self.armed = False
                     self.tripped = None
                     ev.append(Event("disarmed", "disarmed by fail-safe; arm to resume", SEV_WARNING))
-            elif (self.tripped is not None and fault is None
+            elif (self.tripped is not None and fault is None and self.tripped.code not in STICKY
                   and self.healthy_for(now) >= self.recovery_s - 1e-9):
                 self.tripped = None
                 ev.append(Event("recovered", f"recovered: healthy {self.recovery_s:g} s, control on",
                                 SEV_NOTICE, reset=True))
         elif self._auto_arm_pending and fault is None and self.healthy_for(now) >= self.arm_healthy_s - 1e-9:
-            self._auto_arm_pending = False
-            self.armed = True
-            ev.append(Event("armed", "armed (auto)", SEV_INFO, reset=True))
+            why = self._refusal(now)
+            if why is None:
+                self._auto_arm_pending = False
+                self.armed = True
+                ev.append(Event("armed", "armed (auto)", SEV_INFO, reset=True))
+            elif why != self._auto_refusal:           # once per distinct reason, not every tick
+                ev.append(Event("arm_rejected", f"auto-arm waits: {why}", SEV_WARNING))
+            self._auto_refusal = why
         return ev
+
+    def _refusal(self, now: float) -> str | None:
+        return self.arm_check(now) if self.arm_check is not None else None
+
+    def apply_breach(self, report: FaultReport, policy: BreachPolicy) -> list[Event]:
+        """Apply the breach policy to a guarantee-lost / divergence `report` (GuaranteeMonitor)."""
+        name = BREACH_POLICY_NAMES[policy]
+        if not self.armed:
+            return []
+        if policy == BreachPolicy.HOLD:
+            return [Event("breach", f"GUARANTEE LOST {report.text}; policy hold: control continues",
+                          SEV_CRITICAL)]
+        if policy == BreachPolicy.DISARM:
+            self.armed = False
+            self.tripped = None
+            self.failsafe_count += 1
+            return [Event("breach", f"GUARANTEE LOST {report.text}; policy disarm", SEV_CRITICAL),
+                    Event("disarmed", "disarmed by breach policy; arm to resume", SEV_WARNING)]
+        if self.tripped is not None and self.tripped.code in STICKY:
+            return []
+        self.failsafe_count += int(self.tripped is None)
+        self.tripped = report
+        return [Event("breach", f"GUARANTEE LOST {report.text}; policy {name}: neutral until disarm + arm",
+                      SEV_CRITICAL)]
 
     def arm(self, now: float, force: bool = False) -> tuple[bool, list[Event]]:
         """Operator arm request. Returns (accepted, events)."""
@@ -158,6 +201,9 @@ class SafetyMachine:
         healthy = self.fault is None and self.healthy_for(now) >= self.arm_healthy_s - 1e-9
         if not healthy and not force:
             why = self.fault.text if self.fault is not None else f"odometry healthy < {self.arm_healthy_s:g} s"
+            return False, [Event("arm_rejected", f"arm rejected: {why}", SEV_WARNING)]
+        why = self._refusal(now)
+        if why is not None:                             # not overridden by a force
             return False, [Event("arm_rejected", f"arm rejected: {why}", SEV_WARNING)]
         self.armed = True
         self.tripped = None if healthy else (self.fault or NOT_YET_HEALTHY)
@@ -171,3 +217,71 @@ class SafetyMachine:
         self.armed = False
         self.tripped = None
         return True, [Event("disarmed", "disarmed", SEV_INFO)]
+
+
+class GuaranteeMonitor:
+    """Judges, tick by tick while the law runs, whether the funnel guarantee still holds. Pure logic.
+
+    * guarantee lost: distance > r_outer or |yaw error| > yaw bound (`ControlOutput.boundary_breach` /
+      `yaw_breach` of the inner-sphere side excluded: being too close is not a loss of control) without
+      interruption for `grace_s` -> FaultReport(BREACH).
+    * divergence (independent of the funnel): over the last `window_s`, at least `saturation` of the ticks
+      saturated the allocation and the distance grew by at least `growth_m` from the window's first tick
+      to now -> FaultReport(DIVERGED).
+
+    `observe(now, out)` returns the fault once (when it fires); `reset()` at every arm / law reset."""
+
+    def __init__(self, grace_s: float = 0.5, window_s: float = 2.0, growth_m: float = 0.3,
+                 saturation: float = 0.9):
+        self.grace_s = float(grace_s)
+        self.window_s = float(window_s)
+        self.growth_m = float(growth_m)
+        self.saturation = float(saturation)
+        self.reset()
+
+    @classmethod
+    def from_config(cls, safety) -> "GuaranteeMonitor":
+        return cls(safety.breach_grace_s, safety.divergence_window_s, safety.divergence_growth_m,
+                   safety.divergence_saturation)
+
+    def reset(self) -> None:
+        self.state = BreachState.NONE
+        self.outside_since: float | None = None
+        self._hist: deque = deque()          # (t, saturated, distance) over the window
+        self._n_sat = 0
+        self._fired = False
+
+    def observe(self, now: float, out) -> FaultReport | None:
+        if self._fired:
+            return None
+        dist, r_out = float(out.distance), float(out.r_outer)
+        yaw_e, yaw_b = abs(float(out.yaw_error)), float(out.yaw_bound)
+        outside = not (dist <= r_out) or not (yaw_e <= yaw_b)        # NaN counts as outside
+        if outside:
+            if self.outside_since is None:
+                self.outside_since = now
+            self.state = BreachState.OUTSIDE
+            dur = now - self.outside_since
+            if dur >= self.grace_s - 1e-9:
+                self._fired = True
+                self.state = BreachState.LOST
+                what = (f"distance {dist:.2f} m > outer {r_out:.2f} m" if not dist <= r_out else
+                        f"|yaw error| {yaw_e:.2f} rad > bound {yaw_b:.2f} rad")
+                return FaultReport(Fault.BREACH, f"{what} for {dur:.2f} s (grace {self.grace_s:g} s)")
+        else:
+            self.outside_since = None
+            self.state = BreachState.NONE
+        sat = bool(out.saturated)
+        h = self._hist
+        h.append((now, sat, dist))
+        self._n_sat += sat
+        while len(h) > 1 and h[1][0] <= now - self.window_s + 1e-9:   # keep the first tick at/before the window
+            self._n_sat -= h.popleft()[1]
+        if now - h[0][0] >= self.window_s - 1e-9 and self._n_sat >= self.saturation * len(h):
+            growth = dist - h[0][2]
+            if growth >= self.growth_m:
+                self._fired = True
+                self.state = BreachState.DIVERGING
+                return FaultReport(Fault.DIVERGED, f"saturated {100.0 * self._n_sat / len(h):.0f} % of "
+                                   f"{self.window_s:g} s with the distance growing {growth:.2f} m")
+        return None

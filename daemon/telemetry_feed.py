@@ -29,6 +29,9 @@ class TelemetryFeed:
         self.next_tel = t0
         self.next_hb = t0
         self._esc_counter = 0
+        self.monitor = None                     # the loop's GuaranteeMonitor (breach state)
+        self.breach_policy = None               # wire.telemetry.BreachPolicy
+        self.autopilot = None                   # AutopilotSession when commands go through RC overrides
 
     def next_due(self) -> float:
         return min(self.next_tel, self.next_hb)
@@ -86,6 +89,12 @@ class TelemetryFeed:
         v[F["cmd_tx_errors"]] = self.outputs.failed
         v[F["gcs_clients"]] = self.links.gcs_clients
         v[F["fault"]] = int(sm.fault_code)
+        if self.monitor is not None:
+            v[F["breach"]] = int(self.monitor.state)
+        if self.breach_policy is not None:
+            v[F["breach_policy"]] = int(self.breach_policy)
+        if self.autopilot is not None:
+            v[F["ap_armed"]] = float(self.autopilot.armed(now))
         can = self.outputs.can
         if can:
             v[F["can_link"]] = float(all(o.link_ok for o in can))

@@ -216,6 +216,55 @@ class Waypoints:
 
 
 
+class AnchoredReference:
+    """A reference given relative to the vehicle's pose at arm (``frame = "armed_pose"``).
+
+    `anchor(eta)` fixes the origin to the position eta[:3] and the heading psi_0 = eta[5]; from then on
+    p_d(t) = p_0 + R_z(psi_0) p_rel(t) (and its derivatives rotated alike), psi_d = psi_0 + psi_rel(t):
+    a rotation about the NED z axis (Fossen 2.18 with phi = theta = 0). Roll and pitch of the arm pose are
+    not used (the reference's depth axis stays vertical). Time is the time since arm (the loop's mission
+    time). Sampling before the first `anchor` raises: such a reference has no place in the world yet."""
+
+    def __init__(self, inner):
+        self.inner = inner
+        self.jumps = list(getattr(inner, "jumps", []))
+        self.origin: np.ndarray | None = None
+        self.psi0 = 0.0
+        self._R = np.eye(3)
+
+    @property
+    def anchored(self) -> bool:
+        return self.origin is not None
+
+    def anchor(self, eta) -> None:
+        e = np.asarray(eta, dtype=float)
+        if e.shape != (6,) or not np.all(np.isfinite(e)):
+            raise ValueError("armed_pose: the anchor pose must be 6 finite numbers")
+        self.origin = e[:3].copy()
+        self.psi0 = float(e[5])
+        c, s = math.cos(self.psi0), math.sin(self.psi0)
+        self._R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+    def anchored_at(self, eta) -> "AnchoredReference":
+        """A copy anchored at `eta` (this one unchanged): what the reference would be after an arm there."""
+        r = AnchoredReference(self.inner)
+        r.anchor(eta)
+        return r
+
+    def sample(self, t: float) -> RefSample:
+        if self.origin is None:
+            raise RuntimeError("armed_pose reference sampled before the vehicle armed (no anchor pose)")
+        s = self.inner.sample(t)
+        R = self._R
+        return RefSample(self.origin + R @ s.p, R @ s.v, R @ s.a, self.psi0 + s.psi, s.psi_dot, s.psi_ddot,
+                         s.segment)
+
+
+def is_anchored(reference) -> bool:
+    """True for a reference whose origin is the pose at arm (it must be anchored before use)."""
+    return isinstance(reference, AnchoredReference)
+
+
 def reference_from_table(table: dict, where: str = "reference"):
     """Build a reference from a scenario/config table; errors name the key."""
     from vehicle.params import ConfigError
@@ -228,16 +277,22 @@ def reference_from_table(table: dict, where: str = "reference"):
         if unknown:
             raise ConfigError(f"{where}.{sorted(unknown)[0]}: unknown key for type 'paper_dubins'")
         frame = table.get("frame", "paper")
-        if frame not in ("paper", "ned"):
-            raise ConfigError(f"{where}.frame: must be 'paper' (mapped to NED) or 'ned'")
+        if frame not in ("paper", "ned", "armed_pose"):
+            raise ConfigError(f"{where}.frame: must be 'paper' (mapped to NED), 'ned' or 'armed_pose' "
+                              "(mapped to NED, relative to the pose at arm)")
         z_d = table.get("z_d", -2.0)
         if isinstance(z_d, bool) or not isinstance(z_d, (int, float)) or not math.isfinite(z_d):
             raise ConfigError(f"{where}.z_d: expected a finite number")
-        return PaperDubins(to_ned=frame == "paper", z_d=float(z_d))
+        ref = PaperDubins(to_ned=frame != "ned", z_d=float(z_d))
+        return AnchoredReference(ref) if frame == "armed_pose" else ref
     if kind == "waypoints":
-        unknown = set(table) - {"type", "points", "speed", "turn_radius", "yaw", "start_time"}
+        unknown = set(table) - {"type", "points", "speed", "turn_radius", "yaw", "start_time", "frame"}
         if unknown:
             raise ConfigError(f"{where}.{sorted(unknown)[0]}: unknown key for type 'waypoints'")
+        frame = table.get("frame", "ned")
+        if frame not in ("ned", "armed_pose"):
+            raise ConfigError(f"{where}.frame: must be 'ned' or 'armed_pose' (points relative to the position "
+                              "and heading at arm: x forward, y right, z down)")
         for key in ("points", "speed"):
             if key not in table:
                 raise ConfigError(f"{where}.{key}: missing")
@@ -247,9 +302,10 @@ def reference_from_table(table: dict, where: str = "reference"):
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
                 raise ConfigError(f"{where}.{key}: expected a finite number, got {v!r}")
         try:
-            return Waypoints(table["points"], float(table["speed"]), float(table.get("turn_radius", 0.0)),
-                             yaw=yaw if yaw == "path" else float(yaw),
-                             start_time=float(table.get("start_time", 0.0)))
+            ref = Waypoints(table["points"], float(table["speed"]), float(table.get("turn_radius", 0.0)),
+                            yaw=yaw if yaw == "path" else float(yaw),
+                            start_time=float(table.get("start_time", 0.0)))
         except (TypeError, ValueError) as e:
             raise ConfigError(f"{where}: {e}") from None
+        return AnchoredReference(ref) if frame == "armed_pose" else ref
     raise ConfigError(f"{where}.type: expected 'paper_dubins' or 'waypoints', got {kind!r}")

@@ -92,8 +92,22 @@ def parse_url(url: str, default_baud: int = 115200) -> Url:
     return Url("serial", device=dev, baud=b)
 
 
-def new_mav(source_system: int, source_component: int) -> "mavlink2.MAVLink":
-    mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+DIALECTS = ("common", "ardupilotmega")
+
+
+def dialect_module(name: str = "common"):
+    """pymavlink's module of a dialect: "common" (default) or "ardupilotmega" (ArduPilot's messages, e.g.
+    AHRS2, SIMSTATE, EKF_STATUS_REPORT, parsed instead of counted as unknown frames)."""
+    if name == "common":
+        return mavlink2
+    if name == "ardupilotmega":
+        from pymavlink.dialects.v20 import ardupilotmega
+        return ardupilotmega
+    raise ValueError(f"unknown MAVLink dialect {name!r} (known: {', '.join(DIALECTS)})")
+
+
+def new_mav(source_system: int, source_component: int, dialect: str = "common"):
+    mav = dialect_module(dialect).MAVLink(None, srcSystem=source_system, srcComponent=source_component)
     mav.robust_parsing = True
     return mav
 
@@ -114,11 +128,12 @@ class Link:
 
     def __init__(self, url: str, name: str = "link", source_system: int = 1,
                  source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER, client_timeout_s: float = 10.0,
-                 baud: int = 115200):
+                 baud: int = 115200, dialect: str = "common"):
         self.url = url
+        self.dialect = dialect
         self.name = name
         self.spec = parse_url(url, baud)
-        self.mav = new_mav(source_system, source_component)
+        self.mav = new_mav(source_system, source_component, dialect)
         self.client_timeout_s = float(client_timeout_s)
         self.clients: dict[tuple, float] = {}      # udpin peers -> last valid rx (monotonic)
         self.rx_msgs = 0
@@ -252,7 +267,7 @@ class Link:
         self.up = True
         self.down_reason = ""
         self.reopens += 1
-        self.mav = new_mav(self.mav.srcSystem, self.mav.srcComponent)   # no half frame from the old peer
+        self.mav = new_mav(self.mav.srcSystem, self.mav.srcComponent, self.dialect)   # no half frame from the old peer
 
     def link_change(self):
         """(up, reason) when the link state changed since the last call, else None."""

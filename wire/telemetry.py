@@ -93,11 +93,16 @@ FIELDS: tuple[Field, ...] = (
     Field("gcs_clients", "count", "GCS peers currently served (udpin GCS link)"),
     Field("fault", "code", "why the output is neutral: in fail-safe the fault that tripped it, else the fault "
           "now (0 none, 1 odometry missing, 2 odometry stale, 3 odometry rejected (insane), 4 law exception or "
-          "non-finite output, 5 CAN link lost, 6 forced arm: odometry not yet healthy, 7 internal error in the tick, 9 other)", "fault"),
+          "non-finite output, 5 CAN link lost, 6 forced arm: odometry not yet healthy, 7 internal error in the tick, "
+          "8 guarantee lost (breach policy), 9 other, 10 divergence guard, 11 autopilot not armed / not heard)", "fault"),
     Field("can_link", "0/1", "CAN adapter/bus link up (NaN: no CAN output)", "can_link"),
     Field("esc_fault_mask", "bits", "bit i: thruster i's ESC status is missing, stale (> can.status_timeout_s) "
           "or its error count rose within can.error_hold_s (NaN: no CAN output)", "esc_fault"),
     Field("esc_status_rx", "count", "DroneCAN esc.Status messages received (NaN: no CAN output)"),
+    Field("breach", "code", "funnel guarantee: 0 inside (or not controlling), 1 outside, grace time running, "
+          "2 lost beyond the grace time (policy applied), 3 divergence guard fired (policy applied)", "breach"),
+    Field("breach_policy", "code", "safety.breach_policy: 0 neutral, 1 hold, 2 disarm", "brch_pol"),
+    Field("ap_armed", "0/1", "the autopilot passing on RC overrides reports armed (NaN: no rc_override output)"),
 )
 
 # ---- fail-safe reason codes (`fault`) ------------------------------------------------------------------------
@@ -112,7 +117,10 @@ class Fault(IntEnum):
     CAN_LINK = 5
     NOT_HEALTHY = 6          # forced arm, odometry not yet healthy
     INTERNAL = 7             # internal error in the tick
+    BREACH = 8               # guarantee lost: outside the outer bound or the yaw funnel beyond the grace time
     OTHER = 9
+    DIVERGED = 10            # divergence guard: sustained saturation with a growing error
+    AUTOPILOT = 11           # the autopilot that passes our commands on is not armed / not heard
 
     @property
     def label(self) -> str:
@@ -122,7 +130,28 @@ class Fault(IntEnum):
 FAULT_NAMES = {Fault.NONE: "none", Fault.ODOM_MISSING: "odometry missing", Fault.ODOM_STALE: "odometry stale",
                Fault.ODOM_INSANE: "odometry rejected (insane)", Fault.LAW: "law exception / non-finite output",
                Fault.CAN_LINK: "CAN link lost", Fault.NOT_HEALTHY: "forced arm, odometry not yet healthy",
-               Fault.INTERNAL: "internal error in the tick", Fault.OTHER: "other"}
+               Fault.INTERNAL: "internal error in the tick", Fault.OTHER: "other",
+               Fault.BREACH: "guarantee lost (outside a funnel beyond the grace time)",
+               Fault.DIVERGED: "divergence (saturated, error growing)",
+               Fault.AUTOPILOT: "autopilot not armed or not heard"}
+
+
+class BreachState(IntEnum):
+    """The telemetry `breach` value: the funnel guarantee as rtd's breach policy sees it."""
+    NONE = 0                 # inside both funnels (or not controlling)
+    OUTSIDE = 1              # outside the outer bound or the yaw funnel, grace time running
+    LOST = 2                 # outside beyond the grace time: the policy was applied
+    DIVERGING = 3            # the divergence guard fired: the policy was applied
+
+
+class BreachPolicy(IntEnum):
+    """safety.breach_policy, as sent in telemetry (`breach_policy`)."""
+    NEUTRAL = 0              # fail-safe (neutral thrust) until the operator disarms and arms again
+    HOLD = 1                 # keep controlling, announce only
+    DISARM = 2               # disarm
+
+
+BREACH_POLICY_NAMES = {BreachPolicy.NEUTRAL: "neutral", BreachPolicy.HOLD: "hold", BreachPolicy.DISARM: "disarm"}
 
 
 INDEX = {f.key: i for i, f in enumerate(FIELDS)}

@@ -401,6 +401,11 @@ def make_daemon(**over):
     d = base_config()
     d = with_key(d, "links.vehicle", "udpin:127.0.0.1:0")
     d = with_key(d, "links.gcs", "")
+    # ETA is far from the reference (yaw error 2.9 rad): these tests are not about the arm gate or the breach
+    # policy (tests/unit/test_breach_policy.py is), so both are kept out of their way
+    d = with_key(d, "arming.check_funnel", False)
+    d = with_key(d, "safety.breach_grace_s", 10.0)
+    d = with_key(d, "safety.divergence_growth_m", 1000.0)
     for k, v in over.items():
         d = with_key(d, k.replace("__", "."), v)
     cfg = config_from_dict(d)
