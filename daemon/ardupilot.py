@@ -155,6 +155,10 @@ class AutopilotSession:
                 self.param_requests += 1
                 self.link.send(M.MAVLink_param_request_read_message(ts, tc, name.encode(), -1))
 
+    def refresh_now(self) -> None:
+        """Read every parameter again at the next `service`."""
+        self._param_next.clear()
+
     # ---- judgements -----------------------------------------------------------------------------------
     def problems(self) -> list[str]:
         """What stops the RC-override passthrough from working, from the parameters read (empty: fine)."""
@@ -175,6 +179,7 @@ class AutopilotSession:
         probs = self.problems()
         if not probs:
             return None
+        self.refresh_now()                  # fixed meanwhile (QGC, --setup-autopilot)? the next arm will know
         unread = [p for p in probs if "not read" in p]
         if len(unread) == len(probs):
             return "autopilot parameters not read yet: " + "; ".join(probs)
@@ -193,11 +198,18 @@ class SetupError(RuntimeError):
 
 
 def _pump(link, session: AutopilotSession, clock, until, timeout_s: float):
-    """Read `link` into `session` until `until()` or `timeout_s`; True if `until()` became true."""
+    """Read `link` into `session` until `until()` or `timeout_s`; True if `until()` became true. A HEARTBEAT
+    (MAV_TYPE_ONBOARD_CONTROLLER) goes out every second, so an autopilot that answers known peers only
+    (UDP) learns about us."""
     t_end = clock() + timeout_s
+    next_hb = -math.inf
     while clock() < t_end:
         if until():
             return True
+        if clock() >= next_hb:
+            next_hb = clock() + 1.0
+            link.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                  M.MAV_STATE_ACTIVE, 3))
         session.service(clock())
         if wait_readable([link], 0.05):
             for m in link.read():

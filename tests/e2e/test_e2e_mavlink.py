@@ -370,7 +370,9 @@ def test_malformed_input_rejected_counted_never_crashes(procs, tmp_path):
 
 def test_disarmed_never_sends_thrust_and_arming_over_gcs(procs, tmp_path):
     veh = FakeVehicle()
-    cfg = daemon_cfg(f"udpout:127.0.0.1:{veh.port}", arming={"auto_arm": False, "arm_healthy_s": 0.1})
+    # check_funnel off: the arm below is deliberately far from the reference (the law pushes hard)
+    cfg = daemon_cfg(f"udpout:127.0.0.1:{veh.port}", arming={"auto_arm": False, "arm_healthy_s": 0.1,
+                                                              "check_funnel": False})
     rtd, gport = start_daemon(procs, tmp_path, cfg)
     gcs = Gcs(gport)
     try:

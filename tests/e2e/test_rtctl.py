@@ -126,13 +126,13 @@ def start_rtd(start, tmp: Path, cfg: dict, name: str = "rtd.toml"):
     return rtd, int(parse_kv_line(line)["local"].rsplit(":", 1)[1]), p
 
 
-def start_pair(start, tmp: Path, scenario: str = "paper", log_path: Path | None = None):
+def start_pair(start, tmp: Path, scenario: str = "paper", log_path: Path | None = None, **sections):
     sitl = start([PY, "-m", "sitl.cli", "serve", "--scenario", scenario, "--url", "udpin:127.0.0.1:0",
                   "--mode", "realtime", "--duration", "300", "--ready", "--connect-timeout", "20"])
     ready = sitl.wait_out("READY ", 20.0)
     assert ready, "rt-sitl serve did not start:\n" + "\n".join(sitl.err[-20:])
     sport = int(json.loads(ready)["local"].rsplit(":", 1)[1])
-    rtd, gport, cfg_path = start_rtd(start, tmp, rtd_config(f"udpout:127.0.0.1:{sport}", log_path))
+    rtd, gport, cfg_path = start_rtd(start, tmp, rtd_config(f"udpout:127.0.0.1:{sport}", log_path, **sections))
     return sitl, rtd, gport, cfg_path
 
 
@@ -335,7 +335,8 @@ def test_breach_exit_code_failsafe_and_daemon_log(tmp_path):
     ticklog = tmp_path / "rtd-ticks.npz"
     col = None
     try:
-        sitl, rtd, gport, _ = start_pair(start, tmp_path, str(scen), ticklog)
+        # breach policy "hold": this test is about how rtctl reports a violation while the law keeps running
+        sitl, rtd, gport, _ = start_pair(start, tmp_path, str(scen), ticklog, safety={"breach_policy": "hold"})
         url = f"udpout:127.0.0.1:{gport}"
         col = Collector(gport)
         assert col.wait(lambda f: f["mode"] == 1 and f["violations"] >= 1 and f["margin_outer"] < 0, 25.0), \
