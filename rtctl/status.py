@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 import time
 
-from wire.telemetry import FIELDS, Fault
+from wire.telemetry import BREACH_POLICY_NAMES, FIELDS, BreachPolicy, BreachState, Fault
 
 from rtctl.client import Snapshot
 
@@ -167,6 +167,8 @@ def build_status(snap: Snapshot, now: float | None = None) -> dict:
             "fault_code": _int(f.get("fault")),
             "fault": fault_name(_int(f.get("fault"))),
             "failsafes": _int(f.get("failsafes")),
+            "breach_policy": _breach_policy(f.get("breach_policy")),
+            "breach": _breach_state(f.get("breach")),
             "last_statustext": None if last is None else {
                 "severity": SEVERITIES.get(last.severity, str(last.severity)), "text": last.text,
                 "age_s": now - last.rx},
@@ -271,6 +273,26 @@ VERDICT_TEXT = {"inside": "INSIDE all boundaries", "violated": "BOUNDARY VIOLATE
                 "disarmed": "DISARMED", "no_control_data": "NO CONTROL DATA"}
 
 
+BREACH_TEXT = {"none": "guarantee holds", "outside": "OUTSIDE a funnel, grace time running",
+               "lost": "GUARANTEE LOST: policy applied", "diverging": "DIVERGING (saturated, error growing): policy applied"}
+
+
+def _breach_policy(v) -> str | None:
+    code = _int(v)
+    try:
+        return None if code is None else BREACH_POLICY_NAMES[BreachPolicy(code)]
+    except ValueError:
+        return f"unknown({code})"
+
+
+def _breach_state(v) -> str | None:
+    code = _int(v)
+    try:
+        return None if code is None else BreachState(code).name.lower()
+    except ValueError:
+        return f"unknown({code})"
+
+
 def status_lines(st: dict) -> list[tuple[str, str]]:
     """The status screen as (text, style) lines; style is a rich style name ("" = plain)."""
     s, sh, yw, b, lp, od, th = (st[k] for k in ("state", "shell", "yaw", "bounds", "loop", "odometry",
@@ -292,6 +314,10 @@ def status_lines(st: dict) -> list[tuple[str, str]]:
         out.append((f"fail-safe  none  (trips so far {s['failsafes']}; fault now: {s['fault']})", ""))
     else:
         out.append((f"fail-safe  none  (trips so far {s['failsafes']})", ""))
+    if s.get("breach_policy") is not None:
+        b_state = s.get("breach") or "none"
+        out.append((f"breach     policy {s['breach_policy']}; {BREACH_TEXT.get(b_state, b_state)}",
+                    "" if b_state == "none" else "bold red"))
     lt = s["last_statustext"]
     out.append((f"last text  [{lt['severity']}] {lt['text']}  ({lt['age_s']:.1f} s ago)" if lt else
                 "last text  none received since rtctl connected", ""))

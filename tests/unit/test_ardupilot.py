@@ -406,3 +406,26 @@ def test_rc_override_table_needs_the_output():
     d = with_key(base_config(), "rc_override.channels", [9])
     with pytest.raises(ConfigError, match="^rc_override: an"):
         config_from_dict(d)
+
+
+def test_shipped_ardusub_example_validates(tmp_path):
+    """daemon/config/ardusub-example.toml: every key valid; its vehicle file is the BlueROV2-Heavy one, which
+    is checked too once it exists (until then ODIN's stands in, only to validate the rest)."""
+    import tomllib
+    from pathlib import Path
+    from daemon.config import load_config
+    p = Path(__file__).resolve().parents[2] / "daemon" / "config" / "ardusub-example.toml"
+    d = tomllib.loads(p.read_text())
+    if not (p.parent / d["vehicle"]).exists():
+        d["vehicle"] = "odin"
+    cfg = config_from_dict(d, str(p), p.parent)
+    assert cfg.outputs == ("rc_override",) and cfg.odometry.source == "ardupilot"
+    assert cfg.rc_override.channels == tuple(range(9, 17)) and cfg.safety.breach_policy == "neutral"
+    assert reference_is_anchored(cfg)
+    if d["vehicle"] != "odin":
+        assert load_config(p).vehicle.thrusters.count == 8
+
+
+def reference_is_anchored(cfg) -> bool:
+    from tracking.reference import is_anchored
+    return is_anchored(cfg.reference())

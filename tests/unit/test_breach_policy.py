@@ -348,3 +348,24 @@ def test_wrong_model_on_a_weak_plant_is_stopped_within_the_grace_time(capsys):
                   f"saturated at the trip {sat_at_trip}, distance then {o.distance:.2f} m (outer {o.r_outer:.2f} m)")
     finally:
         dm.close()
+
+
+# ---- rtctl status shows the policy and the breach state ----------------------------------------------------------
+
+def test_rtctl_status_shows_breach_policy_and_state():
+    from rtctl.client import Snapshot
+    from rtctl.status import build_status, status_text
+    dm, clock, cap = drift_daemon("neutral", boundaries__rho_01=0.74, boundaries__rho_inf1=0.5)
+    try:
+        run_drift(dm, clock, cap, n=200)
+        values = dm.telemetry_values(clock())
+    finally:
+        dm.close()
+    funnel = {f.key: values[i] for i, f in enumerate(telemetry.FIELDS)}
+    st = build_status(Snapshot(url="udpout:127.0.0.1:1", opened=0.0, funnel=funnel, funnel_rx=0.0), now=0.0)
+    assert st["state"]["breach_policy"] == "neutral" and st["state"]["breach"] == "lost"
+    assert "breach     policy neutral; GUARANTEE LOST: policy applied" in status_text(st)
+    assert st["state"]["fault"] == telemetry.FAULT_NAMES[Fault.BREACH]
+    funnel.update(breach=0.0, breach_policy=1.0)
+    st = build_status(Snapshot(url="u", opened=0.0, funnel=funnel, funnel_rx=0.0), now=0.0)
+    assert "breach     policy hold; guarantee holds" in status_text(st)
