@@ -47,6 +47,8 @@ def make_rc_output(cfg: DaemonConfig, vehicle_link: Link, session=None) -> RcOve
     """The RC-override output of `cfg` on `vehicle_link` (a new AutopilotSession unless given)."""
     session = session or AutopilotSession.from_config(cfg, vehicle_link)
     th = cfg.vehicle.thrusters
-    return RcOverrideOutput(vehicle_link, session, cfg.rc_override.channels, cfg.rc_override.system_id,
-                            cfg.links.source_component, th.max_forward_n, th.max_reverse_n,
-                            pwm_curve_for(cfg.vehicle))
+    curve, name = pwm_curve_for(cfg.vehicle)
+    out = RcOverrideOutput(vehicle_link, session, cfg.rc_override.channels, cfg.rc_override.system_id,
+                           cfg.links.source_component, th.max_forward_n, th.max_reverse_n, curve)
+    out.curve_name = name
+    return out

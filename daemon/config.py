@@ -383,6 +383,8 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
                               f"got {len(rc.servo_outputs)}")
         if cfg.lockstep:
             raise ConfigError("loop.clock: the rc_override output needs \"wall\" (the autopilot runs in real time)")
+        from daemon.outputs import pwm_curve_for      # the thruster curve must be usable (ConfigError: vehicle)
+        pwm_curve_for(cfg.vehicle)
     elif "rc_override" in d:
         raise ConfigError("rc_override: an [rc_override] table needs output = \"rc_override\" (or with +can)")
     if cfg.odometry.source == "ardupilot" and cfg.lockstep:

@@ -86,6 +86,7 @@ class Daemon:
         self.feed.last_cmd = self.neutral
         self.feed.monitor, self.feed.breach_policy, self.feed.autopilot = self.monitor, self.breach_policy, \
             (self.autopilot if self.outputs.rc else None)
+        self.feed.companion = cfg.ardupilot
         self.ticklog = None
         if cfg.log.path:
             try:
@@ -143,6 +144,9 @@ class Daemon:
             event(log, "can_open", interface=kw.get("interface", ""), channel=kw.get("channel", ""),
                   node_id=getattr(o.dev, "node_id", 0), link_ok=o.link_ok, reason=o.link_reason,
                   failsafe_on_link_loss=o in self.outputs.failsafe_links)
+        for o in self.outputs.rc:
+            event(log, "rc_override_open", channels=",".join(map(str, o.channels)), system_id=o.mav.srcSystem,
+                  curve=getattr(o, "curve_name", ""))
         self.feed.heartbeat()
         # Everything built so far (modules, model, controller) lives as long as the process: move it out
         # of the cyclic collector's reach so its collections stay short and rare while we run.

@@ -59,6 +59,8 @@ def check_report(cfg) -> list[str]:
         outs = rc.outputs_for(n)
         lines.append(f"  RC_CHANNELS_OVERRIDE from system {rc.system_id}: thruster i -> RC channel "
                      + ", ".join(f"T{i + 1}:ch{c}" for i, c in enumerate(rc.channels)))
+        from daemon.outputs import pwm_curve_for
+        lines.append(f"  PWM from thrust through {pwm_curve_for(cfg.vehicle)[1]}")
         if rc.verify_params:
             lines.append("  verified on the autopilot before an arm: "
                          + ", ".join(f"SERVO{o}_FUNCTION = {50 + c}" for o, c in zip(outs, rc.channels))

@@ -223,17 +223,22 @@ class SignedSquarePwm:
 
 
 def pwm_curve_for(vehicle):
-    """The thrust -> PWM map of `vehicle`: its [thrusters.pwm] curve through allocation.thrust_map when
-    both exist, else the signed-square stand-in."""
+    """(thrust -> PWM map, its name) of `vehicle`: its [thrusters.pwm] curve through
+    allocation.thrust_map.thrust_to_pwm(thrust, curve) when the vehicle file has one (a curve that cannot
+    be evaluated is a ConfigError naming vehicle, never a silent fallback), else the signed-square
+    stand-in of ArduSub's SITL thruster."""
+    curve = getattr(vehicle.thrusters, "pwm", None)
+    if curve is None:
+        return SignedSquarePwm(), "signed square 51.48 N (ArduSub SITL thruster; no [thrusters.pwm] in the vehicle file)"
     try:
-        from allocation import thrust_map
-        fn = getattr(thrust_map, "thrust_to_pwm", None)
-        curve = getattr(vehicle.thrusters, "pwm", None)
-    except ImportError:
-        fn = curve = None
-    if fn is not None and curve is not None:
-        return lambda thrust: np.rint(np.asarray(fn(np.asarray(thrust, dtype=float), curve))).astype(int)
-    return SignedSquarePwm()
+        from allocation.thrust_map import thrust_to_pwm
+        fn = lambda thrust: np.rint(np.asarray(thrust_to_pwm(np.asarray(thrust, dtype=float), curve))).astype(int)  # noqa: E731
+        probe = fn(np.zeros(vehicle.thrusters.count))
+        if probe.shape != (vehicle.thrusters.count,):
+            raise ValueError(f"gives shape {probe.shape}")
+    except (ImportError, TypeError, ValueError) as e:
+        raise ConfigError(f"vehicle: [thrusters.pwm] cannot be used by the rc_override output ({e})") from None
+    return fn, "the vehicle file's [thrusters.pwm] curve"
 
 
 class RcOverrideOutput:

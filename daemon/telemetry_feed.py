@@ -32,6 +32,7 @@ class TelemetryFeed:
         self.monitor = None                     # the loop's GuaranteeMonitor (breach state)
         self.breach_policy = None               # wire.telemetry.BreachPolicy
         self.autopilot = None                   # AutopilotSession when commands go through RC overrides
+        self.companion = False                  # an autopilot is the vehicle: HEARTBEAT as a companion
 
     def next_due(self) -> float:
         return min(self.next_tel, self.next_hb)
@@ -46,7 +47,7 @@ class TelemetryFeed:
 
     def heartbeat(self) -> None:
         sm = self.safety
-        self.links.send_all(telemetry.heartbeat_for(int(sm.mode), sm.armed, sm.fault is not None))
+        self.links.send_all(telemetry.heartbeat_for(int(sm.mode), sm.armed, sm.fault is not None, self.companion))
 
     def values(self, now: float) -> list:
         F = telemetry.INDEX

@@ -224,10 +224,12 @@ def decode_funnel(msg) -> dict | None:
     return {f.key: msg.data[i] for i, f in enumerate(FIELDS)}
 
 
-def heartbeat_for(mode: int, armed: bool, faulted: bool):
+def heartbeat_for(mode: int, armed: bool, faulted: bool, companion: bool = False):
     """HEARTBEAT of rtd: MAV_TYPE_SUBMARINE, base_mode SAFETY_ARMED when armed (+ CUSTOM_MODE_ENABLED),
     custom_mode = mode (0 disarmed, 1 active, 2 fail-safe), system_status ACTIVE when the law runs,
-    CRITICAL in fail-safe, STANDBY when disarmed."""
+    CRITICAL in fail-safe, STANDBY when disarmed. `companion` (an autopilot is the vehicle on the same
+    network): MAV_TYPE_ONBOARD_CONTROLLER / MAV_AUTOPILOT_INVALID, so ground stations do not take rtd for
+    a second vehicle (pymavlink and QGC pick mode tables from MAV_TYPE)."""
     base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
     if mode == 1:
         status = M.MAV_STATE_ACTIVE
@@ -235,6 +237,9 @@ def heartbeat_for(mode: int, armed: bool, faulted: bool):
         status = M.MAV_STATE_CRITICAL
     else:
         status = M.MAV_STATE_STANDBY
+    if companion:
+        return M.MAVLink_heartbeat_message(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, base, int(mode),
+                                           status, 3)
     return M.MAVLink_heartbeat_message(M.MAV_TYPE_SUBMARINE, M.MAV_AUTOPILOT_GENERIC, base, int(mode), status, 3)
 
 
