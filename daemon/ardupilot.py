@@ -69,6 +69,7 @@ class AutopilotSession:
         self.params: dict[str, float] = {}
         self.param_tries: dict[str, int] = {}
         self._param_next: dict[str, float] = {}
+        self._last_refresh = -math.inf
         self.stream_rx = {mid: -math.inf for mid in STREAMS}
         self._stream_next = {mid: -math.inf for mid in STREAMS}
         self.stream_requests = 0
@@ -179,7 +180,9 @@ class AutopilotSession:
         probs = self.problems()
         if not probs:
             return None
-        self.refresh_now()                  # fixed meanwhile (QGC, --setup-autopilot)? the next arm will know
+        if now - self._last_refresh >= PARAM_RETRY_S:     # fixed meanwhile (QGC, --setup-autopilot)?
+            self._last_refresh = now                      # the next arm will know (at most once a second)
+            self.refresh_now()
         unread = [p for p in probs if "not read" in p]
         if len(unread) == len(probs):
             return "autopilot parameters not read yet: " + "; ".join(probs)

@@ -387,6 +387,9 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         pwm_curve_for(cfg.vehicle)
     elif "rc_override" in d:
         raise ConfigError("rc_override: an [rc_override] table needs output = \"rc_override\" (or with +can)")
+    if cfg.odometry.source == "ardupilot" and cfg.odometry.join_tolerance_ms > 500.0 / cfg.stream_rate_hz:
+        raise ConfigError(f"odometry.join_tolerance_ms: must be at most half the stream period "
+                          f"({500.0 / cfg.stream_rate_hz:g} ms at {cfg.stream_rate_hz:g} Hz), or samples pair wrongly")
     if cfg.odometry.source == "ardupilot" and cfg.lockstep:
         raise ConfigError("odometry.source: \"ardupilot\" needs loop.clock = \"wall\" (the autopilot streams in real time)")
     if "mavlink" in kinds and "rc_override" in kinds:

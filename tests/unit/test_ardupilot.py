@@ -429,3 +429,46 @@ def test_shipped_ardusub_example_validates(tmp_path):
 def reference_is_anchored(cfg) -> bool:
     from tracking.reference import is_anchored
     return is_anchored(cfg.reference())
+
+
+def test_refused_arms_reread_the_parameters_at_most_once_a_second():
+    sink = SinkLink()
+    s = AutopilotSession(sink, want_streams=False, channels=[9], servo_outputs=[1], system_id=255)
+    s.on_message(wire_msg(hb(True)), 0.0)
+    s.on_message(wire_msg(A.MAVLink_param_value_message(b"SERVO1_FUNCTION", 33.0, 9, 20, 0)), 0.0)
+    s.on_message(wire_msg(A.MAVLink_param_value_message(b"MAV_GCS_SYSID", 255.0, 9, 20, 0)), 0.0)
+
+    def reads():
+        return sum(1 for m in sink.decoded() if m.get_type() == "PARAM_REQUEST_READ")
+    for k in range(100):                                   # 100 refusals (auto-arm asks every tick)
+        t = 0.1 + k * 0.005
+        assert s.arm_refusal(t).startswith("RC passthrough not set up")
+        s.service(t)
+    assert reads() == 2 * 1                                # one re-read of both within 0.5 s
+    s.arm_refusal(1.2)
+    s.service(1.2)
+    assert reads() == 4
+
+
+def test_join_tolerance_must_be_at_most_half_the_stream_period():
+    with pytest.raises(ConfigError, match="^odometry.join_tolerance_ms: must be at most half"):
+        config_from_dict(with_key(rc_config(), "odometry.join_tolerance_ms", 6))   # 100 Hz: 5 ms is half
+    cfg = config_from_dict(with_key(with_key(rc_config(), "odometry.join_tolerance_ms", 8),
+                                    "odometry.stream_rate_hz", 50.0))
+    assert cfg.odometry.join_tolerance_ms == 8
+
+
+def test_rtd_heartbeats_as_a_companion_next_to_an_ardupilot():
+    from daemon.loop import Daemon
+    from daemon.assemble import open_links
+    cfg = config_from_dict(rc_config(links__vehicle="udpin:127.0.0.1:0", links__gcs=""))
+    links = open_links(cfg)
+    dm = Daemon(cfg, links, [])
+    try:
+        assert links.vehicle.dialect == "ardupilotmega"
+        sent = []
+        links.vehicle.send = lambda m: sent.append(m) or True
+        dm.feed.heartbeat()
+        assert sent[-1].type == A.MAV_TYPE_ONBOARD_CONTROLLER and sent[-1].autopilot == A.MAV_AUTOPILOT_INVALID
+    finally:
+        dm.close()
