@@ -301,14 +301,18 @@ def test_rc_autopilot_disarmed_is_a_failsafe_with_neutral_pwm():
 
 # ---- closed loop: ODIN's model on a plant with 5 % of the thrust -------------------------------------------------
 
-def test_wrong_model_on_a_weak_plant_is_stopped_within_the_grace_time(capsys):
+@pytest.mark.parametrize("rho_01,rho_02,expect", [(0.74, 0.5, Fault.BREACH), (3.0, 3.0, Fault.DIVERGED)])
+def test_wrong_model_on_a_weak_plant_is_stopped_within_the_grace_time(capsys, rho_01, rho_02, expect):
+    """Tight funnel: it leaves the shell and the breach policy stops it after the grace time. Wide funnel:
+    the divergence guard stops it long before it could leave the shell."""
     from sitl.environment import Current, CurrentSpec, Disturbance, DisturbanceSpec
     from sitl.plant import Plant
     grace = 0.5
     dm, clock, cap = make_daemon(arming__auto_arm=True, arming__arm_healthy_s=0.0, arming__check_funnel=True,
                                  safety__breach_policy="neutral", safety__breach_grace_s=grace,
                                  safety__divergence_growth_m=0.3,
-                                 boundaries__rho_01=0.74, boundaries__rho_inf1=0.5, boundaries__lambda_1=0.5,
+                                 boundaries__rho_01=rho_01, boundaries__rho_inf1=0.5, boundaries__lambda_1=0.5,
+                                 boundaries__rho_02=rho_02,
                                  reference={"type": "waypoints", "frame": "armed_pose",
                                             "points": [[0, 0, 0], [6, 0, 0]], "speed": 0.6, "yaw": 0.0})
     rng = np.random.default_rng(0)
@@ -332,7 +336,7 @@ def test_wrong_model_on_a_weak_plant_is_stopped_within_the_grace_time(capsys):
             plant.advance(cmd, dt)
         assert trip is not None, "the diverging plant was never stopped"
         reason = dm.safety.tripped
-        assert reason.code in (Fault.BREACH, Fault.DIVERGED)
+        assert reason.code == expect, reason
         if reason.code == Fault.BREACH:
             assert trip - first_out <= grace + dt + 1e-9
         else:
