@@ -60,11 +60,17 @@ def tool(cfg_path: Path, flag: str) -> subprocess.CompletedProcess:
 
 
 def test_rc_override_arm_refused_then_set_up_overrides_neutral_release(procs, tmp_path):
-    fake = FakeArduSub(armed=True).start(max_s=90.0)
+    fake = FakeArduSub(armed=True, origin=False).start(max_s=90.0)
     try:
         cfg = ardusub_cfg(fake.port)
         rtd, gport = start_daemon(procs, tmp_path, cfg)
         gcs = Gcs(gport)
+        # 0. no EKF origin yet (attitude only): said once, and the arm is refused saying why
+        assert gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and "no EKF origin yet" in txt(m), 10.0), \
+            "no EKF-origin STATUSTEXT:\n" + "\n".join(rtd.err_lines[-10:])
+        res, texts = arm(gcs, True)
+        assert res == M.MAV_RESULT_TEMPORARILY_REJECTED and "the autopilot has no EKF origin yet" in texts, texts
+        fake.origin = True
         # streams requested at the loop rate, odometry healthy
         assert gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and "odometry from" in txt(m), 10.0), \
             "no odometry from the fake's streams:\n" + "\n".join(rtd.err_lines[-10:])
