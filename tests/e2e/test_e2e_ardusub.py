@@ -59,7 +59,7 @@ def tool(cfg_path: Path, flag: str) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, env=env(), cwd=str(ROOT), timeout=60)
 
 
-def test_rc_override_arm_refused_then_set_up_overrides_neutral_release(procs, tmp_path):
+def test_rc_override_arm_refused_then_set_up_overrides_neutral_release(procs, tmp_path, capsys):
     fake = FakeArduSub(armed=True, origin=False).start(max_s=90.0)
     try:
         cfg = ardusub_cfg(fake.port)
@@ -111,6 +111,11 @@ def test_rc_override_arm_refused_then_set_up_overrides_neutral_release(procs, tm
         assert all(1100 <= v <= 1900 for v in last[8:16])
         assert any(v != 1500 for _, _, vals in new for v in vals[8:16]), "the law never moved a thruster"
         assert all(fake.servo(i) == fake.rc[7 + i] for i in range(1, 9))
+        gaps = [b[0] - a[0] for a, b in zip(new, new[1:])]
+        pwm = [v for _, _, vals in new for v in vals[8:16]]
+        with capsys.disabled():
+            print(f"\n[rc_override] {len(new)} overrides in 1.0 s (loop 50 Hz), max gap {max(gaps) * 1e3:.1f} ms, "
+                  f"PWM {min(pwm)}..{max(pwm)} us, rejected (wrong sysid) {fake.rejected_sysid}")
         # 4. odometry stops: fail-safe, neutral on every thruster channel
         fake.origin = False                       # LOCAL_POSITION_NED stops: no more pairs
         assert gcs.wait(lambda m: m.get_type() == "STATUSTEXT" and "FAILSAFE" in txt(m), 3.0)
