@@ -222,9 +222,11 @@ class SafetyMachine:
 class GuaranteeMonitor:
     """Judges, tick by tick while the law runs, whether the funnel guarantee still holds. Pure logic.
 
-    * guarantee lost: distance > r_outer or |yaw error| > yaw bound (`ControlOutput.boundary_breach` /
-      `yaw_breach` of the inner-sphere side excluded: being too close is not a loss of control) without
-      interruption for `grace_s` -> FaultReport(BREACH).
+    * guarantee lost: distance > r_outer or |yaw error| > yaw bound (the inner-sphere side excluded: being
+      too close is not a loss of control) without interruption for `grace_s` -> FaultReport(BREACH).
+      Counted once the vehicle has been inside both funnels since the last `reset` (an arm is refused
+      outside them; after a fail-safe recovery the vehicle may start outside, and a law that brings it
+      back is not a lost guarantee; one that cannot is caught by the divergence guard).
     * divergence (independent of the funnel): over the last `window_s`, at least `saturation` of the ticks
       saturated the allocation and the distance grew by at least `growth_m` from the window's first tick
       to now -> FaultReport(DIVERGED).
@@ -247,6 +249,7 @@ class GuaranteeMonitor:
     def reset(self) -> None:
         self.state = BreachState.NONE
         self.outside_since: float | None = None
+        self.was_inside = False               # inside both funnels at least once since the reset
         self._hist: deque = deque()          # (t, saturated, distance) over the window
         self._n_sat = 0
         self._fired = False
@@ -257,7 +260,9 @@ class GuaranteeMonitor:
         dist, r_out = float(out.distance), float(out.r_outer)
         yaw_e, yaw_b = abs(float(out.yaw_error)), float(out.yaw_bound)
         outside = not (dist <= r_out) or not (yaw_e <= yaw_b)        # NaN counts as outside
-        if outside:
+        if outside and not self.was_inside:
+            self.state = BreachState.OUTSIDE                          # not yet in: no grace clock
+        elif outside:
             if self.outside_since is None:
                 self.outside_since = now
             self.state = BreachState.OUTSIDE
@@ -269,6 +274,7 @@ class GuaranteeMonitor:
                         f"|yaw error| {yaw_e:.2f} rad > bound {yaw_b:.2f} rad")
                 return FaultReport(Fault.BREACH, f"{what} for {dur:.2f} s (grace {self.grace_s:g} s)")
         else:
+            self.was_inside = True
             self.outside_since = None
             self.state = BreachState.NONE
         sat = bool(out.saturated)

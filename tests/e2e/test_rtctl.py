@@ -164,7 +164,11 @@ def inside(tmp_path_factory):
 
     col = None
     try:
-        sitl, rtd, gport, cfg_path = start_pair(start, tmp)
+        # test_arm_disarm_round_trip re-arms a vehicle that drifted while disarmed, with the absolute paper
+        # reference restarting at t = 0: rtd's arm gate (outside the yaw funnel) and breach policy would
+        # refuse / stop that, as they should on a vehicle; these tests are about rtctl, so both are off here
+        sitl, rtd, gport, cfg_path = start_pair(start, tmp, arming={"check_funnel": False},
+                                                safety={"breach_policy": "hold"})
         col = Collector(gport)
         assert col.wait(lambda f: f["mode"] == 1 and f["law_ticks"] > 30, 20.0), "rtd never became active"
         yield {"url": f"udpout:127.0.0.1:{gport}", "col": col, "rtd": rtd, "sitl": sitl, "config": cfg_path}

@@ -34,7 +34,7 @@ def out(dist, r_out=1.0, yaw=0.0, yaw_b=0.5, sat=False):
 
 def test_monitor_grace_time_then_breach_once():
     m = GuaranteeMonitor(grace_s=0.5, window_s=2.0, growth_m=0.3)
-    assert m.observe(0.0, out(0.5)) is None and m.state == BreachState.NONE
+    assert m.observe(0.0, out(0.5)) is None and m.state == BreachState.NONE and m.was_inside
     for k in range(1, 50):                               # outside 0.01 .. 0.49 s: grace running
         assert m.observe(k * 0.01, out(1.2)) is None
     assert m.state == BreachState.OUTSIDE
@@ -55,14 +55,26 @@ def test_monitor_back_inside_restarts_the_grace_and_nan_is_outside():
     r = m.observe(0.92, out(0.5, yaw=0.6))
     assert r is not None and "|yaw error| 0.60 rad > bound 0.50 rad" in r.text
     m2 = GuaranteeMonitor(grace_s=0.0)
-    assert m2.observe(0.0, out(math.nan)).code == Fault.BREACH
+    m2.observe(0.0, out(0.5))
+    assert m2.observe(0.01, out(math.nan)).code == Fault.BREACH
+
+
+def test_monitor_counts_only_after_the_vehicle_was_inside():
+    m = GuaranteeMonitor(grace_s=0.5)                    # e.g. recovered from a fail-safe outside the shell
+    for k in range(300):                                 # 3 s outside, the law bringing it back
+        assert m.observe(k * 0.01, out(2.0 - 0.003 * k)) is None
+    assert m.state == BreachState.OUTSIDE and not m.was_inside
+    assert m.observe(3.0, out(0.9)) is None and m.was_inside          # in: from now on it counts
+    for k in range(1, 50):
+        assert m.observe(3.0 + k * 0.01, out(1.1)) is None
+    assert m.observe(3.51, out(1.1)).code == Fault.BREACH
 
 
 def test_divergence_needs_saturation_and_growth():
     def run(sat, growth_per_s, n=300, dt=0.01):
-        m = GuaranteeMonitor(grace_s=10.0, window_s=2.0, growth_m=0.3, saturation=0.9)
+        m = GuaranteeMonitor(grace_s=0.0, window_s=2.0, growth_m=0.3, saturation=0.9)   # never inside: no breach
         for k in range(n):
-            r = m.observe(k * dt, out(0.1 + growth_per_s * k * dt, r_out=100.0, sat=sat(k)))
+            r = m.observe(k * dt, out(2.0 + growth_per_s * k * dt, r_out=1.0, sat=sat(k)))
             if r is not None:
                 return k * dt, r
         return None
