@@ -116,7 +116,7 @@ class SafetyConfig:
     breach_policy: str = "neutral"              # guarantee lost: "neutral" | "hold" | "disarm"
     breach_grace_s: float = 0.5                 # outside the outer bound / yaw funnel this long -> policy
     divergence_window_s: float = 2.0            # divergence guard window
-    divergence_growth_m: float = 0.3            # distance growth over the window (with saturation) -> policy
+    divergence_growth_m: float = 1.0            # distance growth over the window (with saturation) -> policy
     divergence_saturation: float = 0.9          # fraction of the window's ticks saturated
 
     def validate(self):

@@ -233,7 +233,7 @@ class GuaranteeMonitor:
 
     `observe(now, out)` returns the fault once (when it fires); `reset()` at every arm / law reset."""
 
-    def __init__(self, grace_s: float = 0.5, window_s: float = 2.0, growth_m: float = 0.3,
+    def __init__(self, grace_s: float = 0.5, window_s: float = 2.0, growth_m: float = 1.0,
                  saturation: float = 0.9):
         self.grace_s = float(grace_s)
         self.window_s = float(window_s)
