@@ -1,7 +1,8 @@
 """MAVLink 2 links for the daemon and the SITL: pymavlink URLs in, framed messages out.
 
 Protocol work (framing, CRC with CRC_EXTRA, MAVLink 2 payload truncation, field packing) is pymavlink's
-`pymavlink.dialects.v20.common`; this module only moves bytes and adds what a control loop needs:
+`pymavlink.dialects.v20.common` (a link may load `ardupilotmega` instead: `Link(..., dialect=...)`);
+this module only moves bytes and adds what a control loop needs:
 
 * URLs in pymavlink's syntax: ``udpin:HOST:PORT`` (bind; alias ``udp:``), ``udpout:HOST:PORT`` (send to),
   ``tcp:HOST:PORT`` (connect), and a serial device ``/dev/ttyUSB0[,BAUD]``. Port 0 in ``udpin:`` binds a
