@@ -367,6 +367,7 @@ def rc_config(**over):
     d = with_key(d, "loop.clock", "wall")
     d = with_key(d, "odometry.source", "ardupilot")
     d = with_key(d, "rc_override.channels", [9, 10, 11, 12, 13, 14, 15, 16])
+    d = with_key(d, "vehicle", "bluerov2_heavy")        # rc_override needs the vehicle file's PWM curve
     for k, v in over.items():
         d = with_key(d, k.replace("__", "."), v)
     return d

@@ -18,7 +18,7 @@ from tests.unit.test_daemon_safety import StatusCapture
 from tests.unit.test_daemon_unit import ETA, NU, FakeClock, build_daemon, feed, make_daemon, odo
 from tracking.reference import AnchoredReference, Waypoints, reference_from_table
 from daemon.config import config_from_dict
-from daemon.outputs import RcOverrideOutput
+from daemon.outputs import RcOverrideOutput, pwm_curve_for
 from wire import telemetry
 from wire.telemetry import BreachState, Fault
 
@@ -244,7 +244,7 @@ def rc_daemon(params: dict, autopilot_armed=True):
     session = AutopilotSession.from_config(cfg, sink)
     th = cfg.vehicle.thrusters
     rc = RcOverrideOutput(sink, session, cfg.rc_override.channels, 255, 191, th.max_forward_n, th.max_reverse_n,
-                          clock=clock)
+                          pwm_curve_for(cfg.vehicle)[0], clock=clock)
     dm = build_daemon(cfg, clock, [rc])
     session.on_message(wire_msg(hb(autopilot_armed)), clock())
     for name, v in params.items():
