@@ -18,6 +18,7 @@ from tracking.tables import dataclass_from_table
 from tracking.controller import Boundaries
 from wire.mavlink import parse_url
 from tracking.reference import reference_from_table
+from daemon.mission import MissionConfig
 
 if TYPE_CHECKING:
     from wire.dronecan import CanSettings
@@ -25,7 +26,7 @@ if TYPE_CHECKING:
 OUTPUTS = ("mavlink", "can", "both")
 CLOCKS = ("wall", "lockstep")
 TOP_KEYS = ("vehicle", "output", "links", "loop", "safety", "arming", "telemetry", "log", "controller",
-            "boundaries", "reference", "can")
+            "boundaries", "reference", "can", "mission")
 
 
 @dataclass(frozen=True)
@@ -165,6 +166,7 @@ class DaemonConfig:
     can: dict = field(default_factory=dict)     # raw [can] table (as written)
     source: str = ""
     can_settings: "CanSettings | None" = None   # parsed from `can` by wire.dronecan.parse_can_table (CAN outputs)
+    mission: MissionConfig = field(default_factory=MissionConfig)   # [mission]: run-time references
 
     @property
     def period_s(self) -> float:
@@ -259,6 +261,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         reference_table=ref_table,
         can=_table(d, "can"),
         source=source,
+        mission=dataclass_from_table(MissionConfig, _table(d, "mission"), "mission"),
     )
     if cfg.safety.freshness_timeout_s < cfg.period_s:
         raise ConfigError("safety.freshness_timeout_s: must be at least one control period (1/loop.rate_hz)")

@@ -26,6 +26,7 @@ from vehicle.params import ConfigError
 from daemon.commands import CommandHandler
 from daemon.config import DaemonConfig
 from daemon.link_set import LinkSet
+from daemon.mission import MissionManager
 from daemon.odometry_input import INSANE_TICK, OdometryInput
 from daemon.output_set import OutputSet
 from daemon.safety import SEV_NOTICE, SEV_WARNING, FaultReport, SafetyMachine
@@ -64,6 +65,8 @@ class Daemon:
         self.stats = TickStats(self.period)
         self.feed = TelemetryFeed(cfg.telemetry, clock(), self.safety, self.odom, self.stats, links, self.outputs)
         self.feed.last_cmd = self.neutral
+        self.mission = MissionManager(cfg.mission, self.ctrl, self.safety, self.odom, self.stats, links,
+                                      cfg.links.source_system, cfg.links.source_component)
         self.ticklog = None
         if cfg.log.path:
             try:
@@ -226,6 +229,16 @@ class Daemon:
                     self.on_odometry(m, rx, backlog, tick_on_odometry)
                 elif mid == M.MAVLINK_MSG_ID_COMMAND_LONG:
                     self.on_command(lk, m)
+                elif self.mission.handles(m):
+                    self._mission_call(self.mission.on_message, lk, m, rx)
+
+    def _mission_call(self, fn, *a):
+        """Mission protocol work (daemon.mission): an exception is a counted loop error, never a tick's."""
+        try:
+            return fn(*a)
+        except Exception as e:
+            self._loop_error("mission", e)
+            return None
 
     def on_odometry(self, m, rx: float, backlog: bool = False, tick: bool = False) -> tuple[bool, bool]:
         """One ODOMETRY of the vehicle link; with `tick` (lockstep) an accepted or insane one runs a tick.
@@ -241,6 +254,8 @@ class Daemon:
         return accepted, insane
 
     def on_command(self, lk, m):
+        if self.commands.addressed_to_us(m) and self._mission_call(self.mission.on_command, lk, m):
+            return                     # hold / mission start: answered when the controller has switched
         r = self.commands.handle(m, self.safety_now, lk.name)
         if r is None:
             return
@@ -302,6 +317,7 @@ class Daemon:
             if self._reset_pending:
                 self.ctrl.reset()
                 self._reset_pending = False
+                self.mission.on_controller_reset()     # re-plans a run-time reference from the pose now
             if self._mission_start is None:
                 self._mission_start = t_ref
             t = t_ref if self.lockstep else t_ref - self._mission_start
@@ -363,6 +379,7 @@ class Daemon:
         self.links.maintain()
         now = self.clock()
         self.feed.service(now)
+        self._mission_call(self.mission.service, now)
         self.outputs.service(now)
         if self.outputs.can:
             self.outputs.check_can(self.links.statustext)

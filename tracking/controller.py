@@ -19,6 +19,7 @@ from vehicle.kinematics import wrap_angle
 from vehicle.params import VehicleParams
 
 from .funnel import Funnel
+from .switching import Blended, Margins, SwitchResult, restart_radii
 
 
 @dataclass(frozen=True)
@@ -111,14 +112,63 @@ class Controller:
         self._t_prev = None
         self._jumps = sorted(getattr(reference, "jumps", []))
         self.last_achieved = np.zeros(6)
+        self._pending = None             # (builder, margins, tag): a reference switch for the next step
+        self.switches: list[SwitchResult] = []    # results of switches since the caller last took them
+
+    # ---- reference switches (docs/control-law.md#switching-references-at-run-time) -------------------------
+    def request_switch(self, builder, margins: Margins = Margins(), tag: str = "") -> None:
+        """Switch to the reference `builder(t_s, eta, r_old_at_ts)` at the next `step` (t_s = its time): the
+        new reference is joined from the running one's state at t_s by a C^2 blend over margins.blend_s
+        and both funnels restart at t_s with radii that contain the error (`restart_radii`). A switch
+        that cannot keep the law's feasibility condition, or whose builder raises ValueError, is refused
+        and leaves reference and funnels as they were. The outcome is appended to `switches`. A newer
+        request replaces one not yet applied."""
+        self._pending = (builder, margins, tag)
+
+    @property
+    def switch_pending(self) -> bool:
+        return self._pending is not None
+
+    def take_switches(self) -> list[SwitchResult]:
+        out, self.switches = self.switches, []
+        return out
+
+    def _apply_switch(self, t: float, eta: np.ndarray) -> None:
+        builder, m, tag = self._pending
+        self._pending = None
+        old = self.reference.sample(t)
+        z = eta[:3] - old.p
+        dist = math.sqrt(float(z @ z))
+        yaw_err = wrap_angle(float(eta[5]) - old.psi)
+        b = self.boundaries
+        r1, r2, why = restart_radii(self._f1, self._f2, b.eps_1b, max(b.rho_01, b.rho_inf1),
+                                    max(b.rho_02, b.rho_inf2), t, dist, yaw_err, m)
+        if not why:
+            try:
+                new = Blended(builder(t, eta, old), old, t, m.blend_s)
+            except ValueError as e:
+                why = f"new reference: {e}"
+        if why:
+            self.switches.append(SwitchResult(False, why, t, dist, yaw_err, tag=tag))
+            return
+        s = new.sample(t)
+        self.reference = new
+        self._jumps = sorted(new.jumps)
+        self._f1 = self._f1.restarted(t, r1)
+        self._f2 = self._f2.restarted(t, r2)
+        self.switches.append(SwitchResult(True, "", t, dist, yaw_err, r1, r2, tag,
+                                          float(np.linalg.norm(s.p - old.p)), float(np.linalg.norm(s.v - old.v))))
 
     @classmethod
     def from_vehicle(cls, params: VehicleParams, reference, boundaries: Boundaries, **kw):
         return cls(Model(params), reference, boundaries, **kw)
 
     def reset(self):
+        """A fresh start (arm, recovery): funnels as configured; the reference and a pending switch stay."""
         self._t_prev = None
         self.last_achieved = np.zeros(6)
+        self._f1 = self.boundaries.funnel_1
+        self._f2 = self.boundaries.funnel_2
 
     def neutral(self) -> np.ndarray:
         return np.zeros(self.model.p.thrusters.count)
@@ -127,6 +177,8 @@ class Controller:
         raise NotImplementedError
 
     def step(self, t: float, eta: np.ndarray, nu: np.ndarray) -> ControlOutput:
+        if self._pending is not None:
+            self._apply_switch(t, eta)
         ref = self.reference.sample(t)
         jump = False
         if self._t_prev is not None and self._jumps:

@@ -8,6 +8,7 @@ not applied (it has no finite value), so alpha_1 steps there and z_3 absorbs it.
 """
 from __future__ import annotations
 
+import bisect
 import math
 from dataclasses import dataclass
 
@@ -253,3 +254,275 @@ def reference_from_table(table: dict, where: str = "reference"):
         except (TypeError, ValueError) as e:
             raise ConfigError(f"{where}: {e}") from None
     raise ConfigError(f"{where}.type: expected 'paper_dubins' or 'waypoints', got {kind!r}")
+
+
+# ---- references planned at run time (missions, guided targets, hold): at rest at both ends, C^2 -----------
+
+def smoothstep(x: float) -> tuple[float, float, float, float]:
+    """Quintic minimum-jerk step S(x) = 10x^3 - 15x^4 + 6x^5 on [0, 1] and S', S'', S''' (clamped outside).
+    S(0) = 0, S(1) = 1, S' = S'' = 0 at both ends; max S' = 15/8 at x = 1/2."""
+    if x <= 0.0:
+        return 0.0, 0.0, 0.0, 60.0 if x == 0.0 else 0.0
+    if x >= 1.0:
+        return 1.0, 0.0, 0.0, 0.0
+    x2 = x * x
+    return (x2 * x * (10.0 - 15.0 * x + 6.0 * x2), 30.0 * x2 * (1.0 - x) ** 2,
+            60.0 * x - 180.0 * x2 + 120.0 * x2 * x, 60.0 - 360.0 * x + 360.0 * x2)
+
+
+def _smoothstep_integral(x: float) -> float:
+    """int_0^x S(u) du = 5/2 x^4 - 3 x^5 + x^6 (1/2 at x = 1)."""
+    x = min(max(x, 0.0), 1.0)
+    x4 = x ** 4
+    return x4 * (2.5 - 3.0 * x + x * x)
+
+
+PEAK_RATE = 15.0 / 8.0       # max of S'(x): a smoothstep over T seconds through D peaks at 15 D / (8 T)
+
+
+def turn_duration(delta: float, rate_max: float) -> float:
+    """Shortest smoothstep duration that turns through `delta` without exceeding `rate_max` (rad/s)."""
+    return PEAK_RATE * abs(delta) / rate_max
+
+
+class SmoothRun:
+    """Waypoints flown without stopping, starting and ending at rest: the `Waypoints` geometry (legs
+    joined by arcs of `turn_radius`) traversed with arc length sigma(tau) whose speed ramps up and down
+    with a smoothstep over `ramp_s` (speed U S(tau/T_r)), so position is C^3 and velocity and
+    acceleration are zero at both ends. Duration L/U + T_r (U lowered to L/T_r on a short path).
+
+    Yaw 'path': heading of the horizontal tangent, psi_dot = k1 sigma', psi_ddot = k2 sigma'^2 + k1 sigma''
+    with k1 = d(heading)/d(sigma), k2 = d^2(heading)/d(sigma)^2 (needs a horizontal tangent on every piece).
+    Yaw (psi_a, psi_b): a smoothstep from psi_a to psi_a + wrap(psi_b - psi_a) over the run (stretched to
+    `yaw_rate_max` if needed; position then rests at the end while yaw finishes)."""
+
+    jumps: list = []
+
+    def __init__(self, points, speed: float, turn_radius: float, ramp_s: float, start_time: float = 0.0,
+                 yaw=None, yaw_rate_max: float = 0.3):
+        from vehicle.kinematics import wrap_angle
+        self.geom = Waypoints(points, 1.0, turn_radius)
+        if not ramp_s > 0:
+            raise ValueError("run: ramp time must be > 0")
+        self.L = self.geom.length
+        self.T_r = float(ramp_s)
+        self.U = min(float(speed), self.L / self.T_r)
+        self.t0 = float(start_time)
+        self.T_move = self.L / self.U + self.T_r
+        self.path_yaw = yaw is None
+        if self.path_yaw:
+            for kind, _, data in self.geom.pieces:
+                u = data[1] if kind == "line" else data[1]
+                if kind == "line" and math.hypot(u[0], u[1]) < 0.2:
+                    raise ValueError("run: a leg too steep for path yaw (horizontal part < 20 %)")
+                if kind == "arc" and abs(data[2][2]) > 0.1 or kind == "arc" and abs(data[1][2]) > 0.1:
+                    raise ValueError("run: a turn out of the horizontal plane cannot carry path yaw")
+            self.T_yaw = 0.0
+        else:
+            self.psi_a = float(yaw[0])
+            self.d_psi = wrap_angle(float(yaw[1]) - self.psi_a)
+            self.T_yaw = max(self.T_move, turn_duration(self.d_psi, yaw_rate_max))
+        self.duration = max(self.T_move, self.T_yaw)
+
+    # arc length and its derivatives at local time tau
+    def _sigma(self, tau: float):
+        U, Tr, T = self.U, self.T_r, self.T_move
+        if tau <= 0.0:
+            return 0.0, 0.0, 0.0, 0.0
+        if tau >= T:
+            return self.L, 0.0, 0.0, 0.0
+        if tau < Tr:
+            x = tau / Tr
+            S, S1, S2, _ = smoothstep(x)
+            return U * Tr * _smoothstep_integral(x), U * S, U * S1 / Tr, U * S2 / (Tr * Tr)
+        if tau > T - Tr:
+            x = (T - tau) / Tr
+            S, S1, S2, _ = smoothstep(x)
+            return self.L - U * Tr * _smoothstep_integral(x), U * S, -U * S1 / Tr, U * S2 / (Tr * Tr)
+        return 0.5 * U * Tr + U * (tau - Tr), U, 0.0, 0.0
+
+    def time_at(self, sigma: float) -> float:
+        """Local time at which the run reaches arc length sigma (inverse of `_sigma`, by bisection)."""
+        lo, hi = 0.0, self.T_move
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            if self._sigma(mid)[0] < sigma:
+                lo = mid
+            else:
+                hi = mid
+        return hi
+
+    def end_yaw(self) -> float:
+        return self.sample(self.t0 + self.duration).psi
+
+    def sample(self, t: float) -> RefSample:
+        tau = t - self.t0
+        sg, s1, s2, s3 = self._sigma(tau)
+        p, d1, d2, d3, i = self.geom._pos(sg)
+        v = d1 * s1
+        a = d2 * (s1 * s1) + d1 * s2
+        if self.path_yaw:
+            hx, hy = float(d1[0]), float(d1[1])
+            h2 = hx * hx + hy * hy
+            psi = math.atan2(hy, hx)
+            cr = hx * float(d2[1]) - hy * float(d2[0])
+            k1 = cr / h2
+            k2 = ((hx * float(d3[1]) - hy * float(d3[0])) / h2
+                  - cr * 2.0 * (hx * float(d2[0]) + hy * float(d2[1])) / (h2 * h2))
+            return RefSample(p, v, a, psi, k1 * s1, k2 * s1 * s1 + k1 * s2, i)
+        S, S1, S2, _ = smoothstep(tau / self.T_yaw) if self.T_yaw > 0 else (1.0, 0.0, 0.0, 0.0)
+        Ty = self.T_yaw if self.T_yaw > 0 else 1.0
+        return RefSample(p, v, a, self.psi_a + self.d_psi * S, self.d_psi * S1 / Ty, self.d_psi * S2 / (Ty * Ty), i)
+
+
+class Dwell:
+    """At rest at `point` for `duration` (inf: for ever), yaw turning from psi_a to psi_a + wrap(psi_b - psi_a)
+    with a smoothstep over the first `turn_s` seconds (0: no turn)."""
+
+    jumps: list = []
+
+    def __init__(self, point, psi_a: float, psi_b: float, duration: float, turn_s: float = 0.0,
+                 start_time: float = 0.0):
+        from vehicle.kinematics import wrap_angle
+        self.p = np.asarray(point, dtype=float).copy()
+        self.psi_a = float(psi_a)
+        self.d_psi = wrap_angle(float(psi_b) - self.psi_a)
+        self.turn_s = float(turn_s) if abs(self.d_psi) > 1e-12 else 0.0
+        self.duration = max(float(duration), self.turn_s)
+        self.t0 = float(start_time)
+
+    def end_yaw(self) -> float:
+        return self.psi_a + self.d_psi
+
+    def sample(self, t: float) -> RefSample:
+        z = np.zeros(3)
+        if self.turn_s <= 0.0:
+            return RefSample(self.p.copy(), z, z.copy(), self.psi_a + self.d_psi, 0.0, 0.0, 0)
+        T = self.turn_s
+        S, S1, S2, _ = smoothstep((t - self.t0) / T)
+        return RefSample(self.p.copy(), z, z.copy(), self.psi_a + self.d_psi * S, self.d_psi * S1 / T,
+                         self.d_psi * S2 / (T * T), 0)
+
+
+@dataclass(frozen=True)
+class Phase:
+    start: float             # absolute reference time
+    end: float               # inf for a final hold
+    ref: object              # SmoothRun | Dwell (absolute time)
+    seq: int                 # mission item this phase flies to (-1: none)
+
+
+class Sequence:
+    """Phases one after the other (each at rest at its joins, so the whole is C^2); after the last one the
+    reference holds its end state. `marks` are (time, seq) at which the reference arrives at an item."""
+
+    jumps: list = []
+
+    def __init__(self, phases: list[Phase], marks: list[tuple[float, int]] | None = None):
+        if not phases:
+            raise ValueError("sequence: no phase")
+        self.phases = phases
+        self._starts = [ph.start for ph in phases]
+        self.marks = sorted(marks or [])
+        self.t_start = phases[0].start
+        self.t_end = phases[-1].end
+
+    def phase_at(self, t: float) -> Phase:
+        i = max(bisect.bisect_right(self._starts, t) - 1, 0)
+        return self.phases[i]
+
+    def sample(self, t: float) -> RefSample:
+        ph = self.phase_at(t)
+        return ph.ref.sample(min(max(t, ph.start), ph.end))
+
+
+@dataclass(frozen=True)
+class Stop:
+    """Where a planned route comes to rest: hold `hold_s` (inf: for ever) and turn to `yaw` (None: keep)."""
+    p: tuple
+    hold_s: float = 0.0
+    yaw: float | None = None
+    seq: int = -1
+
+
+@dataclass(frozen=True)
+class Route:
+    """Points flown without stopping (each with its item seq), at `speed`, ending at rest at `stop`.
+    `path_yaw` false: yaw goes smoothly to stop.yaw (or stays) instead of following the path."""
+    points: tuple             # ((x, y, z), ...), the last one is the stop's point
+    seqs: tuple
+    speed: float
+    stop: Stop
+    path_yaw: bool = True
+
+
+@dataclass(frozen=True)
+class PlanLimits:
+    turn_radius: float = 1.0
+    ramp_s: float = 4.0
+    yaw_rate_max: float = 0.3
+    min_leg_m: float = 0.05
+
+
+def plan_routes(start_p, start_psi: float, t0: float, routes: list[Route], lim: PlanLimits) -> Sequence:
+    """The reference for `routes` flown from rest at (start_p, start_psi) at time t0: for each route a yaw
+    turn at rest towards its first leg (path yaw), the `SmoothRun`, then the stop's dwell (hold time and
+    yaw turn). A final hold closes the sequence (the vehicle stays at the last point). Raises ValueError
+    (with the reason) when a route cannot be flown (legs, turn radius)."""
+    from vehicle.kinematics import wrap_angle
+    phases: list[Phase] = []
+    marks: list[tuple[float, int]] = []
+    t = float(t0)
+    p = np.asarray(start_p, dtype=float)
+    psi = float(start_psi)
+    for r in routes:
+        pts = [p] + [np.asarray(q, dtype=float) for q in r.points]
+        seqs = [-1] + list(r.seqs)
+        keep_p, keep_s = [pts[0]], [seqs[0]]
+        for q, s in zip(pts[1:], seqs[1:]):
+            if np.linalg.norm(q - keep_p[-1]) >= lim.min_leg_m:
+                keep_p.append(q)
+                keep_s.append(s)
+            else:
+                marks.append((t, s))          # already there
+        if len(keep_p) >= 2:
+            first = keep_p[1] - keep_p[0]
+            use_path = r.path_yaw and all(np.hypot(*(b - a)[:2]) >= 0.2 * np.linalg.norm(b - a)
+                                          for a, b in zip(keep_p[:-1], keep_p[1:]))
+            if use_path:
+                head = math.atan2(first[1], first[0])
+                d = wrap_angle(head - psi)
+                if abs(d) > 1e-6:
+                    turn = turn_duration(d, lim.yaw_rate_max)
+                    phases.append(Phase(t, t + turn, Dwell(keep_p[0], psi, head, turn, turn, t), keep_s[1]))
+                    t += turn
+                    psi = psi + d
+                run = SmoothRun(keep_p, r.speed, lim.turn_radius, lim.ramp_s, t, None, lim.yaw_rate_max)
+            else:
+                target = psi if r.stop.yaw is None else r.stop.yaw
+                run = SmoothRun(keep_p, r.speed, 0.0 if len(keep_p) == 2 else lim.turn_radius, lim.ramp_s, t,
+                                (psi, target), lim.yaw_rate_max)
+            # arrival times at the interior points: where the path passes closest to them
+            ss = np.linspace(0.0, run.L, 400)
+            pos = np.array([run.geom._pos(s)[0] for s in ss])
+            for q, s in zip(keep_p[1:-1], keep_s[1:-1]):
+                marks.append((t + run.time_at(float(ss[np.argmin(np.linalg.norm(pos - q, axis=1))])), s))
+            marks.append((t + run.T_move, keep_s[-1]))
+            phases.append(Phase(t, t + run.duration, run, keep_s[-1]))
+            t += run.duration
+            psi = run.end_yaw()
+            p = keep_p[-1]
+        stop = r.stop
+        target = psi if stop.yaw is None else float(stop.yaw)
+        d = wrap_angle(target - psi)
+        turn = turn_duration(d, lim.yaw_rate_max) if abs(d) > 1e-6 else 0.0
+        hold = max(stop.hold_s, turn)
+        if hold > 0:
+            end = math.inf if math.isinf(hold) else t + hold
+            phases.append(Phase(t, end, Dwell(p, psi, target, hold, turn, t), stop.seq))
+            psi = psi + d
+            if math.isinf(hold):
+                return Sequence(phases, marks)
+            t = end
+    phases.append(Phase(t, math.inf, Dwell(p, psi, psi, math.inf, 0.0, t), -1))
+    return Sequence(phases, marks)
