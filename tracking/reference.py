@@ -312,11 +312,8 @@ class SmoothRun:
         self.path_yaw = yaw is None
         if self.path_yaw:
             for kind, _, data in self.geom.pieces:
-                u = data[1] if kind == "line" else data[1]
-                if kind == "line" and math.hypot(u[0], u[1]) < 0.2:
+                if kind == "line" and math.hypot(data[1][0], data[1][1]) < 0.2:
                     raise ValueError("run: a leg too steep for path yaw (horizontal part < 20 %)")
-                if kind == "arc" and abs(data[2][2]) > 0.1 or kind == "arc" and abs(data[1][2]) > 0.1:
-                    raise ValueError("run: a turn out of the horizontal plane cannot carry path yaw")
             self.T_yaw = 0.0
         else:
             self.psi_a = float(yaw[0])
