@@ -645,8 +645,7 @@ class MissionManager:
             ahead = [s for tm, s in self.marks if tm > t and s >= 0]
             if ahead:
                 self.current = ahead[0]
-        if self.items:
-            self.links.send_telemetry([self._current_msg()])
+        self.links.send_telemetry([self._current_msg()])    # also without a mission (state NO_MISSION)
         p = self.target_point()
         if p is None or self.odom.last_time_usec is None:
             return

@@ -5,13 +5,18 @@
     rtctl arm     [--connect URL] [--force] [--timeout S]  COMMAND_LONG ARM_DISARM, waits for COMMAND_ACK
     rtctl disarm  [--connect URL] [--timeout S]
     rtctl plot DIR|LOG.npz                                  figures of a run's log (same as rt-sitl plot)
+    rtctl mission upload FILE [--connect URL]               QGC .plan or WPL 110 file, MAVLink mission protocol
+    rtctl mission show [--connect URL] [--save FILE]        the mission rtd holds (and its current item)
+    rtctl goto X Y Z [YAW] [--connect URL]                  guided target (NED m, yaw rad)
+    rtctl hold [--connect URL]                              hold where the vehicle is (NAV_LOITER_UNLIM)
 
 URL: --connect (alias --url), else --config RTD.toml (its [links] gcs), else $RTCTL_CONNECT, else
 udpout:127.0.0.1:14551 (rtd's documented GCS endpoint on the same machine).
 
 Exit status: status: 0 inside all boundaries under control (armed, law running, distance inside the shell,
 |yaw error| inside its funnel), 1 a boundary violated / fail-safe / disarmed / law not run yet, 2 rtd not
-reachable. arm/disarm: 0 ACCEPTED, 1 refused (any other MAV_RESULT), 2 no ACK. watch: 0 (Ctrl-C, --count,
+reachable. arm/disarm/hold: 0 ACCEPTED, 1 refused (any other MAV_RESULT), 2 no ACK. mission upload: 0 ACCEPTED,
+1 refused (MAV_MISSION_RESULT printed) or a bad file, 2 no answer. goto: 0 echoed by rtd, 1 not (refused). watch: 0 (Ctrl-C, --count,
 --duration), 2 if no telemetry ever arrived. plot: 0, 1 on error.
 """
 from __future__ import annotations
@@ -62,6 +67,29 @@ def _parser() -> argparse.ArgumentParser:
     p = sub.add_parser("disarm", help="disarm rtd: neutral thrust")
     _add_link_args(p)
     p.set_defaults(func=cmd_arm, arm=False, force=False)
+    p = sub.add_parser("mission", help="upload / show the mission (MAVLink mission protocol)")
+    msub = p.add_subparsers(dest="mission_cmd", required=True)
+    q = msub.add_parser("upload", help="upload a QGC .plan (JSON) or QGC WPL 110 waypoint file")
+    _add_link_args(q, 10.0)
+    q.add_argument("file", type=Path)
+    q.add_argument("--int-xy-scale", type=float, default=None, metavar="K",
+                   help="MISSION_ITEM_INT x/y per metre for local frames (default 1e4, the spec; rtd's "
+                        "mission.int_xy_scale must match)")
+    q.set_defaults(func=cmd_mission_upload)
+    q = msub.add_parser("show", help="download and print the mission rtd holds")
+    _add_link_args(q, 10.0)
+    q.add_argument("--save", type=Path, default=None, metavar="FILE", help="also write it as a WPL 110 file")
+    q.add_argument("--json", action="store_true")
+    q.set_defaults(func=cmd_mission_show)
+    p = sub.add_parser("goto", help="guided target: SET_POSITION_TARGET_LOCAL_NED (x y z in m NED, yaw in rad)")
+    _add_link_args(p)
+    for k in ("x", "y", "z"):
+        p.add_argument(k, type=float)
+    p.add_argument("yaw", type=float, nargs="?", default=None, help="yaw in rad (default: keep the heading)")
+    p.set_defaults(func=cmd_goto)
+    p = sub.add_parser("hold", help="hold where the vehicle is (COMMAND_LONG MAV_CMD_NAV_LOITER_UNLIM)")
+    _add_link_args(p)
+    p.set_defaults(func=cmd_hold)
     p = sub.add_parser("plot", help="figures of a run directory (log.npz, summary.json) or of an rtd per-tick "
                                      "log file, as rt-sitl plot")
     p.add_argument("dir", type=Path, metavar="DIR|LOG.npz")
@@ -138,6 +166,102 @@ def cmd_arm(args) -> int:
         _err(f"{what} refused: {name}{hint}")
         return 1
     return 0
+
+
+def _say(texts):
+    for t in texts:
+        print(f"  rtd says: {t}")
+
+
+def cmd_mission_upload(args) -> int:
+    from rtctl.client import upload_mission
+    from rtctl.mission_file import MissionFileError, read_mission
+    try:
+        items = read_mission(args.file)
+    except MissionFileError as e:
+        _err(f"mission upload: {e}")
+        return 1
+    url = _url(args)
+    try:
+        if args.int_xy_scale is not None:
+            from rtctl.client import DaemonClient
+            from wire.mission import MissionClient
+            with DaemonClient(url, **_target(args)) as c:
+                c.pump(0.2)
+                out = MissionClient(c.link, c.target_system, c.target_component, recv=c.pump,
+                                    int_xy_scale=args.int_xy_scale).upload(items, timeout=args.timeout)
+                texts = [t.text for t in c.snap.statustexts]
+        else:
+            out, texts = upload_mission(url, items, args.timeout, **_target(args))
+    except Unreachable as e:
+        _err(f"mission upload: {e}")
+        return 2
+    for line in out.log:
+        print("  " + line)
+    _say(texts)
+    if out.result is None:
+        _err(f"mission upload: no MISSION_ACK from rtd at {url} within {args.timeout:g} s")
+        return 2
+    print(f"mission upload: {len(items)} items from {args.file}: {out.result_name.removeprefix('MAV_MISSION_')} "
+          f"({out.elapsed_s * 1000:.0f} ms)")
+    return 0 if out.result == 0 else 1
+
+
+def cmd_mission_show(args) -> int:
+    from rtctl.client import download_mission
+    from rtctl.mission_file import write_wpl
+    from wire.mission import STATE_NAMES
+    try:
+        out, cur = download_mission(_url(args), args.timeout, **_target(args))
+    except Unreachable as e:
+        _err(f"mission show: {e}")
+        return 2
+    if out.result is None:
+        _err("mission show: no answer from rtd")
+        return 2
+    state = None if cur is None else STATE_NAMES.get(cur.mission_state, str(cur.mission_state))
+    if args.json:
+        print(json.dumps({"items": [it.__dict__ for it in out.items], "current": None if cur is None else cur.seq,
+                          "state": state}, indent=2, default=_json_default))
+    else:
+        print(f"mission: {len(out.items)} items" + ("" if cur is None else f", current {cur.seq}, {state}"))
+        for it in out.items:
+            mark = ">" if cur is not None and it.seq == cur.seq else " "
+            print(f" {mark}{it.seq:3d}  cmd {it.command:3d}  frame {it.frame:2d}  x {it.x:9.3f}  y {it.y:9.3f}  "
+                  f"z {it.z:8.3f}  p1 {it.param1:g}  p2 {it.param2:g}  p4 {it.param4:g}")
+    if args.save:
+        args.save.write_text(write_wpl(out.items))
+    return 0
+
+
+def cmd_goto(args) -> int:
+    from rtctl.client import goto
+    try:
+        echo, texts = goto(_url(args), args.x, args.y, args.z, args.yaw, args.timeout, **_target(args))
+    except Unreachable as e:
+        _err(f"goto: {e}")
+        return 2
+    _say(texts)
+    if echo is None:
+        _err("goto: rtd did not take the target (no POSITION_TARGET_LOCAL_NED echo; see rtd's text above)")
+        return 1
+    print(f"goto: target ({echo.x:.3f}, {echo.y:.3f}, {echo.z:.3f}) m NED"
+          + ("" if args.yaw is None else f", yaw {echo.yaw:.3f} rad") + " accepted by rtd")
+    return 0
+
+
+def cmd_hold(args) -> int:
+    from rtctl.client import command
+    from wire.mavlink import M
+    try:
+        o = command(_url(args), M.MAV_CMD_NAV_LOITER_UNLIM, timeout=args.timeout, **_target(args))
+    except Unreachable as e:
+        _err(f"hold: {e}")
+        return 2
+    _say(o.texts)
+    name = o.result_name.removeprefix("MAV_RESULT_")
+    print(f"hold: {name} by rtd ({o.elapsed_s * 1000:.0f} ms)")
+    return 0 if o.result == 0 else 1
 
 
 def _plot_dir(target: Path) -> Path:

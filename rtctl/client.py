@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from wire.mavlink import M, MAV_COMP_ID_ONBOARD_COMPUTER, Link, LinkError, heartbeat, parse_url, wait_readable
+from wire.mission import NVF_PROGRESS, NVF_WP_DIST, MissionClient, TransferOutcome, position_target
 from wire.telemetry import decode_funnel
 
 DEFAULT_PORT = 14551
@@ -109,6 +110,10 @@ class Snapshot:
     system: int | None = None
     component: int | None = None
     rx_msgs: int = 0
+    mission_current: object | None = None          # last MISSION_CURRENT (seq, total, mission_state)
+    wp_dist: float = math.nan                       # NAMED_VALUE_FLOAT wp_dist: m to the current item / target
+    mission_progress: float = math.nan              # NAMED_VALUE_FLOAT mis_prog: 0..1 along the plan
+    position_targets: list = field(default_factory=list)   # POSITION_TARGET_LOCAL_NED (guided echo)
 
     def last_text(self, contains: str | None = None) -> StatusText | None:
         for st in reversed(self.statustexts):
@@ -190,6 +195,16 @@ class DaemonClient:
                 s.acks.append(m)
             elif t in ("ESC_STATUS", "ESC_INFO"):
                 self._esc(m, now)
+            elif t == "MISSION_CURRENT":
+                s.mission_current = m
+            elif t == "POSITION_TARGET_LOCAL_NED":
+                s.position_targets.append(m)
+            elif t == "NAMED_VALUE_FLOAT":
+                name = _text(m.name)
+                if name == NVF_WP_DIST:
+                    s.wp_dist = float(m.value)
+                elif name == NVF_PROGRESS:
+                    s.mission_progress = float(m.value)
         return msgs
 
     def _statustext(self, m, now: float):
@@ -254,7 +269,7 @@ def fetch_snapshot(url: str, timeout: float = 3.0, heartbeat_wait: float = 1.2, 
             if s.funnel is not None and s.actuators_rx >= s.funnel_rx:
                 if t_funnel is None:
                     t_funnel = now
-                if s.heartbeat is not None or now - t_funnel >= heartbeat_wait:
+                if (s.heartbeat is not None and s.mission_current is not None) or now - t_funnel >= heartbeat_wait:
                     break
             if now >= end:
                 break
@@ -329,3 +344,70 @@ def arm_disarm(url: str, arm: bool, force: bool = False, timeout: float = 3.0, r
         texts = [t.text for t in s.statustexts]
         return CommandOutcome(int(ack.result), ACK_RESULTS.get(int(ack.result), str(ack.result)), texts,
                               attempts, elapsed, hb)
+
+
+# ---- missions, guided, hold ------------------------------------------------------------------------------
+
+def mission_client(c: DaemonClient) -> MissionClient:
+    return MissionClient(c.link, c.target_system, c.target_component, recv=c.pump)
+
+
+def upload_mission(url: str, items, timeout: float = 10.0, **target) -> tuple[TransferOutcome, list[str]]:
+    """Upload `items` (wire.mission.MissionItem); returns the outcome and rtd's STATUSTEXTs meanwhile."""
+    with DaemonClient(url, **target) as c:
+        c.pump(0.2)                     # say hello first: rtd answers peers it has heard
+        out = mission_client(c).upload(list(items), timeout=timeout)
+        c.pump(0.2)
+        return out, [t.text for t in c.snap.statustexts]
+
+
+def download_mission(url: str, timeout: float = 10.0, **target) -> tuple[TransferOutcome, object | None]:
+    """The mission rtd holds, and its MISSION_CURRENT (None if none arrived)."""
+    with DaemonClient(url, **target) as c:
+        c.pump(0.2)
+        out = mission_client(c).download(timeout=timeout)
+        end = time.monotonic() + 1.5
+        while c.snap.mission_current is None and out.items and time.monotonic() < end:
+            c.pump(0.05)
+        return out, c.snap.mission_current
+
+
+def goto(url: str, x: float, y: float, z: float, yaw: float | None, timeout: float = 3.0, retry_s: float = 1.0,
+         **target) -> tuple[object | None, list[str]]:
+    """SET_POSITION_TARGET_LOCAL_NED (position + yaw), resent every `retry_s` until rtd echoes the accepted
+    target (POSITION_TARGET_LOCAL_NED) or `timeout`. Returns (echo or None, rtd's STATUSTEXTs)."""
+    with DaemonClient(url, **target) as c:
+        c.pump(0.1)
+        end = time.monotonic() + timeout
+        nxt = 0.0
+        s = c.snap
+        while time.monotonic() < end:
+            if time.monotonic() >= nxt:
+                c.send(position_target(x, y, z, yaw, c.target_system, c.target_component))
+                nxt = time.monotonic() + retry_s
+            c.pump(0.05)
+            for m in s.position_targets:
+                if abs(m.x - x) < 1e-3 and abs(m.y - y) < 1e-3 and abs(m.z - z) < 1e-3:
+                    return m, [t.text for t in s.statustexts]
+        return None, [t.text for t in s.statustexts]
+
+
+def command(url: str, cmd: int, params=(0, 0, 0, 0, 0, 0, 0), timeout: float = 3.0, retry_s: float = 0.5,
+            **target) -> CommandOutcome:
+    """COMMAND_LONG `cmd`, resent (confirmation + 1) until its COMMAND_ACK or `timeout` (Unreachable)."""
+    with DaemonClient(url, **target) as c:
+        t0 = time.monotonic()
+        end, nxt, attempts = t0 + timeout, t0, 0
+        s = c.snap
+        while time.monotonic() < end:
+            if time.monotonic() >= nxt:
+                c.send(M.MAVLink_command_long_message(c.target_system, c.target_component, cmd, min(attempts, 255),
+                                                      *[float(p) for p in params]))
+                attempts += 1
+                nxt = time.monotonic() + retry_s
+            c.pump(0.05)
+            for a in s.acks:
+                if a.command == cmd:
+                    return CommandOutcome(int(a.result), ACK_RESULTS.get(int(a.result), str(a.result)),
+                                          [t.text for t in s.statustexts], attempts, time.monotonic() - t0)
+        raise Unreachable(f"no COMMAND_ACK from rtd at {url} within {timeout:g} s ({attempts} attempts)")

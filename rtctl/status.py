@@ -231,8 +231,22 @@ def build_status(snap: Snapshot, now: float | None = None) -> dict:
             "esc_fault_mask": esc_mask,
         },
         "wrench": {k: _num(f.get("tau_" + k.lower())) for k in ("X", "Y", "Z", "K", "M", "N")},
+        "mission": mission_status(snap),
         "gcs_clients": _int(f.get("gcs_clients")),
         "telemetry": {k: _num(v) for k, v in f.items()},
+    }
+
+
+def mission_status(snap: Snapshot) -> dict:
+    """The mission / target block: MISSION_CURRENT (item, total, state) and rtd's wp_dist / mis_prog."""
+    from wire.mission import STATE_NAMES
+    mc = snap.mission_current
+    return {
+        "item": None if mc is None else int(mc.seq),
+        "total": None if mc is None else int(mc.total),
+        "state": None if mc is None else STATE_NAMES.get(int(mc.mission_state), str(mc.mission_state)),
+        "distance_m": _num(snap.wp_dist),
+        "progress_pct": None if _num(snap.mission_progress) is None else 100.0 * snap.mission_progress,
     }
 
 
@@ -335,6 +349,13 @@ def status_lines(st: dict) -> list[tuple[str, str]]:
         out.append(("ESC        " + link + "  ".join(parts), "red" if bad else ""))
     else:
         out.append(("ESC        not available (rtd's telemetry carries no ESC status)", "dim"))
+    ms = st.get("mission") or {}
+    if ms.get("item") is not None or ms.get("distance_m") is not None:
+        item = "no mission" if ms.get("item") is None else f"item {ms['item']} of {ms['total']} ({ms['state']})"
+        out.append((f"mission    {item}  distance {_f(ms.get('distance_m'), '.2f')} m  "
+                    f"progress {_f(ms.get('progress_pct'), '.0f')} %", ""))
+    else:
+        out.append(("mission    none (reference from rtd's configuration)", "dim"))
     for p in st["problems"]:
         out.append((f"!          {p}", "bold red"))
     return out

@@ -1,0 +1,68 @@
+"""Run-time references end to end, in real time: `rt-sitl serve` (realtime) + `rtd` (wall clock), the
+operator's `rtctl` as the mission-protocol client: a mission uploaded from a WPL 110 file during the run,
+then a guided target, then hold. rtd's per-tick log must show both funnels held throughout (no boundary
+or yaw breach on any law tick) and one funnel restart per switch."""
+from __future__ import annotations
+
+import json
+import time
+
+import numpy as np
+
+from runtime.events import parse_kv_line
+from tracking.record import load_log
+from test_rtctl import Collector, rtctl, start_pair
+
+WPL = """QGC WPL 110
+0\t1\t1\t16\t0\t0\t0\tnan\t0.8\t-1.0\t2.0\t1
+1\t0\t1\t16\t0\t0\t0\tnan\t3.0\t-1.0\t2.0\t1
+2\t0\t1\t16\t2\t0\t0\tnan\t3.0\t1.5\t2.2\t1
+"""
+
+
+def test_mission_guided_hold_during_a_realtime_run(procs, tmp_path):
+    log_path = tmp_path / "rtd-log.npz"
+    sitl, rtd, gport, cfg_path = start_pair(procs, tmp_path, log_path=log_path)
+    url = f"udpout:127.0.0.1:{gport}"
+    col = Collector(gport, max_s=90.0)
+    try:
+        assert col.wait(lambda f: f["mode"] == 1 and f["law_ticks"] > 100, 20.0), "rtd never became active"
+        plan = tmp_path / "survey.waypoints"
+        plan.write_text(WPL)
+        r, _ = rtctl("mission", "upload", plan, "--connect", url)
+        assert r.returncode == 0 and "ACCEPTED" in r.stdout, r.stdout + r.stderr
+        r, _ = rtctl("mission", "show", "--connect", url, "--json")
+        assert r.returncode == 0, r.stderr
+        shown = json.loads(r.stdout)
+        assert [(round(i["x"], 3), round(i["y"], 3), round(i["z"], 3)) for i in shown["items"]] == \
+            [(0.8, -1.0, 2.0), (3.0, -1.0, 2.0), (3.0, 1.5, 2.2)]
+        assert shown["state"] == "active" and shown["current"] in (0, 1, 2)
+        time.sleep(2.0)
+        r, _ = rtctl("status", "--json", "--connect", url)
+        st = json.loads(r.stdout)
+        assert st["mission"]["total"] == 3 and st["mission"]["state"] == "active", st["mission"]
+        assert st["mission"]["distance_m"] is not None and st["mission"]["progress_pct"] is not None
+        r, _ = rtctl("goto", "1.0", "-0.5", "2.1", "0.3", "--connect", url)
+        assert r.returncode == 0 and "accepted" in r.stdout, r.stdout + r.stderr
+        time.sleep(2.0)
+        r, _ = rtctl("hold", "--connect", url)
+        assert r.returncode == 0 and "ACCEPTED" in r.stdout, r.stdout + r.stderr
+        time.sleep(2.0)
+        r, _ = rtctl("status", "--connect", url)
+        assert "mission    item" in r.stdout and "(paused)" in r.stdout, r.stdout
+    finally:
+        col.close()
+        assert rtd.terminate(15.0) == 0
+        sitl.kill()
+    switches = [parse_kv_line(ln) for ln in rtd.err if "event=reference_switch" in ln]
+    assert [(s["kind"], s["accepted"]) for s in switches] == [("mission", "true"), ("guided", "true"),
+                                                               ("hold", "true")], switches
+    log = load_log(log_path)
+    assert len(log["t"]) > 500
+    assert log["boundary_breach"].sum() == 0 and log["yaw_breach"].sum() == 0
+    # one restart of each funnel per switch: the only times the radii grow
+    assert int((np.diff(log["r_outer"]) > 1e-9).sum()) == 3
+    assert int((np.diff(log["yaw_bound"]) > 1e-9).sum()) == 3
+    # no step in the reference at a switch beyond what it moves in a tick
+    step = np.hypot(np.hypot(np.diff(log["ref_x"]), np.diff(log["ref_y"])), np.diff(log["ref_z"]))
+    assert step.max() < 0.02, step.max()
