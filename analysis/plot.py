@@ -38,6 +38,7 @@ C_REF = "#222222"
 C_SHELL = "#3a9d5d"
 C_BREACH = "#d62728"
 C_JUMP = "#8c6bb1"
+C_SWITCH = "#e08a00"
 C_THR = ("#1f77b4", "#ff7f0e", "#2ca02c", "#9467bd", "#8c564b", "#e377c2", "#17becf", "#bcbd22")
 
 # mathtext labels
@@ -107,6 +108,18 @@ def _jump_times(log: dict) -> np.ndarray:
     return np.array([t[i] for i, _ in _runs(_flag(log, "ref_jump"))])
 
 
+def switch_times(log: dict) -> np.ndarray:
+    """Times of reference switches (docs/control-law.md#switching-references-at-run-time): the ticks at which a
+    funnel restarts, seen in the log as the only increase of the outer radius or of the yaw bound (both
+    never grow otherwise)."""
+    t = np.asarray(log["t"])
+    grow = np.zeros(len(t), bool)
+    for k in ("r_outer", "yaw_bound"):
+        v = np.asarray(log[k])
+        grow[1:] |= np.diff(v) > 1e-9
+    return np.array([t[i] for i, _ in _runs(grow)])
+
+
 def _dist_outside(log: dict) -> np.ndarray:
     """Ticks outside the shell: the controller's breach flag, or outside by the logged geometry."""
     d, ri, ro = log["dist"], log["r_inner"], log["r_outer"]
@@ -123,7 +136,14 @@ def _mark_jumps(ax, log: dict) -> bool:
     tj = _jump_times(log)
     for tk in tj:
         ax.axvline(tk, color=C_JUMP, lw=0.8, ls=":", alpha=0.9, zorder=1)
+    for tk in switch_times(log):
+        ax.axvline(tk, color=C_SWITCH, lw=1.0, ls="-", alpha=0.8, zorder=1)
     return len(tj) > 0
+
+
+def _switch_handles(log: dict) -> list:
+    n = len(switch_times(log))
+    return [Line2D([], [], color=C_SWITCH, lw=1.0, label=f"reference switch, funnels restarted ({n})")] if n else []
 
 
 def _mark_breaches(ax, t: np.ndarray, y: np.ndarray, outside: np.ndarray, rug: bool = True) -> tuple[int, float]:
@@ -221,6 +241,7 @@ def _draw_shell(ax, log: dict, inset: bool = True, legend: bool = True, mid: boo
                                   label=f"{L_MID} (minimum of $V_1$)"))
         if len(_jump_times(log)):
             handles.append(Line2D([], [], color=C_JUMP, ls=":", label="reference velocity jump"))
+        handles += _switch_handles(log)
         handles.append(Patch(color=C_BREACH, alpha=0.5, label=f"outside shell: {t_out:.2f} s, {n_ep} episode(s)"))
         ax.legend(handles=handles, **_legend_kw(win is not None))
     return {"episodes": n_ep, "outside_s": t_out}
@@ -260,6 +281,7 @@ def _draw_yaw(ax, log: dict, inset: bool = True, legend: bool = True) -> dict:
                    Patch(color=C_SHELL, alpha=0.25, label="permitted funnel")]
         if len(_jump_times(log)):
             handles.append(Line2D([], [], color=C_JUMP, ls=":", label="reference velocity jump"))
+        handles += _switch_handles(log)
         handles.append(Patch(color=C_BREACH, alpha=0.5, label=f"outside funnel: {t_out:.2f} s, {n_ep} episode(s)"))
         ax.legend(handles=handles, **_legend_kw(win is not None))
     return {"episodes": n_ep, "outside_s": t_out}
@@ -463,6 +485,7 @@ def _funnel(log: dict, summary: dict, path: Path) -> Path:
     handles = [Line2D([], [], color=C_VEH, lw=1.2, label="vehicle"),
                Patch(color=C_SHELL, alpha=0.25, label="permitted region"),
                Line2D([], [], color=C_JUMP, ls=":", label="reference velocity jump"),
+               *_switch_handles(log),
                Patch(color=C_BREACH, alpha=0.5, label="outside (breach)")]
     a1.legend(handles=handles, loc="upper right", fontsize=8, framealpha=0.9, ncols=2)
     fig.text(0.5, 0.012, "Shell: sqrt(eps_1b) < ||z_a1|| < sqrt(eps_1a(t)), the domain of the barrier "

@@ -175,7 +175,7 @@ def _say(texts):
 
 def cmd_mission_upload(args) -> int:
     from rtctl.client import upload_mission
-    from rtctl.mission_file import MissionFileError, read_mission
+    from wire.mission_file import MissionFileError, read_mission
     try:
         items = read_mission(args.file)
     except MissionFileError as e:
@@ -209,7 +209,7 @@ def cmd_mission_upload(args) -> int:
 
 def cmd_mission_show(args) -> int:
     from rtctl.client import download_mission
-    from rtctl.mission_file import write_wpl
+    from wire.mission_file import write_wpl
     from wire.mission import STATE_NAMES
     try:
         out, cur = download_mission(_url(args), args.timeout, **_target(args))

@@ -187,11 +187,14 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
 
 # ---- merge + summary -------------------------------------------------------------------------------------
 
-def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: float = 0.0):
+def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: float = 0.0,
+                reference_from_daemon: bool = False):
     """The demo's log in the record schema: the daemon's rows (observer, wrench, thrust, commands, flags)
     at each SITL step, with the state, errors and funnel columns recomputed from the *true* state by the
     same `Controller.report` the in-process run uses. Steps without a daemon row hold the previous row
-    (the command was held). Returns (data array, columns, rows matched)."""
+    (the command was held). With `reference_from_daemon` (references switched at run time: an operator
+    script) the reference and the funnel radii are the daemon's own of that row, the errors are recomputed
+    from the true state against them. Returns (data array, columns, rows matched)."""
     from tracking.laws import make_controller
 
     ctrl = make_controller(controller, sc.vehicle, sc.reference(), sc.boundaries, sc.controller_tables,
@@ -223,6 +226,10 @@ def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: f
             matched += 1
         row = prev.copy()
         eta, nu = eta_all[k], nu_all[k]
+        if reference_from_daemon:
+            _daemon_reference_row(row, ix, eta, nu, t_ref)
+            data[k] = row
+            continue
         ref = ctrl.reference.sample(t_ref)
         rep = ctrl.report(t_ref, eta, ref)
         row[ix["t"]] = t_ref
@@ -237,6 +244,21 @@ def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: f
         row[ix["boundary_breach"]], row[ix["yaw_breach"]] = float(rep.boundary_breach), float(rep.yaw_breach)
         data[k] = row
     return data, cols, matched
+
+
+def _daemon_reference_row(row, ix, eta, nu, t_ref):
+    """Errors and breach flags of the true state against the daemon's reference and funnels in `row`."""
+    from vehicle.kinematics import wrap_angle
+    row[ix["t"]] = t_ref
+    row[ix["x"]:ix["x"] + 6] = eta
+    row[ix["u"]:ix["u"] + 6] = nu
+    z = eta[:3] - row[ix["ref_x"]:ix["ref_x"] + 3]
+    d = float(np.linalg.norm(z))
+    ye = wrap_angle(float(eta[5]) - row[ix["ref_psi"]])
+    row[ix["e_x"]:ix["e_x"] + 3] = z
+    row[ix["dist"]], row[ix["yaw_err"]] = d, ye
+    row[ix["boundary_breach"]] = float(not (row[ix["r_inner"]] < d < row[ix["r_outer"]]))
+    row[ix["yaw_breach"]] = float(not abs(ye) < row[ix["yaw_bound"]])
 
 
 def _events(log_path: Path, name: str) -> list[dict]:
@@ -265,9 +287,13 @@ def _num(s, default=math.nan):
 
 def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, duration: float | None = None,
              controller: str = "blf", realtime: bool = False, gcs_port: int = 0, plot: bool = True,
-             sensor_errors: bool = True, on_ready=None, output: str = "mavlink") -> dict:
+             sensor_errors: bool = True, on_ready=None, output: str = "mavlink", script: str | None = None) -> dict:
     """Run the two-process demo; returns the summary dict (also written to out/summary.json)."""
     sc = load_scenario(scenario).with_overrides(seed=seed, duration_s=duration)
+    events = None
+    if script is not None:
+        from sitl.script import load_script
+        events = load_script(script)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if output not in ("mavlink", "can", "both"):
@@ -290,7 +316,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     if use_can:
         sitl_argv += ["--commands", "can", "--can-capture", str(cap_path)]
     sitl = _Proc(sitl_argv, out / "sitl.log", env)
-    rtd = None
+    rtd = runner = None
     try:
         ready = sitl.wait_line("READY ", 30.0)
         if ready is None:
@@ -307,7 +333,13 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             on_ready({"sitl_port": port, "gcs_url": f"udpout:127.0.0.1:{gport}", "rtd_pid": rtd.p.pid,
                       "sitl_pid": sitl.p.pid, "can_url": ready_info.get("can_url")})
         budget = 60.0 + (sc.duration_s * 1.5 if realtime else sc.duration_s)   # lockstep rtf >= 1 assumed
+        if events is not None:
+            from sitl.script import ScriptRunner
+            runner = ScriptRunner(f"udpout:127.0.0.1:{gport}", events, budget)
+            runner.start()
         end = sitl.wait_line("END ", budget)
+        if runner is not None:
+            runner.stop()
         if end is None:
             raise RuntimeError(f"rt-sitl serve did not finish in {budget:.0f} s (see {out / 'sitl.log'}, "
                                f"{out / 'rtd.log'})")
@@ -335,7 +367,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     if realtime:
         armed = np.flatnonzero(truth["armed"])
         t_offset = float(truth["t"][armed[0]]) if armed.size else 0.0
-    data, cols, matched = merge_truth(sc, controller, truth, dlog, t_offset)
+    data, cols, matched = merge_truth(sc, controller, truth, dlog, t_offset, reference_from_daemon=events is not None)
     np.savez_compressed(out / "log.npz", data=data, columns=np.array(cols))
     logd = {c: data[:, i] for i, c in enumerate(cols)}
     stats = _daemon_stats(stats_path)
@@ -388,6 +420,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             "daemon_can_status_rx": int(_num(can_stats.get("dev_status_rx"), -1)),
             "daemon_can_bus_errors": int(_num(can_stats.get("dev_bus_errors"), -1)),
         })
+    if events is not None:
+        summary.update(_script_summary(out, logd, runner))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     summary["_figures"] = []
     if plot:
@@ -397,6 +431,38 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         except Exception as e:      # matplotlib missing, plot module not there yet, ...
             summary["_plot_error"] = f"{type(e).__name__}: {e}"
     return summary
+
+
+def _script_summary(out: Path, logd: dict, runner) -> dict:
+    """What the operator script did, rtd's reference switches (event reference_switch) and the largest
+    reference step at a switch in the merged log (position and velocity change over the switch tick)."""
+    res = [dataclasses.asdict(r) for r in runner.results]
+    (out / "script.json").write_text(json.dumps({"results": res, "error": runner.error}, indent=2) + "\n")
+    sw = _events(out / "rtd.log", "reference_switch")
+    t = logd["t"]
+    p = np.column_stack([logd["ref_x"], logd["ref_y"], logd["ref_z"]])
+    v = np.column_stack([logd["ref_vx"], logd["ref_vy"], logd["ref_vz"]])
+    dp = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    dv = np.linalg.norm(np.diff(v, axis=0), axis=1)
+    at = []
+    for e in sw:
+        if e.get("accepted") != "true":
+            continue
+        k = int(np.searchsorted(t, _num(e.get("t")) - 1e-9))
+        if 1 <= k < len(t):
+            at.append((float(dp[k - 1]), float(dv[k - 1])))
+    return {
+        "script_events": [f"{r['kind']} @ t={r['t_fired']:.1f} s: {r['answer']}" for r in res],
+        "script_ok": bool(res) and all(r["ok"] for r in res) and len(res) == len(runner.events) and not runner.error,
+        "switches": sum(1 for e in sw if e.get("accepted") == "true"),
+        "switches_refused": [e.get("reason", "") for e in sw if e.get("accepted") != "true"],
+        "switch_times_s": [round(_num(e.get("t")), 2) for e in sw if e.get("accepted") == "true"],
+        "switch_restart_radii": [(_num(e.get("rho_1")), _num(e.get("rho_2"))) for e in sw if e.get("accepted") == "true"],
+        "max_ref_step_at_switch_m": max((a for a, _ in at), default=None),
+        "max_ref_velocity_change_at_switch_m_s": max((b for _, b in at), default=None),
+        "max_ref_step_per_tick_m": float(dp.max()) if len(dp) else None,
+        "max_ref_velocity_change_per_tick_m_s": float(dv.max()) if len(dv) else None,
+    }
 
 
 def _free_udp_port() -> int:
@@ -422,6 +488,8 @@ def add_parser(sub):
     p.add_argument("--no-sensor-errors", action="store_true", help="ignore the scenario's [sensors] table")
     p.add_argument("--output", choices=("mavlink", "can", "both"), default="mavlink",
                    help="thruster commands: MAVLink (default), DroneCAN over an emulated slcan adapter, or both")
+    p.add_argument("--script", default=None, metavar="FILE",
+                   help="operator script (TOML [[events]]: upload / goto / hold at reference times, sitl/script.py)")
     p.add_argument("--no-plot", action="store_true")
     p.set_defaults(func=cmd_demo)
 
@@ -433,7 +501,7 @@ def cmd_demo(args) -> int:
     try:
         s = run_demo(args.out, args.scenario, args.seed, args.duration, args.controller, args.realtime,
                      args.gcs_port, not args.no_plot, not args.no_sensor_errors, on_ready=ready,
-                     output=args.output)
+                     output=args.output, script=args.script)
     except RuntimeError as e:
         sys.stderr.write(f"rt-sitl demo: {e}\n")
         return 1
@@ -449,6 +517,7 @@ def cmd_demo(args) -> int:
             "steady_yaw_max_rad", "min_outer_margin_m", "min_yaw_margin_rad", "thrust_rms_n",
             "late_commands", "missing_commands", "dropped_odometry", "latency_us_p50", "latency_us_p99",
             "sitl_rtf", "wall_s", "demo_wall_s", "daemon_failsafes", "daemon_maxrss_mb", "can_commands_rx",
-            "daemon_can_send_us_p50", "daemon_can_send_us_p99")
+            "daemon_can_send_us_p50", "daemon_can_send_us_p99", "script_events", "script_ok", "switches",
+            "switches_refused", "max_ref_step_at_switch_m", "max_ref_velocity_change_at_switch_m_s")
     print(json.dumps({k: s.get(k) for k in keys}, indent=2))
     return 0

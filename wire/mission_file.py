@@ -10,7 +10,7 @@ import json
 import math
 from pathlib import Path
 
-from wire.mission import MissionItem
+from .mission import MissionItem
 
 
 class MissionFileError(ValueError):
