@@ -178,7 +178,7 @@ def validate_items(items: list[MissionItem], cfg: MissionConfig) -> None:
     routes = routes_from(items, 0, cfg)
     R = cfg.turn_radius_m
     for r in routes:
-        if len(r.points) >= 3 and R > 0:
+        if len(r.points) >= 2 and R > 0:          # a corner (arc) between the previous stop and the points
             if r.speed ** 2 / R > cfg.max_accel_m_s2:
                 raise MissionError(M.MAV_MISSION_INVALID, f"item {r.seqs[0]}: speed {r.speed} m/s on {R} m turns "
                                    f"needs {r.speed ** 2 / R:.3f} m/s^2 > max_accel_m_s2 {cfg.max_accel_m_s2}")
