@@ -114,6 +114,7 @@ class Waypoints:
         self.t0 = float(start_time)
         self.fixed_yaw = None if yaw == "path" else float(yaw)
         self.pieces = []   # (kind, length, data)
+        self.corner_s = []  # arc length of the path point nearest each interior point (its arc's middle)
         self._build(pts, float(turn_radius))
         self.length = sum(pc[1] for pc in self.pieces)
         self.duration = self.length / self.speed
@@ -144,6 +145,7 @@ class Waypoints:
             turn = math.acos(cosang)           # heading change at the corner
             if R <= 0 or turn < 1e-6:
                 self._line(start, b, u_in)
+                self.corner_s.append(sum(pc[1] for pc in self.pieces))
                 start = b
                 continue
             if turn > math.pi - 1e-6:
@@ -158,6 +160,7 @@ class Waypoints:
             n = u_out - cosang * u_in
             n /= np.linalg.norm(n)
             centre = p_in + R * n
+            self.corner_s.append(sum(pc[1] for pc in self.pieces) + 0.5 * R * turn)
             self.pieces.append(("arc", R * turn, (centre, u_in, n, R, turn)))
             start = p_out
 
@@ -499,11 +502,9 @@ def plan_routes(start_p, start_psi: float, t0: float, routes: list[Route], lim: 
                 target = psi if r.stop.yaw is None else r.stop.yaw
                 run = SmoothRun(keep_p, r.speed, 0.0 if len(keep_p) == 2 else lim.turn_radius, lim.ramp_s, t,
                                 (psi, target), lim.yaw_rate_max)
-            # arrival times at the interior points: where the path passes closest to them
-            ss = np.linspace(0.0, run.L, 400)
-            pos = np.array([run.geom._pos(s)[0] for s in ss])
-            for q, s in zip(keep_p[1:-1], keep_s[1:-1]):
-                marks.append((t + run.time_at(float(ss[np.argmin(np.linalg.norm(pos - q, axis=1))])), s))
+            # arrival times at the interior points: where the path passes closest to them (arc middles)
+            for sc, s in zip(run.geom.corner_s, keep_s[1:-1]):
+                marks.append((t + run.time_at(sc), s))
             marks.append((t + run.T_move, keep_s[-1]))
             phases.append(Phase(t, t + run.duration, run, keep_s[-1]))
             t += run.duration
