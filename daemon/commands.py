@@ -3,7 +3,8 @@
 Addressing: a command is for us when target_system is 0 or links.source_system and target_component is 0
 or links.source_component; others are ignored (no ACK). MAV_CMD_COMPONENT_ARM_DISARM: param1 1 arm (param2
 21196 forces it), 0 disarm, anything else DENIED; an arm that the safety machine refuses is
-TEMPORARILY_REJECTED. Every other command is UNSUPPORTED. No I/O: the loop sends and announces.
+TEMPORARILY_REJECTED. MAV_CMD_NAV_LOITER_UNLIM (hold) and MAV_CMD_MISSION_START never reach this handler: the
+loop gives them to daemon.mission first. Every other command is UNSUPPORTED. No I/O: the loop sends and announces.
 """
 from __future__ import annotations
 

@@ -9,7 +9,9 @@ Clocks
 
 Each tick: freshness + sanity (`OdometryInput.fault`) -> `SafetyMachine.observe` -> (ACTIVE) law step ->
 commands to every output (neutral unless ACTIVE) -> per-tick log row -> statistics (`TickStats`).
-Telemetry and HEARTBEAT go out on wall time (`TelemetryFeed`); COMMAND_LONG: `CommandHandler`; links and
+Telemetry and HEARTBEAT go out on wall time (`TelemetryFeed`); COMMAND_LONG: `CommandHandler`; missions, guided
+targets and hold: `MissionManager` (daemon.mission: protocol in the link service, switch outcomes in `periodic`,
+the switch itself in the controller's step); links and
 STATUSTEXT: `LinkSet`; outputs: `OutputSet`. `Daemon.from_config` (daemon.assemble) opens links and outputs.
 """
 from __future__ import annotations

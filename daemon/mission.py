@@ -658,10 +658,6 @@ class MissionManager:
         self.links.send_telemetry([M.MAVLink_named_value_float_message(tb, NVF_WP_DIST.encode(), dist),
                                    M.MAVLink_named_value_float_message(tb, NVF_PROGRESS.encode(), prog)])
 
-    def status(self) -> dict:
-        return {"items": len(self.items), "intent": self.intent[0], "current": self.current,
-                "state": self.state(), **self.counters}
-
 
 class _FakeSrc:
     """A message-like view of a peer (for `_Peer.same`)."""
