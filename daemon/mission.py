@@ -154,7 +154,7 @@ def validate_items(items: list[MissionItem], cfg: MissionConfig) -> None:
         if it.command == M.MAV_CMD_DO_CHANGE_SPEED:
             if it.frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_MISSION):
                 raise MissionError(M.MAV_MISSION_UNSUPPORTED_FRAME, f"{w}: frame {it.frame}")
-            if not (it.param2 == -1 or (math.isfinite(it.param2) and 0 < it.param2 <= cfg.max_speed_m_s)):
+            if not (it.param2 == -1 or (math.isfinite(it.param2) and 0 < it.param2 <= cfg.max_speed_m_s * (1 + 1e-6))):
                 raise MissionError(M.MAV_MISSION_INVALID_PARAM2,
                                    f"{w}: speed {it.param2} not in (0, {cfg.max_speed_m_s}] m/s")
             continue
@@ -177,12 +177,13 @@ def validate_items(items: list[MissionItem], cfg: MissionConfig) -> None:
     # a path the reference generator can fly: from the first point, at the speeds and the turn radius
     routes = routes_from(items, 0, cfg)
     R = cfg.turn_radius_m
+    tol = 1.0 + 1e-6                        # item parameters travel as float32 (0.3 arrives as 0.30000001)
     for r in routes:
         if len(r.points) >= 2 and R > 0:          # a corner (arc) between the previous stop and the points
-            if r.speed ** 2 / R > cfg.max_accel_m_s2:
+            if r.speed ** 2 / R > cfg.max_accel_m_s2 * tol:
                 raise MissionError(M.MAV_MISSION_INVALID, f"item {r.seqs[0]}: speed {r.speed} m/s on {R} m turns "
                                    f"needs {r.speed ** 2 / R:.3f} m/s^2 > max_accel_m_s2 {cfg.max_accel_m_s2}")
-            if r.speed / R > cfg.yaw_rate_max_rad_s:
+            if r.speed / R > cfg.yaw_rate_max_rad_s * tol:
                 raise MissionError(M.MAV_MISSION_INVALID, f"item {r.seqs[0]}: yaw rate {r.speed / R:.3f} rad/s on "
                                    f"turns > yaw_rate_max_rad_s {cfg.yaw_rate_max_rad_s}")
     first = next(it for it in items if it.is_nav)

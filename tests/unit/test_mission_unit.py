@@ -151,3 +151,15 @@ def test_switch_times_are_the_funnel_restarts():
     ro = np.array([3, 2.5, 2, 1.6, 2.2, 1.9, 1.7, 1.5, 1.4, 1.3])
     yb = np.array([.5, .4, .3, .25, .22, .2, .35, .3, .26, .24])
     assert switch_times({"t": t, "r_outer": ro, "yaw_bound": yb}).tolist() == [4.0, 6.0]
+
+
+def test_limits_allow_float32_parameters_at_the_limit():
+    """DO_CHANGE_SPEED 0.3 m/s arrives as float32 0.30000001: on 1 m turns that is the 0.3 rad/s limit, not above."""
+    f32 = float(np.float32(0.3))
+    mk = lambda seq, x, y, cmd=M.MAV_CMD_NAV_WAYPOINT, p2=0.0: MissionItem(  # noqa: E731
+        seq, M.MAV_FRAME_LOCAL_NED, cmd, 0.0, p2, 0.0, math.nan, x, y, 2.0)
+    items = [mk(0, 0, 0), mk(1, 0, 0, M.MAV_CMD_DO_CHANGE_SPEED, f32), mk(2, 6, 0), mk(3, 6, 4)]
+    validate_items(items, MissionConfig())
+    with pytest.raises(ValueError, match="yaw rate"):
+        validate_items(items[:1] + [mk(1, 0, 0, M.MAV_CMD_DO_CHANGE_SPEED, 0.31)] + items[2:],
+                       MissionConfig(max_accel_m_s2=0.2))
