@@ -66,3 +66,27 @@ def test_mission_guided_hold_during_a_realtime_run(procs, tmp_path):
     # no step in the reference at a switch beyond what it moves in a tick
     step = np.hypot(np.hypot(np.diff(log["ref_x"]), np.diff(log["ref_y"])), np.diff(log["ref_z"]))
     assert step.max() < 0.02, step.max()
+
+
+def test_demo_script_lockstep_uploads_goto_hold(tmp_path):
+    """`rt-sitl demo --script`: the operator script's client fires at reference times in lockstep; the merged
+    log is judged against rtd's switched reference and restarted funnels."""
+    import subprocess
+    from procs import PY, ROOT, env
+    (tmp_path / "a.waypoints").write_text(
+        "QGC WPL 110\n0\t1\t1\t16\t0\t0\t0\tnan\t1.0\t0.5\t4.0\t1\n1\t0\t1\t16\t0\t0\t0\tnan\t4.0\t0.5\t4.0\t1\n")
+    (tmp_path / "s.toml").write_text('[[events]]\nt = 4.0\nkind = "upload"\nfile = "a.waypoints"\n'
+                                     '[[events]]\nt = 12.0\nkind = "goto"\nx = 2.0\ny = 1.0\nz = 3.8\n'
+                                     '[[events]]\nt = 20.0\nkind = "hold"\n')
+    out = tmp_path / "run"
+    r = subprocess.run([PY, "-m", "sitl.cli", "demo", "--out", str(out), "--scenario", "sitl/scenarios/pipeline.toml",
+                        "--duration", "28", "--script", str(tmp_path / "s.toml"), "--no-plot"],
+                       capture_output=True, text=True, timeout=180, env=env(), cwd=str(ROOT))
+    assert r.returncode == 0, r.stderr[-3000:]
+    s = json.loads((out / "summary.json").read_text())
+    assert s["script_ok"] and s["switches"] == 3 and s["switches_refused"] == [], s["script_events"]
+    assert [t > p for t, p in zip(s["switch_times_s"], (4.0, 12.0, 20.0))] == [True] * 3
+    assert s["dbcd_outside_s"] == 0.0 and s["yaw_outside_s"] == 0.0
+    assert s["max_ref_velocity_change_at_switch_m_s"] < 0.01       # no velocity step at a switch
+    log = load_log(out / "log.npz")
+    assert int((np.diff(log["r_outer"]) > 1e-9).sum()) == 3
