@@ -63,9 +63,14 @@ def test_mission_guided_hold_during_a_realtime_run(procs, tmp_path):
     # one restart of each funnel per switch: the only times the radii grow
     assert int((np.diff(log["r_outer"]) > 1e-9).sum()) == 3
     assert int((np.diff(log["yaw_bound"]) > 1e-9).sum()) == 3
-    # no step in the reference at a switch beyond what it moves in a tick
-    step = np.hypot(np.hypot(np.diff(log["ref_x"]), np.diff(log["ref_y"])), np.diff(log["ref_z"]))
-    assert step.max() < 0.02, step.max()
+    # no step in the reference at a switch: between logged ticks (a loaded machine skips periods) the
+    # reference position moves by what its logged velocity integrates to (trapezoid); a step would not
+    p = np.column_stack([log["ref_x"], log["ref_y"], log["ref_z"]])
+    v = np.column_stack([log["ref_vx"], log["ref_vy"], log["ref_vz"]])
+    dt = np.diff(log["t"])[:, None]
+    miss = np.linalg.norm(np.diff(p, axis=0) - 0.5 * (v[1:] + v[:-1]) * dt, axis=1)
+    assert miss.max() < 0.02, miss.max()
+    assert all(float(s["jump_p"]) < 1e-9 and float(s["jump_v"]) < 1e-9 for s in switches)
 
 
 def test_demo_script_lockstep_uploads_goto_hold(tmp_path):
