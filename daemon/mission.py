@@ -646,9 +646,9 @@ class MissionManager:
             ahead = [s for tm, s in self.marks if tm > t and s >= 0]
             if ahead:
                 self.current = ahead[0]
-        self.links.send_telemetry([self._current_msg()])    # also without a mission (state NO_MISSION)
         p = self.target_point()
         if p is None or self.odom.last_time_usec is None:
+            self.links.send_telemetry([self._current_msg()])    # also without a mission (state NO_MISSION)
             return
         eta, _ = self.odom.state()
         dist = float(np.linalg.norm(np.asarray(eta[:3]) - np.asarray(p)))
@@ -656,8 +656,10 @@ class MissionManager:
         if self.intent[0] == "mission" and math.isfinite(self.plan_end) and self.plan_end > self.plan_start:
             prog = min(max((t - self.plan_start) / (self.plan_end - self.plan_start), 0.0), 1.0)
         tb = int((out.t if out is not None else 0.0) * 1e3) & 0xFFFFFFFF
+        # the values first: a client that has MISSION_CURRENT has them too (one link, in order)
         self.links.send_telemetry([M.MAVLink_named_value_float_message(tb, NVF_WP_DIST.encode(), dist),
-                                   M.MAVLink_named_value_float_message(tb, NVF_PROGRESS.encode(), prog)])
+                                   M.MAVLink_named_value_float_message(tb, NVF_PROGRESS.encode(), prog),
+                                   self._current_msg()])
 
 
 class _FakeSrc:
