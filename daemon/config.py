@@ -19,6 +19,7 @@ from tracking.tables import dataclass_from_table
 from tracking.controller import Boundaries
 from wire.mavlink import parse_url
 from tracking.reference import reference_from_table
+from daemon.mission import MissionConfig
 
 if TYPE_CHECKING:
     from wire.dronecan import CanSettings
@@ -29,7 +30,8 @@ CLOCKS = ("wall", "lockstep")
 SOURCES = ("odometry", "ardupilot")
 BREACH_POLICIES = ("neutral", "hold", "disarm")
 TOP_KEYS = ("vehicle", "output", "links", "loop", "safety", "arming", "telemetry", "log", "controller",
-            "boundaries", "reference", "can", "params", "odometry", "rc_override")
+            "boundaries", "reference", "can", "params", "odometry", "rc_override",
+            "mission")
 STATE_SUFFIX = ".params.json"                   # default params.state_file: <config stem>.params.json next to it
 
 
@@ -282,6 +284,7 @@ class DaemonConfig:
     state_path: Path | None = None              # the parameter overlay file (None: sets are not persisted)
     overlay: dict = field(default_factory=dict) # {dotted key: value} taken from state_path at load
     overlay_file_values: dict = field(default_factory=dict)   # {dotted key: value in the file, None = default}
+    mission: MissionConfig = field(default_factory=MissionConfig)   # [mission]: run-time references
 
     @property
     def period_s(self) -> float:
@@ -393,6 +396,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         outputs=kinds,
         odometry=dataclass_from_table(OdometryConfig, _table(d, "odometry"), "odometry"),
         rc_override=dataclass_from_table(RcOverrideConfig, _table(d, "rc_override"), "rc_override"),
+        mission=dataclass_from_table(MissionConfig, _table(d, "mission"), "mission"),
     )
     if cfg.safety.freshness_timeout_s < cfg.period_s:
         raise ConfigError("safety.freshness_timeout_s: must be at least one control period (1/loop.rate_hz)")

@@ -16,7 +16,9 @@ output) an `AutopilotSession` (daemon.ardupilot) reads its HEARTBEAT and paramet
 streams; an arm is refused while the passthrough is not set up, and (arming.check_funnel) while the
 vehicle is outside the funnels of its reference. A reference with frame = "armed_pose" is anchored at
 the pose of the first law tick after each arm; its time is the time since that arm, also in lockstep.
-Telemetry and HEARTBEAT go out on wall time (`TelemetryFeed`); COMMAND_LONG: `CommandHandler`; links and
+Telemetry and HEARTBEAT go out on wall time (`TelemetryFeed`); COMMAND_LONG: `CommandHandler`; missions, guided
+targets and hold: `MissionManager` (daemon.mission: protocol in the link service, switch outcomes in `periodic`,
+the switch itself in the controller's step); links and
 STATUSTEXT: `LinkSet`; outputs: `OutputSet`. `Daemon.from_config` (daemon.assemble) opens links and outputs.
 """
 from __future__ import annotations
@@ -33,6 +35,7 @@ from vehicle.params import ConfigError
 from daemon.commands import CommandHandler
 from daemon.config import DaemonConfig
 from daemon.link_set import LinkSet
+from daemon.mission import MissionManager
 from daemon.odometry_input import INSANE_TICK, OdometryInput, SourceState
 from daemon.output_set import OutputSet
 from daemon.ardupilot import AutopilotSession
@@ -89,6 +92,8 @@ class Daemon:
         self.feed.monitor, self.feed.breach_policy, self.feed.autopilot = self.monitor, self.breach_policy, \
             (self.autopilot if self.outputs.rc else None)
         self.feed.companion = cfg.ardupilot
+        self.mission = MissionManager(cfg.mission, self.ctrl, self.safety, self.odom, self.stats, links,
+                                      cfg.links.source_system, cfg.links.source_component)
         self.ticklog = None
         if cfg.log.path:
             try:
@@ -278,6 +283,16 @@ class Daemon:
                     self.on_command(lk, m)
                 elif mid in PARAM_MSG_IDS:
                     self.params.on_message(lk, m)
+                elif self.mission.handles(m):
+                    self._mission_call(self.mission.on_message, lk, m, rx)
+
+    def _mission_call(self, fn, *a):
+        """Mission protocol work (daemon.mission): an exception is a counted loop error, never a tick's."""
+        try:
+            return fn(*a)
+        except Exception as e:
+            self._loop_error("mission", e)
+            return None
 
     def on_odometry(self, m, rx: float, backlog: bool = False, tick: bool = False) -> tuple[bool, bool]:
         """One ODOMETRY of the vehicle link; with `tick` (lockstep) an accepted or insane one runs a tick.
@@ -293,6 +308,8 @@ class Daemon:
         return accepted, insane
 
     def on_command(self, lk, m):
+        if self.commands.addressed_to_us(m) and self._mission_call(self.mission.on_command, lk, m):
+            return                     # hold / mission start: answered when the controller has switched
         r = self.commands.handle(m, self.safety_now, lk.name)
         if r is None:
             return
@@ -355,6 +372,7 @@ class Daemon:
                 self.ctrl.reset()
                 self.monitor.reset()
                 self._reset_pending = False
+                self.mission.on_controller_reset()     # re-plans a run-time reference from the pose now
             if self._mission_start is None:
                 self._mission_start = t_ref
             t = t_ref if (self.lockstep and not self.anchored) else t_ref - self._mission_start
@@ -473,6 +491,7 @@ class Daemon:
                 self.links.statustext(SEV_WARNING if ch != SourceState.STREAMING else SEV_NOTICE, "rtd: " + ch)
         self.feed.service(now)
         self.params.service()
+        self._mission_call(self.mission.service, now)
         self.outputs.service(now)
         if self.outputs.can:
             self.outputs.check_can(self.links.statustext)
@@ -510,6 +529,7 @@ class Daemon:
         """Take a configuration accepted by the parameter service into effect (disarmed only; `ctrl` is its
         controller, built off the loop): law, safety limits, loop rate. Counters and links are kept."""
         self.cfg, self.ctrl = cfg, ctrl
+        self.mission.ctrl = ctrl                # run-time references switch the law now in use
         self._reset_pending = True
         self.period = self.stats.period = cfg.period_s
         self.safety.recovery_s = cfg.safety.recovery_s

@@ -184,12 +184,14 @@ class _AnchoredTruthReference:
 
 
 def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: float = 0.0,
-                anchored: bool = False):
+                anchored: bool = False, reference_from_daemon: bool = False):
     """The demo's log in the record schema: the daemon's rows (observer, wrench, thrust, commands, flags)
     at each SITL step, with the state, errors and funnel columns recomputed from the *true* state by the
     same `Controller.report` the in-process run uses. Steps without a daemon row hold the previous row
     (the command was held). `anchored`: the reference is moved to the true pose at t_offset (rtd's
-    armed_pose reference). Returns (data array, columns, rows matched)."""
+    armed_pose reference). With `reference_from_daemon` (references switched at run time: an operator
+    script) the reference and the funnel radii are the daemon's own of that row, the errors are recomputed
+    from the true state against them. Returns (data array, columns, rows matched)."""
     from tracking.laws import make_controller
 
     ctrl = make_controller(controller, sc.vehicle, sc.reference(), sc.boundaries, sc.controller_tables,
@@ -225,6 +227,10 @@ def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: f
             matched += 1
         row = prev.copy()
         eta, nu = eta_all[k], nu_all[k]
+        if reference_from_daemon:
+            _daemon_reference_row(row, ix, eta, nu, t_ref)
+            data[k] = row
+            continue
         ref = reference.sample(t_ref)
         rep = ctrl.report(t_ref, eta, ref)
         row[ix["t"]] = t_ref
@@ -239,6 +245,21 @@ def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: f
         row[ix["boundary_breach"]], row[ix["yaw_breach"]] = float(rep.boundary_breach), float(rep.yaw_breach)
         data[k] = row
     return data, cols, matched
+
+
+def _daemon_reference_row(row, ix, eta, nu, t_ref):
+    """Errors and breach flags of the true state against the daemon's reference and funnels in `row`."""
+    from vehicle.kinematics import wrap_angle
+    row[ix["t"]] = t_ref
+    row[ix["x"]:ix["x"] + 6] = eta
+    row[ix["u"]:ix["u"] + 6] = nu
+    z = eta[:3] - row[ix["ref_x"]:ix["ref_x"] + 3]
+    d = float(np.linalg.norm(z))
+    ye = wrap_angle(float(eta[5]) - row[ix["ref_psi"]])
+    row[ix["e_x"]:ix["e_x"] + 3] = z
+    row[ix["dist"]], row[ix["yaw_err"]] = d, ye
+    row[ix["boundary_breach"]] = float(not (row[ix["r_inner"]] < d < row[ix["r_outer"]]))
+    row[ix["yaw_breach"]] = float(not abs(ye) < row[ix["yaw_bound"]])
 
 
 def _events(log_path: Path, name: str) -> list[dict]:
@@ -268,7 +289,7 @@ def _num(s, default=math.nan):
 def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, duration: float | None = None,
              controller: str = "blf", realtime: bool = False, gcs_port: int = 0, plot: bool = True,
              sensor_errors: bool = True, on_ready=None, output: str = "mavlink", autopilot: str = "none",
-             rtd_vehicle: str | None = None) -> dict:
+             rtd_vehicle: str | None = None, script: str | None = None) -> dict:
     """Run the two-process demo; returns the summary dict (also written to out/summary.json)."""
     sc = load_scenario(scenario).with_overrides(seed=seed, duration_s=duration)
     if autopilot not in AUTOPILOTS:
@@ -282,6 +303,10 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             raise ConfigError(f"autopilot: the scenario's vehicle {sc.vehicle.name!r} has no [thrusters.pwm] "
                               "curve (try --scenario bluerov2)")
         realtime = True                        # ArduSub and rtd's ArduPilot source run on the wall clock
+    events = None
+    if script is not None:
+        from sitl.script import load_script
+        events = load_script(script)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if output not in ("mavlink", "can", "both"):
@@ -307,7 +332,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         sitl_argv += ["--autopilot", "ardusub", "--passthrough", "--origin-delay", repr(ARDUSUB_ORIGIN_DELAY_S),
                       "--arm-after", "0"]
     sitl = ChildProcess(sitl_argv, env=env, stderr_path=out / "sitl.log")
-    rtd = None
+    rtd = runner = None
     try:
         ready = sitl.wait_out("READY ", 30.0)
         if ready is None:
@@ -326,7 +351,13 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             on_ready({"sitl_port": port, "gcs_url": f"udpout:127.0.0.1:{gport}", "rtd_pid": rtd.p.pid,
                       "sitl_pid": sitl.p.pid, "can_url": ready_info.get("can_url")})
         budget = 60.0 + (sc.duration_s * 1.5 if realtime else sc.duration_s)   # lockstep rtf >= 1 assumed
+        if events is not None:
+            from sitl.script import ScriptRunner
+            runner = ScriptRunner(f"udpout:127.0.0.1:{gport}", events, budget)
+            runner.start()
         end = _wait_end(sitl, rtd, budget, out, ardusub)
+        if runner is not None:
+            runner.stop()
         if end is None:
             raise RuntimeError(f"rt-sitl serve did not finish in {budget:.0f} s (see {out / 'sitl.log'}, "
                                f"{out / 'rtd.log'})")
@@ -358,7 +389,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     elif realtime:
         armed = np.flatnonzero(truth["armed"])
         t_offset = float(truth["t"][armed[0]]) if armed.size else 0.0
-    data, cols, matched = merge_truth(sc, controller, truth, dlog, t_offset, anchored=ardusub)
+    data, cols, matched = merge_truth(sc, controller, truth, dlog, t_offset, anchored=ardusub,
+                                      reference_from_daemon=events is not None)
     np.savez_compressed(out / "log.npz", data=data, columns=np.array(cols))
     logd = {c: data[:, i] for i, c in enumerate(cols)}
     stats = _daemon_stats(stats_path)
@@ -425,6 +457,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             "daemon_can_status_rx": int(_num(can_stats.get("dev_status_rx"), -1)),
             "daemon_can_bus_errors": int(_num(can_stats.get("dev_bus_errors"), -1)),
         })
+    if events is not None:
+        summary.update(_script_summary(out, logd, runner))
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     summary["_figures"] = []
     if plot:
@@ -455,6 +489,36 @@ def _wait_end(sitl, rtd, budget: float, out: Path, ardusub: bool) -> str | None:
                                f"ArduPilot odometry source and the RC-override output (odometry.source = "
                                f"\"ardupilot\", output = \"rc_override\", [rc_override]); see {out / 'rtd.log'}")
     return None
+def _script_summary(out: Path, logd: dict, runner) -> dict:
+    """What the operator script did, rtd's reference switches (event reference_switch) and the largest
+    reference step at a switch in the merged log (position and velocity change over the switch tick)."""
+    res = [dataclasses.asdict(r) for r in runner.results]
+    (out / "script.json").write_text(json.dumps({"results": res, "error": runner.error}, indent=2) + "\n")
+    sw = _events(out / "rtd.log", "reference_switch")
+    t = logd["t"]
+    p = np.column_stack([logd["ref_x"], logd["ref_y"], logd["ref_z"]])
+    v = np.column_stack([logd["ref_vx"], logd["ref_vy"], logd["ref_vz"]])
+    dp = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    dv = np.linalg.norm(np.diff(v, axis=0), axis=1)
+    at = []
+    for e in sw:
+        if e.get("accepted") != "true":
+            continue
+        k = int(np.searchsorted(t, _num(e.get("t")) - 1e-9))
+        if 1 <= k < len(t):
+            at.append((float(dp[k - 1]), float(dv[k - 1])))
+    return {
+        "script_events": [f"{r['kind']} @ t={r['t_fired']:.1f} s: {r['answer']}" for r in res],
+        "script_ok": bool(res) and all(r["ok"] for r in res) and len(res) == len(runner.events) and not runner.error,
+        "switches": sum(1 for e in sw if e.get("accepted") == "true"),
+        "switches_refused": [e.get("reason", "") for e in sw if e.get("accepted") != "true"],
+        "switch_times_s": [round(_num(e.get("t")), 2) for e in sw if e.get("accepted") == "true"],
+        "switch_restart_radii": [(_num(e.get("rho_1")), _num(e.get("rho_2"))) for e in sw if e.get("accepted") == "true"],
+        "max_ref_step_at_switch_m": max((a for a, _ in at), default=None),
+        "max_ref_velocity_change_at_switch_m_s": max((b for _, b in at), default=None),
+        "max_ref_step_per_tick_m": float(dp.max()) if len(dp) else None,
+        "max_ref_velocity_change_per_tick_m_s": float(dv.max()) if len(dv) else None,
+    }
 
 
 def _free_udp_port() -> int:
@@ -486,6 +550,8 @@ def add_parser(sub):
     p.add_argument("--rtd-vehicle", default=None,
                    help="rtd's vehicle file (name or path) instead of the scenario's: a wrong model on purpose, "
                         "e.g. odin on the bluerov2 plant")
+    p.add_argument("--script", default=None, metavar="FILE",
+                   help="operator script (TOML [[events]]: upload / goto / hold at reference times, sitl/script.py)")
     p.add_argument("--no-plot", action="store_true")
     p.set_defaults(func=cmd_demo)
 
@@ -497,7 +563,8 @@ def cmd_demo(args) -> int:
     try:
         s = run_demo(args.out, args.scenario, args.seed, args.duration, args.controller, args.realtime,
                      args.gcs_port, not args.no_plot, not args.no_sensor_errors, on_ready=ready,
-                     output=args.output, autopilot=args.autopilot, rtd_vehicle=args.rtd_vehicle)
+                     output=args.output, autopilot=args.autopilot, rtd_vehicle=args.rtd_vehicle,
+                     script=args.script)
     except RuntimeError as e:
         sys.stderr.write(f"rt-sitl demo: {e}\n")
         return 1
@@ -515,6 +582,7 @@ def cmd_demo(args) -> int:
             "late_commands", "missing_commands", "dropped_odometry", "latency_us_p50", "latency_us_p99",
             "sitl_rtf", "wall_s", "demo_wall_s", "daemon_failsafes", "daemon_maxrss_mb", "can_commands_rx",
             "daemon_can_send_us_p50", "daemon_can_send_us_p99", "overrides_accepted",
-            "overrides_refused_wrong_sysid", "override_lapses")
+            "overrides_refused_wrong_sysid", "override_lapses", "script_events", "script_ok", "switches",
+            "switches_refused", "max_ref_step_at_switch_m", "max_ref_velocity_change_at_switch_m_s")
     print(json.dumps({k: s.get(k) for k in keys}, indent=2))
     return 0
