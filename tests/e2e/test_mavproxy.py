@@ -98,7 +98,9 @@ def start_pair(procs, tmp: Path):
     cfg["links"].update(vehicle=f"udpout:127.0.0.1:{sport}", gcs="udpin:127.0.0.1:0")
     cfg["loop"]["clock"] = "wall"
     cfg["safety"]["freshness_timeout_s"] = 1.0
-    cfg["arming"].update(auto_arm=False, arm_healthy_s=0.0)
+    # the plant drifts while MAVProxy fetches parameters: the arm would be refused as outside the funnels
+    # (arming.check_funnel), which is not what this test is about
+    cfg["arming"].update(auto_arm=False, arm_healthy_s=0.0, check_funnel=False)
     cfg["log"].update(path=str(tmp / "ticks.npz"), tlog=True)
     (tmp / "rtd.toml").write_text(toml_dumps(cfg))
     rtd = procs([PY, "-m", "daemon.main", "--config", str(tmp / "rtd.toml")])
