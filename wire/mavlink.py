@@ -3,14 +3,26 @@
 Protocol work (framing, CRC with CRC_EXTRA, MAVLink 2 payload truncation, field packing) is pymavlink's
 `pymavlink.dialects.v20.common`; this module only moves bytes and adds what a control loop needs:
 
-* URLs in pymavlink's syntax: ``udpin:HOST:PORT`` (bind; alias ``udp:``), ``udpout:HOST:PORT`` (send to),
+* One class per transport behind one factory (pymavlink mavutil's model): `open_link(url, ...)` (or
+`Link(url, ...)`, the same) returns a `UdpInLink`, `UdpOutLink`, `TcpLink` or `SerialLink`; the quirks of a
+transport stay in its class. URLs in pymavlink's syntax: ``udpin:HOST:PORT`` (bind; alias ``udp:``), ``udpout:HOST:PORT`` (send to),
   ``tcp:HOST:PORT`` (connect), and a serial device ``/dev/ttyUSB0[,BAUD]``. Port 0 in ``udpin:`` binds a
   free port (see `Link.local_address`).
 * UDP is parsed one datagram at a time: a truncated or corrupt frame never poisons the next datagram.
   Every datagram or byte run that does not yield a valid frame is *counted* (`Link.rx_errors`, by reason:
   ``bad_crc``, ``bad_prefix``, ``bad_length``, ``truncated``, ``unknown_msg``, ``bad_other``), never raised.
 * ``udpin`` links reply to every peer that has sent at least one *valid* frame in the last
-  ``client_timeout_s`` (pymavlink's own ``mavudp`` adds any sender, garbage or not).
+  ``client_timeout_s`` (pymavlink's own ``mavudp`` adds any sender, garbage or not), at most
+  ``max_clients`` of them (a new peer beyond that replaces the one silent for longest, counted in
+  `UdpInLink.clients_dropped`). `send_to(peer, msg)` answers one peer only. With ``lock_peer`` (rtd's
+  vehicle link) a ``udpin`` link serves one peer: the configured ``peer`` or the first that sent a valid
+  frame; datagrams from anyone else are dropped unparsed and counted (`peer_rejected`). A first-peer lock
+  is released when that peer has been silent for ``client_timeout_s`` (a restarted source on a new port).
+* With a `wire.signing.SigningState` (``signing=``) frames out are signed and frames in must be signed
+  with the key (or be allow-listed); rejections are counted in `rx_errors` by reason (`unsigned`,
+  `bad_signature`, `replay`, `old_stream`) and such frames never make their sender a served peer.
+* `read(max_datagrams, budget_s, deadline)` stops at the earliest of the three: a flood cannot hold the
+  caller past its deadline (rtd's control tick).
 * ``udpout`` sockets are connected: the kernel drops datagrams from anyone but the peer.
 * Nothing here raises on a dead peer (ECONNREFUSED etc.): errors are counted (`Link.tx_errors`).
 * A stream link (``tcp:``, serial) whose peer is gone (EOF, a read error) is closed and marked down
@@ -30,6 +42,8 @@ import time
 from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
+
+from .signing import SignedMAVLink, SigningState
 
 from . import mavlink_esc  # noqa: E402
 
@@ -92,14 +106,20 @@ def parse_url(url: str, default_baud: int = 115200) -> Url:
     return Url("serial", device=dev, baud=b)
 
 
-def new_mav(source_system: int, source_component: int) -> "mavlink2.MAVLink":
-    mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+def new_mav(source_system: int, source_component: int, signing: SigningState | None = None) -> "mavlink2.MAVLink":
+    """pymavlink's MAVLink (robust parsing); with `signing`, a `SignedMAVLink` on that state."""
+    if signing is None:
+        mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
+    else:
+        mav = SignedMAVLink(signing, None, srcSystem=source_system, srcComponent=source_component)
     mav.robust_parsing = True
     return mav
 
 
-def _classify(bad) -> str:
+def _classify(bad, signing: SigningState | None = None) -> str:
     reason = str(getattr(bad, "reason", "")).lower()
+    if "signature" in reason and signing is not None:
+        return signing.last_reject or "bad_signature"
     if "crc" in reason:
         return "bad_crc"
     if "prefix" in reason:
@@ -109,16 +129,38 @@ def _classify(bad) -> str:
     return "bad_other"
 
 
+#: rx_errors keys that are no transport damage (not in `rx_error_total` / telemetry `bad_frames`)
+AUTH_REASONS = ("unsigned", "bad_signature", "replay", "old_stream")
+NOT_DAMAGE = ("unknown_msg", "foreign_peer") + AUTH_REASONS
+
+
+def _reset_parser(mav) -> None:
+    mav.buf = bytearray()
+    mav.buf_index = 0
+    mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+
+
 class Link:
-    """One MAVLink connection. `read()` is non-blocking; use `fileno()` with select to wait."""
+    """One MAVLink connection (base of the transport classes). `read()` is non-blocking; use `fileno()`
+    with select to wait. ``Link(url, ...)`` builds the class of the URL's transport (`open_link`)."""
+
+    kind = ""
+    stream = False
+
+    def __new__(cls, url: str, *a, **kw):
+        if cls is Link:
+            cls = LINK_CLASSES[parse_url(url).kind]
+        return super().__new__(cls)
 
     def __init__(self, url: str, name: str = "link", source_system: int = 1,
                  source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER, client_timeout_s: float = 10.0,
-                 baud: int = 115200):
+                 baud: int = 115200, *, signing: SigningState | None = None, max_clients: int = 0,
+                 lock_peer: bool = False, peer: str = ""):
         self.url = url
         self.name = name
         self.spec = parse_url(url, baud)
-        self.mav = new_mav(source_system, source_component)
+        self.signing = signing
+        self.mav = new_mav(source_system, source_component, signing)
         self.client_timeout_s = float(client_timeout_s)
         self.clients: dict[tuple, float] = {}      # udpin peers -> last valid rx (monotonic)
         self.rx_msgs = 0
@@ -128,47 +170,24 @@ class Link:
         self.tx_errors = 0
         self._sock = None
         self._serial = None
-        self._stream = False
         self.up = True
         self.down_reason = ""
         self.reopen_interval_s = 1.0
         self.losses = 0                 # stream peer lost (EOF / read error)
         self.reopens = 0                # successful reopens
-        self._connecting = False
-        self._next_reopen = -math.inf
         self._reported_up = True
+        self._setup(max_clients=max_clients, lock_peer=lock_peer, peer=peer)
         self._open()
 
+    def _setup(self, **kw) -> None:
+        """Transport-specific options (udpin: client table, peer lock)."""
+
+    def _open(self) -> None:
+        raise NotImplementedError
+
     # ---- open / close -------------------------------------------------------------------------------
-    def _open(self):
-        s = self.spec
-        try:
-            if s.kind in ("udpin", "udpout"):
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                try:
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-                except OSError:
-                    pass
-                if s.kind == "udpin":
-                    sock.bind((s.host, s.port))
-                else:
-                    sock.connect((s.host, s.port))
-                sock.setblocking(False)
-                self._sock = sock
-            elif s.kind == "tcp":
-                sock = socket.create_connection((s.host, s.port), timeout=5.0)
-                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                sock.setblocking(False)
-                self._sock = sock
-                self._stream = True
-            else:
-                import serial   # pyserial; only needed in the field
-                self._serial = serial.Serial(s.device, s.baud, timeout=0, write_timeout=0)
-                self._stream = True
-        except (OSError, ValueError) as e:
-            raise LinkError(f"{self.url}: {getattr(e, 'strerror', None) or e}") from None
-        except ImportError as e:
-            raise LinkError(f"{self.url}: serial links need pyserial ({e})") from None
+    def _fail(self, e) -> LinkError:
+        return LinkError(f"{self.url}: {getattr(e, 'strerror', None) or e}")
 
     def close(self):
         for h in (self._sock, self._serial):
@@ -190,69 +209,8 @@ class Link:
             return self._serial.fileno()
         raise ValueError(f"link {self.name} is down")
 
-    # ---- loss and reopen (stream links) ------------------------------------------------------------------
-    def _lost(self, reason: str):
-        self.close()
-        self._connecting = False
-        if self.up:
-            self.losses += 1
-        self.up = False
-        self.down_reason = reason
-        self._next_reopen = time.monotonic() + self.reopen_interval_s
-
     def maintain(self, now: float | None = None) -> None:
-        """Reopen a lost stream link (at most every reopen_interval_s); finish a pending TCP connect.
-        Non-blocking; never raises."""
-        if not self._stream or self.up:
-            return
-        now = time.monotonic() if now is None else now
-        if self._connecting:
-            import select
-            try:
-                _, w, _ = select.select([], [self._sock], [], 0)
-                if not w:
-                    if now >= self._next_reopen + 5.0:        # connect pending too long: start again
-                        self._lost("connect timed out")
-                    return
-                err = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
-            except (OSError, ValueError) as e:
-                err = getattr(e, "errno", None) or errno.EIO
-            if err:
-                self._lost(f"reconnect failed: {os.strerror(err)}")
-                return
-            self._connecting = False
-            self._up_again()
-            return
-        if now < self._next_reopen:
-            return
-        self._next_reopen = now + self.reopen_interval_s
-        s = self.spec
-        try:
-            if s.kind == "tcp":
-                sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
-                sock.setblocking(False)
-                err = sock.connect_ex((s.host, s.port))
-                if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EALREADY):
-                    sock.close()
-                    self.down_reason = f"reconnect failed: {os.strerror(err)}"
-                    return
-                sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                self._sock = sock
-                self._connecting = err != 0
-                if not self._connecting:
-                    self._up_again()
-            else:
-                self._open()
-                self._up_again()
-        except (OSError, ValueError, LinkError) as e:
-            self.close()
-            self.down_reason = f"reopen failed: {getattr(e, 'strerror', None) or e}"
-
-    def _up_again(self):
-        self.up = True
-        self.down_reason = ""
-        self.reopens += 1
-        self.mav = new_mav(self.mav.srcSystem, self.mav.srcComponent)   # no half frame from the old peer
+        """Reopen a lost stream link; nothing to do for datagram links. Non-blocking; never raises."""
 
     def link_change(self):
         """(up, reason) when the link state changed since the last call, else None."""
@@ -275,15 +233,23 @@ class Link:
     @property
     def rx_error_total(self) -> int:
         """Datagrams/bytes that were no valid MAVLink. Frames of messages outside common.xml
-        (``unknown_msg``, e.g. ardupilotmega messages from a ground station) are counted apart."""
-        return sum(v for k, v in self.rx_errors.items() if k != "unknown_msg")
+        (``unknown_msg``, e.g. ardupilotmega messages from a ground station), frames refused by signing
+        and datagrams of a foreign peer are counted apart (`auth_rejected`, `peer_rejected`)."""
+        return sum(v for k, v in self.rx_errors.items() if k not in NOT_DAMAGE)
+
+    @property
+    def auth_rejected(self) -> int:
+        """Frames refused by MAVLink 2 signing (unsigned, wrongly signed, replayed)."""
+        return sum(self.rx_errors.get(k, 0) for k in AUTH_REASONS)
+
+    @property
+    def peer_rejected(self) -> int:
+        return self.rx_errors.get("foreign_peer", 0)
 
     def _parse(self, data: bytes, per_datagram: bool) -> list:
         mav = self.mav
         if per_datagram:
-            mav.buf = bytearray()
-            mav.buf_index = 0
-            mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            _reset_parser(mav)
         out = []
         try:
             msgs = mav.parse_buffer(data) or []
@@ -293,48 +259,96 @@ class Link:
         for m in msgs:
             tid = m.get_type()
             if tid == "BAD_DATA":
-                self._count(_classify(m))
+                self._count(_classify(m, self.signing))
             elif m.get_msgId() < 0:          # MAVLink_unknown: valid frame, id not in common.xml
                 self._count("unknown_msg")
             else:
                 out.append(m)
         if per_datagram and mav.buf_len() > 0:
             self._count("truncated")
-            mav.buf = bytearray()
-            mav.buf_index = 0
-            mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+            _reset_parser(mav)
         self.rx_msgs += len(out)
         return out
 
+    def authenticated(self, m) -> bool:
+        """True when `m` counts as from an authenticated peer: signed with the key, or no signing here."""
+        return self.signing is None or m.get_signed()
+
     def read(self, max_datagrams: int = 4096, budget_s: float = 0.005) -> list:
-        """All valid messages pending now: the socket is drained (non-blocking), bounded by
-        `max_datagrams` reads and `budget_s` of time; what is left waits for the next call."""
+        """All valid messages pending now: the descriptor is drained (non-blocking), bounded by
+        `max_datagrams` reads and `budget_s` of time (checked before every read: a budget <= 0 reads
+        nothing); what is left waits for the next call."""
+        return [m for _, m in self.read_peers(max_datagrams, budget_s)]
+
+    def read_peers(self, max_datagrams: int = 4096, budget_s: float = 0.005) -> list:
+        """Like `read`, as (peer, message) pairs; peer is the sender's address on ``udpin``, else None."""
+        raise NotImplementedError
+
+    # ---- send ---------------------------------------------------------------------------------------
+    def pack(self, msg) -> bytes:
+        mav = self.mav
+        if self.signing is not None:
+            mav.before_send()
+            buf = msg.pack(mav)
+            mav.after_send()
+        else:
+            buf = msg.pack(mav)
+        mav.seq = (mav.seq + 1) % 256
+        return buf
+
+    def send(self, msg) -> bool:
+        return self.write(self.pack(msg))
+
+    def send_to(self, peer, msg) -> bool:
+        """`msg` to one peer (a ``udpin`` client address); other transports have one peer: `send`."""
+        return self.send(msg)
+
+    def write(self, buf: bytes) -> bool:
+        raise NotImplementedError
+
+    def peers(self) -> list:
+        """The peers served now: ``udpin`` client addresses (stale ones dropped), else [None]."""
+        return [None]
+
+    @property
+    def has_peer(self) -> bool:
+        return True
+
+    def counters(self) -> dict:
+        c = {"up": self.up, "losses": self.losses, "reopens": self.reopens, "rx_msgs": self.rx_msgs,
+             "tx_msgs": self.tx_msgs, "tx_errors": self.tx_errors}
+        if self.signing is not None:
+            c["signing"] = self.signing.counters()
+        return c
+
+
+class _UdpLink(Link):
+    """Datagram links: parsed one datagram at a time, a dead peer (ECONNREFUSED) only counted."""
+
+    def _socket(self):
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+        except OSError:
+            pass
+        return sock
+
+    def _accept(self, addr, now_fn) -> bool:
+        """Parse a datagram from `addr`? (udpin with a peer lock: only the locked peer's)"""
+        return True
+
+    def _seen(self, addr, msgs) -> None:
+        """A datagram from `addr` gave valid `msgs`."""
+
+    def read_peers(self, max_datagrams: int = 4096, budget_s: float = 0.005) -> list:
         out: list = []
-        t_end = time.perf_counter() + budget_s
-        if self._stream:
-            if not self.up or self._connecting or not self.is_open:
-                return out
-            for i in range(max_datagrams):
-                if i & 15 == 15 and time.perf_counter() > t_end:
-                    break
-                try:
-                    data = self._sock.recv(4096) if self._sock is not None else self._serial.read(4096)
-                except BlockingIOError:
-                    break
-                except (OSError, ValueError) as e:     # serial: SerialException (an OSError) when unplugged
-                    self._count("socket_error")
-                    self._lost(f"read error: {getattr(e, 'strerror', None) or e}")
-                    break
-                if not data:
-                    if self._sock is not None:         # TCP: EOF, the peer closed
-                        self._lost("peer closed the connection")
-                    break                              # serial (timeout=0): no data now
-                out.extend(self._parse(data, per_datagram=False))
+        if budget_s <= 0 or self._sock is None:
             return out
+        clock = time.perf_counter
+        t_end = clock() + budget_s
         sock = self._sock
-        server = self.spec.kind == "udpin"
-        for i in range(max_datagrams):
-            if i & 15 == 15 and time.perf_counter() > t_end:
+        for _ in range(max_datagrams):
+            if clock() >= t_end:
                 break
             try:
                 data, addr = sock.recvfrom(UDP_MAX)
@@ -345,56 +359,340 @@ class Link:
                     self._count("socket_error")
                 continue
             self.rx_datagrams += 1
+            if not self._accept(addr, time.monotonic):
+                self._count("foreign_peer")
+                continue
             msgs = self._parse(data, per_datagram=True)
-            if msgs and server:
-                self.clients[addr] = time.monotonic()
-            out.extend(msgs)
+            if msgs:
+                self._seen(addr, msgs)
+            peer = addr if self.kind == "udpin" else None
+            out.extend((peer, m) for m in msgs)
         return out
 
-    # ---- send ---------------------------------------------------------------------------------------
-    def pack(self, msg) -> bytes:
-        buf = msg.pack(self.mav)
-        self.mav.seq = (self.mav.seq + 1) % 256
-        return buf
 
-    def send(self, msg) -> bool:
-        return self.write(self.pack(msg))
+class UdpInLink(_UdpLink):
+    """``udpin:HOST:PORT``: bound; serves the peers that sent a valid (with signing: authentic) frame."""
+
+    kind = "udpin"
+
+    def _setup(self, max_clients: int = 0, lock_peer: bool = False, peer: str = "", **_):
+        self.max_clients = int(max_clients)         # 0 = unbounded
+        self.lock_peer = bool(lock_peer or peer)
+        self.fixed_peer: tuple | None = None
+        if peer:
+            host, _, port = peer.rpartition(":")
+            try:
+                self.fixed_peer = (socket.gethostbyname(host), int(port))
+            except (OSError, ValueError) as e:
+                raise LinkError(f"{self.url}: peer {peer!r}: {getattr(e, 'strerror', None) or e}") from None
+        self.locked_peer: tuple | None = self.fixed_peer
+        self.clients_dropped = 0                    # peers dropped to make room (max_clients)
+        self.clients_expired = 0
+
+    def _open(self):
+        sock = self._socket()
+        try:
+            sock.bind((self.spec.host, self.spec.port))
+        except (OSError, ValueError) as e:
+            sock.close()
+            raise self._fail(e) from None
+        sock.setblocking(False)
+        self._sock = sock
+
+    def _accept(self, addr, now_fn) -> bool:
+        lk = self.locked_peer
+        if not self.lock_peer or lk is None or addr == lk:
+            return True
+        if self.fixed_peer is None:                 # first-peer lock: released when that peer fell silent
+            seen = self.clients.get(lk)
+            if seen is None or (self.client_timeout_s > 0 and now_fn() - seen > self.client_timeout_s):
+                self.clients.pop(lk, None)
+                self.locked_peer = None
+                return True
+        return False
+
+    def _seen(self, addr, msgs) -> None:
+        if self.signing is not None and not any(m.get_signed() for m in msgs):
+            return                                   # allow-listed unsigned frames do not make a client
+        now = time.monotonic()
+        if self.lock_peer and self.locked_peer is None:
+            self.locked_peer = addr
+        if addr not in self.clients and self.max_clients > 0 and len(self.clients) >= self.max_clients:
+            oldest = min(self.clients, key=self.clients.get)
+            del self.clients[oldest]
+            self.clients_dropped += 1
+        self.clients[addr] = now
+
+    def _expire(self, now: float) -> None:
+        if self.client_timeout_s <= 0:
+            return
+        stale = [a for a, seen in self.clients.items() if now - seen > self.client_timeout_s]
+        for a in stale:
+            del self.clients[a]
+            self.clients_expired += 1
+
+    def peers(self) -> list:
+        self._expire(time.monotonic())
+        return list(self.clients)
 
     def write(self, buf: bytes) -> bool:
+        """`buf` to every served peer (none yet: not an error)."""
+        if self._sock is None:
+            self.tx_errors += 1
+            return False
+        if not self.clients:
+            return True
+        self._expire(time.monotonic())
         ok = True
-        if not self.is_open or self._connecting:
+        for addr in self.clients:
+            try:
+                self._sock.sendto(buf, addr)
+            except OSError:
+                self.tx_errors += 1
+                ok = False
+        self.tx_msgs += 1
+        return ok
+
+    def send_to(self, peer, msg) -> bool:
+        if peer is None:
+            return self.send(msg)
+        buf = self.pack(msg)
+        if self._sock is None:
             self.tx_errors += 1
             return False
         try:
-            if self._serial is not None:
-                self._serial.write(buf)
-            elif self.spec.kind == "udpin":
-                if not self.clients:
-                    return True          # nobody to serve yet: not an error
-                now = time.monotonic()
-                stale = []
-                for addr, seen in self.clients.items():
-                    if self.client_timeout_s > 0 and now - seen > self.client_timeout_s:
-                        stale.append(addr)
-                        continue
-                    try:
-                        self._sock.sendto(buf, addr)
-                    except OSError:
-                        self.tx_errors += 1
-                        ok = False
-                for addr in stale:
-                    del self.clients[addr]
-            else:
-                self._sock.send(buf)
+            self._sock.sendto(buf, peer)
+        except OSError:
+            self.tx_errors += 1
+            return False
+        self.tx_msgs += 1
+        return True
+
+    @property
+    def has_peer(self) -> bool:
+        return bool(self.clients)
+
+    def counters(self) -> dict:
+        c = super().counters()
+        c.update(clients=len(self.clients), clients_dropped=self.clients_dropped,
+                 clients_expired=self.clients_expired, peer_rejected=self.peer_rejected)
+        if self.lock_peer:
+            c["locked_peer"] = f"{self.locked_peer[0]}:{self.locked_peer[1]}" if self.locked_peer else ""
+        return c
+
+
+class UdpOutLink(_UdpLink):
+    """``udpout:HOST:PORT``: a connected socket, so the kernel drops datagrams from anyone but the peer."""
+
+    kind = "udpout"
+
+    def _open(self):
+        sock = self._socket()
+        try:
+            sock.connect((self.spec.host, self.spec.port))
+        except (OSError, ValueError) as e:
+            sock.close()
+            raise self._fail(e) from None
+        sock.setblocking(False)
+        self._sock = sock
+
+    def write(self, buf: bytes) -> bool:
+        if self._sock is None:
+            self.tx_errors += 1
+            return False
+        try:
+            self._sock.send(buf)
         except (OSError, ValueError):
             self.tx_errors += 1
             return False
         self.tx_msgs += 1
-        return ok
+        return True
 
-    @property
-    def has_peer(self) -> bool:
-        return self.spec.kind != "udpin" or bool(self.clients)
+
+class _StreamLink(Link):
+    """Byte-stream links (TCP, serial): a lost peer closes the link; `maintain` reopens it."""
+
+    stream = True
+
+    def _setup(self, **_):
+        self._connecting = False
+        self._next_reopen = -math.inf
+
+    def _lost(self, reason: str):
+        self.close()
+        self._connecting = False
+        if self.up:
+            self.losses += 1
+        self.up = False
+        self.down_reason = reason
+        self._next_reopen = time.monotonic() + self.reopen_interval_s
+
+    def _reopen(self) -> None:
+        self._open()
+        self._up_again()
+
+    def _finish_connect(self, now: float) -> None:
+        """A pending non-blocking connect (TCP)."""
+
+    def maintain(self, now: float | None = None) -> None:
+        """Reopen a lost stream link (at most every reopen_interval_s); finish a pending TCP connect.
+        Non-blocking; never raises."""
+        if self.up:
+            return
+        now = time.monotonic() if now is None else now
+        if self._connecting:
+            self._finish_connect(now)
+            return
+        if now < self._next_reopen:
+            return
+        self._next_reopen = now + self.reopen_interval_s
+        try:
+            self._reopen()
+        except (OSError, ValueError, LinkError) as e:
+            self.close()
+            self.down_reason = f"reopen failed: {getattr(e, 'strerror', None) or e}"
+
+    def _up_again(self):
+        self.up = True
+        self.down_reason = ""
+        self.reopens += 1
+        # no half frame from the old peer; the signing state (stream timestamps) carries over
+        self.mav = new_mav(self.mav.srcSystem, self.mav.srcComponent, self.signing)
+
+    def _recv(self) -> bytes:
+        raise NotImplementedError
+
+    def read_peers(self, max_datagrams: int = 4096, budget_s: float = 0.005) -> list:
+        out: list = []
+        if budget_s <= 0 or not self.up or self._connecting or not self.is_open:
+            return out
+        clock = time.perf_counter
+        t_end = clock() + budget_s
+        for _ in range(max_datagrams):
+            if clock() >= t_end:
+                break
+            try:
+                data = self._recv()
+            except BlockingIOError:
+                break
+            except (OSError, ValueError) as e:     # serial: SerialException (an OSError) when unplugged
+                self._count("socket_error")
+                self._lost(f"read error: {getattr(e, 'strerror', None) or e}")
+                break
+            if not data:
+                if self._eof():
+                    self._lost("peer closed the connection")
+                break
+            out.extend((None, m) for m in self._parse(data, per_datagram=False))
+        return out
+
+    def _eof(self) -> bool:
+        """An empty read: the peer closed (TCP) or merely no data now (serial, timeout=0)."""
+        return False
+
+    def write(self, buf: bytes) -> bool:
+        if not self.is_open or self._connecting:
+            self.tx_errors += 1
+            return False
+        try:
+            self._write(buf)
+        except (OSError, ValueError):
+            self.tx_errors += 1
+            return False
+        self.tx_msgs += 1
+        return True
+
+    def _write(self, buf: bytes) -> None:
+        raise NotImplementedError
+
+
+class TcpLink(_StreamLink):
+    """``tcp:HOST:PORT``: a client connection; reconnects with a non-blocking connect (never waits)."""
+
+    kind = "tcp"
+
+    def _open(self):
+        try:
+            sock = socket.create_connection((self.spec.host, self.spec.port), timeout=5.0)
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.setblocking(False)
+        except (OSError, ValueError) as e:
+            raise self._fail(e) from None
+        self._sock = sock
+
+    def _reopen(self) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+        sock.setblocking(False)
+        err = sock.connect_ex((self.spec.host, self.spec.port))
+        if err not in (0, errno.EINPROGRESS, errno.EWOULDBLOCK, errno.EALREADY):
+            sock.close()
+            self.down_reason = f"reconnect failed: {os.strerror(err)}"
+            return
+        sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+        self._sock = sock
+        self._connecting = err != 0
+        if not self._connecting:
+            self._up_again()
+
+    def _finish_connect(self, now: float) -> None:
+        import select
+        try:
+            _, w, _ = select.select([], [self._sock], [], 0)
+            if not w:
+                if now >= self._next_reopen + 5.0:        # connect pending too long: start again
+                    self._lost("connect timed out")
+                return
+            err = self._sock.getsockopt(socket.SOL_SOCKET, socket.SO_ERROR)
+        except (OSError, ValueError) as e:
+            err = getattr(e, "errno", None) or errno.EIO
+        if err:
+            self._lost(f"reconnect failed: {os.strerror(err)}")
+            return
+        self._connecting = False
+        self._up_again()
+
+    def _recv(self) -> bytes:
+        return self._sock.recv(4096)
+
+    def _eof(self) -> bool:
+        return True
+
+    def _write(self, buf: bytes) -> None:
+        self._sock.send(buf)
+
+
+class SerialLink(_StreamLink):
+    """``/dev/ttyX[,BAUD]``: pyserial, non-blocking (timeout=0, write_timeout=0)."""
+
+    kind = "serial"
+
+    def _open(self):
+        try:
+            import serial   # pyserial; only needed in the field
+            self._serial = serial.Serial(self.spec.device, self.spec.baud, timeout=0, write_timeout=0)
+        except ImportError as e:
+            raise LinkError(f"{self.url}: serial links need pyserial ({e})") from None
+        except (OSError, ValueError) as e:
+            raise self._fail(e) from None
+
+    def _recv(self) -> bytes:
+        return self._serial.read(4096)
+
+    def _write(self, buf: bytes) -> None:
+        self._serial.write(buf)
+
+
+LINK_CLASSES: dict[str, type[Link]] = {"udpin": UdpInLink, "udpout": UdpOutLink, "tcp": TcpLink,
+                                       "serial": SerialLink}
+
+
+def open_link(url: str, name: str = "link", source_system: int = 1,
+              source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER, client_timeout_s: float = 10.0,
+              baud: int = 115200, **options) -> Link:
+    """The link of `url`'s transport (ValueError: bad URL; LinkError: cannot open). `options`:
+    ``signing`` (a `wire.signing.SigningState`), and for ``udpin`` ``max_clients``, ``lock_peer``, ``peer``."""
+    return LINK_CLASSES[parse_url(url, baud).kind](url, name, source_system, source_component, client_timeout_s,
+                                                   baud, **options)
 
 
 # ---- message builders (shared by rtd, rt-sitl and the tests) --------------------------------------------
