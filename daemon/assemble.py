@@ -10,27 +10,48 @@ from vehicle.params import ConfigError
 from daemon.config import DaemonConfig
 from daemon.link_set import LinkSet
 from daemon.outputs import build_outputs
-from wire.mavlink import Link, LinkError
+from wire.mavlink import Link, LinkError, open_link as open_url
+from wire.signing import SigningState, SigningStore
+
+#: signing link ids of rtd's own frames (the spec's per-channel id)
+SIGNING_LINK_IDS = {"vehicle": 2, "gcs": 1}
 
 
-def open_link(cfg: DaemonConfig, key: str) -> Link:
+def open_link(cfg: DaemonConfig, key: str, store: SigningStore | None = None) -> Link:
+    """links.<key> with its options: the GCS link bounded to links.max_gcs_clients, a udpin vehicle link
+    locked to one peer (links.vehicle_peer or the first), signing (GCS always, vehicle with
+    signing.vehicle_link) when signing.key_file is set."""
     L = cfg.links
+    opts: dict = {}
+    if key == "gcs":
+        opts["max_clients"] = L.max_gcs_clients
+    elif key == "vehicle" and L.vehicle.startswith(("udpin:", "udp:")):
+        opts.update(lock_peer=True, peer=L.vehicle_peer)
+    if store is not None and (key == "gcs" or cfg.signing.vehicle_link):
+        opts["signing"] = store.add(key, SigningState(cfg.signing_key, SIGNING_LINK_IDS[key],
+                                                      cfg.signing.allow_unsigned))
     try:
-        return Link(getattr(L, key), key, L.source_system, L.source_component, L.client_timeout_s, L.baud)
+        return open_url(getattr(L, key), key, L.source_system, L.source_component, L.client_timeout_s, L.baud,
+                        **opts)
     except LinkError as e:
         raise ConfigError(f"links.{key}: cannot open: {e}") from None
 
 
 def open_links(cfg: DaemonConfig) -> LinkSet:
-    vlink = open_link(cfg, "vehicle")
+    store = SigningStore(cfg.signing.state_path) if cfg.signing_key is not None else None
+    vlink = open_link(cfg, "vehicle", store)
     glink = None
     if cfg.links.gcs:
         try:
-            glink = open_link(cfg, "gcs")
+            glink = open_link(cfg, "gcs", store)
         except ConfigError:
             vlink.close()
             raise
-    return LinkSet(vlink, glink, cfg.telemetry.on_vehicle_link)
+    T = cfg.telemetry
+    ls = LinkSet(vlink, glink, T.on_vehicle_link, statustext_on_vehicle=T.statustext_on_vehicle_link,
+                 statustext_rate_hz=T.statustext_rate_hz, statustext_burst=T.statustext_burst)
+    ls.signing_store = store
+    return ls
 
 
 def open_outputs(cfg: DaemonConfig, vehicle_link: Link) -> list:

@@ -7,6 +7,7 @@ daemon/config/sitl.toml, daemon/config/field-example.toml for complete examples.
 from __future__ import annotations
 
 import math
+import os
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,7 +26,9 @@ if TYPE_CHECKING:
 OUTPUTS = ("mavlink", "can", "both")
 CLOCKS = ("wall", "lockstep")
 TOP_KEYS = ("vehicle", "output", "links", "loop", "safety", "arming", "telemetry", "log", "controller",
-            "boundaries", "reference", "can")
+            "boundaries", "reference", "can", "signing")
+#: messages that may never be allow-listed unsigned: they command or configure rtd
+NEVER_UNSIGNED = ("COMMAND_LONG", "COMMAND_INT", "PARAM_SET", "SETUP_SIGNING", "ODOMETRY")
 
 
 @dataclass(frozen=True)
@@ -37,6 +40,8 @@ class LinksConfig:
     source_component: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
     odometry_system: int = 0                    # accept ODOMETRY only from this system id; 0 = any
     client_timeout_s: float = 10.0              # udpin peers silent for longer are dropped
+    max_gcs_clients: int = 8                    # udpin GCS link: peers served at once (oldest idle dropped)
+    vehicle_peer: str = ""                      # udpin vehicle link: the only peer "HOST:PORT"; "" = first peer
 
     def validate(self):
         for key in ("vehicle", "gcs"):
@@ -59,6 +64,14 @@ class LinksConfig:
             raise ValueError("baud: must be > 0")
         if not self.client_timeout_s >= 0:
             raise ValueError("client_timeout_s: must be >= 0")
+        if not 1 <= self.max_gcs_clients <= 1000:
+            raise ValueError("max_gcs_clients: must be in 1..1000")
+        if self.vehicle_peer:
+            host, sep, port = self.vehicle_peer.rpartition(":")
+            if not sep or not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+                raise ValueError(f"vehicle_peer: expected HOST:PORT, got {self.vehicle_peer!r}")
+            if parse_url(self.vehicle, self.baud).kind != "udpin":
+                raise ValueError("vehicle_peer: only for a udpin: vehicle link")
 
 
 @dataclass(frozen=True)
@@ -121,12 +134,47 @@ class TelemetryConfig:
     heartbeat_hz: float = 1.0
     named_value_float: bool = True              # also the core values as NAMED_VALUE_FLOAT
     on_vehicle_link: bool = False               # also send telemetry on the vehicle link (autopilot routing)
+    statustext_on_vehicle_link: bool = False    # also send STATUSTEXT on the vehicle link
+    statustext_rate_hz: float = 5.0             # STATUSTEXT token bucket: texts per second ...
+    statustext_burst: int = 10                  # ... and at most this many at once
 
     def validate(self):
         if not (math.isfinite(self.rate_hz) and 0 < self.rate_hz <= 100):
             raise ValueError("rate_hz: must be in (0, 100]")
+        if not (math.isfinite(self.statustext_rate_hz) and 0 < self.statustext_rate_hz <= 100):
+            raise ValueError("statustext_rate_hz: must be in (0, 100]")
+        if not 1 <= self.statustext_burst <= 1000:
+            raise ValueError("statustext_burst: must be in 1..1000")
         if not (math.isfinite(self.heartbeat_hz) and 0 < self.heartbeat_hz <= 10):
             raise ValueError("heartbeat_hz: must be in (0, 10]")
+
+
+@dataclass(frozen=True)
+class SigningConfig:
+    key_file: str = ""                          # MAVLink 2 signing key: 64 hex chars or a passphrase; "" = off
+    allow_unsigned: tuple[str, ...] = ()        # message names accepted unsigned (none by default)
+    vehicle_link: bool = False                  # sign / require signatures on the vehicle link too
+    state_file: str = ""                        # replay-protection state; "" = <key_file>.state.json
+
+    def validate(self):
+        from wire.signing import message_ids
+        try:
+            message_ids(self.allow_unsigned)
+        except ValueError as e:
+            raise ValueError(f"allow_unsigned: {e}") from None
+        bad = [n for n in self.allow_unsigned if n.upper() in NEVER_UNSIGNED]
+        if bad:
+            raise ValueError(f"allow_unsigned: {', '.join(bad)} may never be accepted unsigned")
+        if not self.key_file and (self.allow_unsigned or self.vehicle_link or self.state_file):
+            raise ValueError("key_file: required when any other signing key is set")
+
+    @property
+    def enabled(self) -> bool:
+        return bool(self.key_file)
+
+    @property
+    def state_path(self) -> str:
+        return self.state_file or (self.key_file + ".state.json" if self.key_file else "")
 
 
 @dataclass(frozen=True)
@@ -164,6 +212,8 @@ class DaemonConfig:
     reference_table: dict
     can: dict = field(default_factory=dict)     # raw [can] table (as written)
     source: str = ""
+    signing: SigningConfig = field(default_factory=SigningConfig)
+    signing_key: bytes | None = None            # loaded from signing.key_file
     can_settings: "CanSettings | None" = None   # parsed from `can` by wire.dronecan.parse_can_table (CAN outputs)
 
     @property
@@ -260,6 +310,16 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         can=_table(d, "can"),
         source=source,
     )
+    cfg.signing = _signing(d, base_dir)
+    if cfg.signing.enabled:
+        from wire.signing import SigningKeyError, load_key
+        try:
+            cfg.signing_key = load_key(cfg.signing.key_file)
+        except SigningKeyError as e:
+            raise ConfigError(f"signing.key_file: cannot read the key: {e}") from None
+        state = Path(cfg.signing.state_path)
+        if not (state.parent.is_dir() and os.access(state.parent, os.W_OK)):
+            raise ConfigError(f"signing.state_file: directory of {state} is not writable")
     if cfg.safety.freshness_timeout_s < cfg.period_s:
         raise ConfigError("safety.freshness_timeout_s: must be at least one control period (1/loop.rate_hz)")
     if output == "mavlink" and cfg.can:
@@ -271,6 +331,17 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         raise ConfigError("vehicle: HIL_ACTUATOR_CONTROLS carries at most 16 thruster commands")
     cfg.make_controller()     # gains validated now (errors name controller.<type>.<key>)
     return cfg
+
+
+def _signing(d: dict, base_dir: Path | None) -> SigningConfig:
+    sc = dataclass_from_table(SigningConfig, _table(d, "signing"), "signing")
+    if base_dir is not None:
+        rel = {k: str(base_dir / v) for k in ("key_file", "state_file")
+               if (v := getattr(sc, k)) and not Path(v).is_absolute()}
+        if rel:
+            import dataclasses
+            sc = dataclasses.replace(sc, **rel)
+    return sc
 
 
 def load_config(path: str | Path) -> DaemonConfig:

@@ -39,6 +39,12 @@ from wire.telemetry import Fault
 
 log = logging.getLogger("rtd")
 MAX_LOOP_ERRORS = 100            # consecutive internal errors of one part of the loop -> exit 1
+SIGNING_OFF_TEXT = "no MAVLink signing key: anyone on the GCS link can arm and command rtd"
+# Input is read in bounded batches so that a flood on any link cannot delay a tick (issue 15 item 7):
+# each read stops after READ_MAX datagrams or its time budget, never past the tick's deadline, and no
+# link is read after the deadline. A batch costs at most READ_MAX * (parse + judge) ~ 1 ms.
+READ_MAX = {"vehicle": 32, "gcs": 32}
+READ_BUDGET_S = {"vehicle": 0.005, "gcs": 0.002}
 
 
 class Daemon:
@@ -60,9 +66,10 @@ class Daemon:
         self.outputs = OutputSet(outputs, can_only=(cfg.output == "can"))
         mode = lambda: self.safety.mode.name.lower()    # noqa: E731
         self.links.mode_name = self.outputs.mode_name = mode
-        self.commands = CommandHandler(self.safety, cfg.links.source_system, cfg.links.source_component)
         self.stats = TickStats(self.period)
         self.feed = TelemetryFeed(cfg.telemetry, clock(), self.safety, self.odom, self.stats, links, self.outputs)
+        self.commands = CommandHandler(self.safety, cfg.links.source_system, cfg.links.source_component,
+                                       self.feed.streams)
         self.feed.last_cmd = self.neutral
         self.ticklog = None
         if cfg.log.path:
@@ -114,7 +121,9 @@ class Daemon:
         event(log, "started", clock=cfg.loop.clock, rate_hz=cfg.loop.rate_hz, controller=cfg.controller_type,
               output=cfg.output, vehicle=cfg.vehicle_file, config=cfg.source)
         for lk in self.links:
-            event(log, "link_open", name=lk.name, url=lk.url, local=lk.local_address)
+            event(log, "link_open", name=lk.name, url=lk.url, local=lk.local_address,
+                  signed=lk.signing is not None)
+        self.announce_signing()
         for o in self.outputs.can:
             st = getattr(o.dev, "settings", None)
             kw = dict(st.bus_kwargs) if st is not None else {}
@@ -134,6 +143,16 @@ class Daemon:
         finally:
             self._shutdown()
         return self.exit_code
+
+    def announce_signing(self) -> None:
+        """Without a signing key rtd says loudly, once at start, that anyone on the link can command it."""
+        if self.cfg.signing.enabled:
+            event(log, "signing_on", key_file=self.cfg.signing.key_file, state_file=self.cfg.signing.state_path,
+                  vehicle_link=self.cfg.signing.vehicle_link,
+                  allow_unsigned=",".join(self.cfg.signing.allow_unsigned) or "none")
+            return
+        event(log, "signing_off", logging.WARNING, text=SIGNING_OFF_TEXT)
+        self.links.statustext(SEV_WARNING, "rtd: " + SIGNING_OFF_TEXT)
 
     # ---- loops --------------------------------------------------------------------------------------
     def iteration_guard(self, fn, *a):
@@ -184,10 +203,10 @@ class Daemon:
                 if rem <= 0:
                     break
                 if wait_readable(self.links.all, rem):
-                    self.iteration_guard(self.service_links, False)
+                    self.iteration_guard(self.service_links, False, sched.deadline)
             if self.stopping:
                 break
-            self.iteration_guard(self.service_links, False)
+            # no read after the deadline: the tick takes the latest odometry read before it
             self.iteration_guard(self.tick_wall, sched.deadline)
             self.iteration_guard(self.periodic)
             sched.advance(clock())
@@ -210,22 +229,29 @@ class Daemon:
             self.iteration_guard(self.periodic)
 
     # ---- input --------------------------------------------------------------------------------------
-    def service_links(self, tick_on_odometry: bool):
-        """Read every link once: ODOMETRY of the vehicle link to `on_odometry`, COMMAND_LONG to `on_command`."""
+    def service_links(self, tick_on_odometry: bool, deadline: float | None = None):
+        """Read every link once, in a bounded batch (`READ_MAX`, `READ_BUDGET_S`, and never past `deadline`:
+        a link whose turn comes after the deadline is not read): ODOMETRY of the vehicle link to
+        `on_odometry`, COMMAND_LONG to `on_command`."""
         vlink = self.links.vehicle
         for lk in self.links:
-            msgs = lk.read()
-            if not msgs:
+            budget = READ_BUDGET_S.get(lk.name, 0.002)
+            if deadline is not None:
+                budget = min(budget, deadline - self.clock())
+                if budget <= 0:
+                    return
+            pairs = lk.read_peers(READ_MAX.get(lk.name, 32), budget)
+            if not pairs:
                 continue
             rx = self.clock()
             backlog = lk is vlink and self.odom.read_backlog(
-                rx, sum(1 for m in msgs if m.get_msgId() == M.MAVLINK_MSG_ID_ODOMETRY))
-            for m in msgs:
+                rx, sum(1 for _, m in pairs if m.get_msgId() == M.MAVLINK_MSG_ID_ODOMETRY))
+            for peer, m in pairs:
                 mid = m.get_msgId()
                 if mid == M.MAVLINK_MSG_ID_ODOMETRY and lk is vlink:
                     self.on_odometry(m, rx, backlog, tick_on_odometry)
                 elif mid == M.MAVLINK_MSG_ID_COMMAND_LONG:
-                    self.on_command(lk, m)
+                    self.on_command(lk, m, peer)
 
     def on_odometry(self, m, rx: float, backlog: bool = False, tick: bool = False) -> tuple[bool, bool]:
         """One ODOMETRY of the vehicle link; with `tick` (lockstep) an accepted or insane one runs a tick.
@@ -240,12 +266,21 @@ class Daemon:
             self._tick(self.safety_now, None, m.time_usec)
         return accepted, insane
 
-    def on_command(self, lk, m):
-        r = self.commands.handle(m, self.safety_now, lk.name)
+    def on_command(self, lk, m, peer=None):
+        """A COMMAND_LONG from `peer` on `lk`: handled if addressed to rtd; the ACK goes to the sender only.
+        With signing, the stream timestamps are saved first: a restart cannot accept a replay of it."""
+        if not self.commands.addressed_to_us(m):
+            self.commands.handle(m, self.safety_now, lk.name, peer)      # counts the ignored command
+            return
+        if lk.signing is not None:
+            self.links.save_signing(force=True)
+        r = self.commands.handle(m, self.safety_now, lk.name, peer)
         if r is None:
             return
         self._emit(r.events)
-        lk.send(r.ack)
+        lk.send_to(peer, r.ack)
+        if r.request is not None:
+            self.feed.send_one(lk, peer, r.request, self.clock())
 
     def tick_wall(self, deadline: float):
         """The wall-clock tick at `deadline` (latest accepted odometry)."""
@@ -379,6 +414,7 @@ class Daemon:
              "ticks": st.ticks, "law_ticks": st.law_ticks, "watchdog_ticks": st.watchdog_ticks}
         c.update(od.counters())
         c.update(self.links.counters())
+        c["commands"] = self.commands.counters()
         c.update({
             "overruns": self.sched.overruns if self.sched else 0,
             "skipped": self.sched.skipped if self.sched else 0,

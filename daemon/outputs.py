@@ -158,6 +158,18 @@ class CanOutput:
     def status_rx(self) -> int:
         return int(getattr(self.dev, "status_rx", 0))
 
+    @property
+    def junk_rx(self) -> int:
+        """Received CAN frames/lines that were no valid DroneCAN (garbage, broken transfers)."""
+        extra = getattr(self.dev, "counters", None)
+        if not callable(extra):
+            return 0
+        try:
+            c = extra()
+        except Exception:
+            return 0
+        return int(c.get("garbage_rx", 0)) + int(c.get("transfer_errors", 0))
+
     def close(self) -> None:
         try:
             self.dev.close()

@@ -1,12 +1,16 @@
 """rtd's telemetry and HEARTBEAT (wall time): values of `wire.telemetry.FIELDS` from the loop's parts.
 
 `service(now)` sends HEARTBEAT on every link at telemetry.heartbeat_hz and the telemetry messages
-(`wire.telemetry.build` + ESC status of CAN outputs) on the telemetry links at telemetry.rate_hz.
+(`wire.telemetry.build` + ESC status of CAN outputs): on the GCS link to each served client at the rates
+it set (`daemon.gcs.GcsStreams`, default telemetry.rate_hz; `send_to` that client only), on the vehicle
+link (when it is a telemetry link) at telemetry.rate_hz. Work per call is bounded by the GCS client table
+(links.max_gcs_clients) and the message set, whatever arrives on the links.
 """
 from __future__ import annotations
 
 import math
 
+from daemon.gcs import GcsStreams
 from daemon.link_set import LinkSet
 from daemon.odometry_input import OdometryInput
 from daemon.output_set import OutputSet
@@ -29,21 +33,54 @@ class TelemetryFeed:
         self.next_tel = t0
         self.next_hb = t0
         self._esc_counter = 0
+        self.streams = GcsStreams(self.rate_hz)
+        self.next_gcs = t0
+        self.gcs_sends = 0
 
     def next_due(self) -> float:
-        return min(self.next_tel, self.next_hb)
+        return min(self.next_tel, self.next_hb, self.next_gcs)
 
     def service(self, now: float) -> None:
         if now >= self.next_hb:
             self.heartbeat()
             self.next_hb = max(self.next_hb + 1.0 / self.heartbeat_hz, now)
-        if now >= self.next_tel:
+        if now >= min(self.next_tel, self.next_gcs):
             self.send(now)
-            self.next_tel = max(self.next_tel + 1.0 / self.rate_hz, now)
 
     def heartbeat(self) -> None:
         sm = self.safety
         self.links.send_all(telemetry.heartbeat_for(int(sm.mode), sm.armed, sm.fault is not None))
+
+    def heartbeat_msg(self):
+        sm = self.safety
+        return telemetry.heartbeat_for(int(sm.mode), sm.armed, sm.fault is not None)
+
+    def serve_gcs(self, gcs, now: float) -> None:
+        """Each served GCS peer its due messages (one message set built for all of them)."""
+        peers = gcs.peers()
+        self.streams.forget_except(peers)
+        msgs = None
+        for peer in peers:
+            due = self.streams.due(peer, now)
+            if not due:
+                continue
+            if msgs is None:
+                msgs = self.messages(now)
+            for m in msgs:
+                if m.get_msgId() in due:
+                    gcs.send_to(peer, m)
+                    self.gcs_sends += 1
+        nd = self.streams.next_due()
+        self.next_gcs = nd if peers and nd < float("inf") else now + 1.0 / self.rate_hz
+
+    def send_one(self, link, peer, msg_id: int, now: float) -> None:
+        """MAV_CMD_REQUEST_MESSAGE: message `msg_id` now, to `peer` only."""
+        if msg_id == 0:
+            link.send_to(peer, self.heartbeat_msg())
+            return
+        for m in self.messages(now):
+            if m.get_msgId() == msg_id:
+                link.send_to(peer, m)
 
     def values(self, now: float) -> list:
         F = telemetry.INDEX
@@ -67,10 +104,12 @@ class TelemetryFeed:
             v[F["saturated"]], v[F["guard"]] = float(out.saturated), float(out.guard_active)
         v[F["mode"]] = int(sm.mode)
         v[F["armed"]] = float(sm.armed)
-        v[F["rate_hz"]] = st.rate.value
+        v[F["rate_hz"]] = st.command_rate(now)
         v[F["tick_us"]] = st.tick_us
         v[F["tick_us_max"]] = st.tick_us_max
         v[F["overruns"]] = self.sched.overruns if self.sched is not None else 0
+        v[F["skipped"]] = self.sched.skipped if self.sched is not None else 0
+        v[F["auth_rejected"]] = self.links.auth_rejected
         v[F["odom_age_s"]] = od.age(now)
         v[F["odom_rate_hz"]] = od.rate.value
         v[F["odom_rx"]] = od.rx
@@ -95,9 +134,11 @@ class TelemetryFeed:
                 shift += o.n
             v[F["esc_fault_mask"]] = mask
             v[F["esc_status_rx"]] = sum(o.status_rx for o in can)
+            v[F["can_junk"]] = sum(o.junk_rx for o in can)
         return v
 
-    def send(self, now: float) -> None:
+    def messages(self, now: float) -> list:
+        """The telemetry messages of this moment."""
         up = now - self.t0
         esc = []
         for o in self.outputs.can:          # ESC status first: it also updates the fault mask
@@ -107,4 +148,23 @@ class TelemetryFeed:
                                self.last_cmd, self.named_value_float)
         msgs.extend(esc)
         self.stats.tick_us_max = 0.0
-        self.links.send_telemetry(msgs)
+        return msgs
+
+    def _send_link(self, link, now: float) -> None:
+        if link.has_peer:
+            for m in self.messages(now):
+                link.send(m)
+
+    def send(self, now: float) -> None:
+        """The telemetry due at `now`: the vehicle link's (when it is a telemetry link) and each GCS peer's."""
+        if self.links.vehicle in self.links.telemetry_links:
+            if now >= self.next_tel:
+                self._send_link(self.links.vehicle, now)
+                self.next_tel = max(self.next_tel + 1.0 / self.rate_hz, now)
+        else:
+            self.next_tel = float("inf")
+        gcs = self.links.gcs
+        if gcs is not None and now >= self.next_gcs:
+            self.serve_gcs(gcs, now)
+        elif gcs is None:
+            self.next_gcs = float("inf")

@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import math
+from collections import deque
 
 import numpy as np
 
 from daemon.odometry_input import Ema
 
 HIST = 4096
+RATE_WINDOW_S = 1.0
 
 
 class TickStats:
@@ -25,6 +27,7 @@ class TickStats:
         self._hist = np.zeros(HIST)             # ring of recent tick durations (us)
         self._prev: float | None = None
         self._in_bounds = True
+        self._sent = deque()                    # send times of the commands of the last RATE_WINDOW_S
 
     def law_tick(self, out) -> None:
         """Bookkeeping of a tick whose (live) law output went out."""
@@ -45,6 +48,19 @@ class TickStats:
         if self._prev is not None and c0 > self._prev:
             self.rate.add(1.0 / (c0 - self._prev))
         self._prev = c0
+        sent = self._sent
+        sent.append(c1)
+        while sent[0] < c1 - RATE_WINDOW_S:
+            sent.popleft()
+
+    def command_rate(self, now: float) -> float:
+        """Commands actually sent per second over the last RATE_WINDOW_S (at `now`; 0 when none)."""
+        sent = self._sent
+        while sent and sent[0] < now - RATE_WINDOW_S:
+            sent.popleft()
+        if self._prev is None:
+            return math.nan
+        return len(sent) / RATE_WINDOW_S
 
     def percentiles(self) -> tuple[float, float]:
         h = self._hist[: min(self.ticks, HIST)]

@@ -56,10 +56,11 @@ FIELDS: tuple[Field, ...] = (
     Field("d2_p", "rad/s^2", "observer estimate d2_hat, p"),
     Field("d2_q", "rad/s^2", "observer estimate d2_hat, q"),
     Field("d2_r", "rad/s^2", "observer estimate d2_hat, r"),
-    Field("rate_hz", "Hz", "achieved control tick rate (EMA)", "rate_hz"),
+    Field("rate_hz", "Hz", "commands actually sent per second over the last 1 s window", "rate_hz"),
     Field("tick_us", "us", "duration of the last tick: checks + law + allocation, up to the send", "tick_us"),
     Field("tick_us_max", "us", "longest tick since the previous telemetry message"),
-    Field("overruns", "count", "wall clock: ticks that missed their deadline (and periods skipped)", "overruns"),
+    Field("overruns", "count", "wall clock: ticks that missed their deadline (see `skipped` for the periods lost)",
+          "overruns"),
     Field("odom_age_s", "s", "age of the last accepted ODOMETRY at the last tick", "odom_age"),
     Field("odom_rate_hz", "Hz", "rate of accepted ODOMETRY (EMA)", "odom_hz"),
     Field("odom_rx", "count", "ODOMETRY accepted"),
@@ -98,6 +99,11 @@ FIELDS: tuple[Field, ...] = (
     Field("esc_fault_mask", "bits", "bit i: thruster i's ESC status is missing, stale (> can.status_timeout_s) "
           "or its error count rose within can.error_hold_s (NaN: no CAN output)", "esc_fault"),
     Field("esc_status_rx", "count", "DroneCAN esc.Status messages received (NaN: no CAN output)"),
+    Field("skipped", "count", "wall clock: control periods skipped without a tick (late ticks' lost periods)",
+          "skipped"),
+    Field("can_junk", "count", "CAN: frames/lines that were no valid DroneCAN or slcan (NaN: no CAN output)"),
+    Field("auth_rejected", "count", "frames refused by MAVLink 2 signing (unsigned, wrong key, replayed) "
+          "and vehicle-link datagrams from a foreign peer", "auth_rej"),
 )
 
 # ---- fail-safe reason codes (`fault`) ------------------------------------------------------------------------
@@ -195,18 +201,44 @@ def decode_funnel(msg) -> dict | None:
     return {f.key: msg.data[i] for i, f in enumerate(FIELDS)}
 
 
+class RtdMode(IntEnum):
+    """rtd's state machine, sent as HEARTBEAT ``custom_mode`` (base_mode CUSTOM_MODE_ENABLED) and as the
+    telemetry field ``mode``; rtctl decodes both with this enum."""
+    DISARMED = 0             # output neutral, operator has not armed
+    ACTIVE = 1               # armed, the law runs, live commands
+    FAILSAFE = 2             # armed (or disarmed by the fail-safe), neutral until recovery
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+
+def decode_mode(custom_mode) -> RtdMode | None:
+    """HEARTBEAT custom_mode (or telemetry ``mode``) of rtd -> RtdMode; None for an unknown value."""
+    try:
+        return RtdMode(int(custom_mode))
+    except (ValueError, TypeError):
+        return None
+
+
+#: rtd's HEARTBEAT identity: a controller on the companion computer, not the vehicle and not an autopilot
+MAV_TYPE = M.MAV_TYPE_ONBOARD_CONTROLLER           # 18
+MAV_AUTOPILOT = M.MAV_AUTOPILOT_INVALID            # 8: "not a flight controller"
+
+
 def heartbeat_for(mode: int, armed: bool, faulted: bool):
-    """HEARTBEAT of rtd: MAV_TYPE_SUBMARINE, base_mode SAFETY_ARMED when armed (+ CUSTOM_MODE_ENABLED),
-    custom_mode = mode (0 disarmed, 1 active, 2 fail-safe), system_status ACTIVE when the law runs,
-    CRITICAL in fail-safe, STANDBY when disarmed."""
+    """HEARTBEAT of rtd: type ONBOARD_CONTROLLER, autopilot INVALID (so a ground station neither takes it
+    for the vehicle nor shows an autopilot's mode names), base_mode CUSTOM_MODE_ENABLED | SAFETY_ARMED when
+    armed, custom_mode = `RtdMode`, system_status STANDBY disarmed, ACTIVE when the law runs, CRITICAL in
+    fail-safe (or armed with a fault)."""
     base = M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (M.MAV_MODE_FLAG_SAFETY_ARMED if armed else 0)
-    if mode == 1:
+    if mode == RtdMode.ACTIVE:
         status = M.MAV_STATE_ACTIVE
-    elif mode == 2 or (armed and faulted):
+    elif mode == RtdMode.FAILSAFE or (armed and faulted):
         status = M.MAV_STATE_CRITICAL
     else:
         status = M.MAV_STATE_STANDBY
-    return M.MAVLink_heartbeat_message(M.MAV_TYPE_SUBMARINE, M.MAV_AUTOPILOT_GENERIC, base, int(mode), status, 3)
+    return M.MAVLink_heartbeat_message(MAV_TYPE, MAV_AUTOPILOT, base, int(mode), status, 3)
 
 
 def markdown_table() -> str:

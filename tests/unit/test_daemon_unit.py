@@ -620,8 +620,12 @@ def test_command_handler_results_and_addressing():
     r = h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0), 0.0, "gcs")        # odometry not healthy
     assert r.ack.result == M.MAV_RESULT_TEMPORARILY_REJECTED and kinds(r.events) == ["arm_rejected"]
     assert r.ack.command == M.MAV_CMD_COMPONENT_ARM_DISARM and r.ack.target_system == 1
-    assert h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 0.5, ts=0, tc=0), 0.0, "gcs").ack.result == \
-        M.MAV_RESULT_DENIED
+    assert h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 0.5), 0.0, "gcs").ack.result == M.MAV_RESULT_DENIED
+    # broadcasts are the autopilot's: ignored silently (no ACK), counted apart from other targets
+    for ts, tc in ((0, 0), (1, 0), (0, 191)):
+        assert h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 21196.0, ts=ts, tc=tc), 0.0, "gcs") is None
+        assert h.handle(cmd(M.MAV_CMD_DO_SET_MODE, 1.0, ts=ts, tc=tc), 0.0, "gcs") is None
+    assert not sm.armed and h.ignored == {"broadcast": 6, "other_target": 2}
     r = h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 1.0, 21196.0), 0.0, "gcs")   # forced
     assert r.ack.result == M.MAV_RESULT_ACCEPTED and sm.armed and kinds(r.events) == ["armed"]
     r = h.handle(cmd(M.MAV_CMD_COMPONENT_ARM_DISARM, 0.0), 0.0, "gcs")
