@@ -10,6 +10,8 @@ feed asks `due(peer, now)` which messages to send it.
 """
 from __future__ import annotations
 
+import math
+
 from wire.mavlink import M
 
 MAX_RATE_HZ = 50.0
@@ -20,7 +22,11 @@ REQUESTABLE_IDS = STREAM_IDS + (M.MAVLINK_MSG_ID_HEARTBEAT,)
 
 
 class GcsStreams:
-    def __init__(self, default_rate_hz: float):
+    """Per-peer message intervals. Due times lie on one grid per interval (multiples of it since `t0`), so
+    peers at the same rate are served at the same instants, from one message set."""
+
+    def __init__(self, default_rate_hz: float, t0: float = 0.0):
+        self.t0 = float(t0)
         self.default_interval = 1.0 / float(default_rate_hz)
         self._interval: dict = {}          # peer -> {msg_id: interval_s (0: off)}
         self._next: dict = {}              # peer -> {msg_id: next due time}
@@ -58,7 +64,7 @@ class GcsStreams:
             t = nxt.get(mid)
             if t is None or now >= t:
                 out.add(mid)
-                nxt[mid] = now + iv if t is None or now - t > iv else t + iv
+                nxt[mid] = self.t0 + (math.floor((now - self.t0) / iv + 1e-9) + 1) * iv
         return out
 
     def next_due(self) -> float:

@@ -47,6 +47,18 @@ def write_stats(path: str | Path, stats: dict) -> None:
     os.replace(tmp, p)
 
 
+def check_warnings(cfg) -> list[str]:
+    """What `--check` warns about in a valid configuration (no signing key: anyone can command rtd)."""
+    out = []
+    if not cfg.signing.enabled:
+        where = f"links.gcs ({cfg.links.gcs})" if cfg.links.gcs else f"links.vehicle ({cfg.links.vehicle})"
+        out.append(f"no [signing] key_file: anyone who can reach {where} can arm and command rtd "
+                   f"(MAVLink 2 signing: docs/daemon.md, Security)")
+    elif cfg.signing.allow_unsigned:
+        out.append(f"signing.allow_unsigned accepts {', '.join(cfg.signing.allow_unsigned)} unsigned")
+    return out
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     from daemon.config import load_config
@@ -66,6 +78,8 @@ def main(argv=None) -> int:
 def _run(args, cfg) -> int:
     if args.check:
         sys.stderr.write(f"rtd: configuration ok: {args.config}\n")
+        for w in check_warnings(cfg):
+            sys.stderr.write(f"rtd: warning: {w}\n")
         return 0
     from daemon.loop import Daemon
     try:

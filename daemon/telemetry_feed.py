@@ -33,7 +33,7 @@ class TelemetryFeed:
         self.next_tel = t0
         self.next_hb = t0
         self._esc_counter = 0
-        self.streams = GcsStreams(self.rate_hz)
+        self.streams = GcsStreams(self.rate_hz, t0)
         self.next_gcs = t0
         self.gcs_sends = 0
 

@@ -8,6 +8,7 @@
 
 URL: --connect (alias --url), else --config RTD.toml (its [links] gcs), else $RTCTL_CONNECT, else
 udpout:127.0.0.1:14551 (rtd's documented GCS endpoint on the same machine).
+MAVLink 2 signing (rtd with [signing] key_file): --signing-key FILE, else $RTCTL_SIGNING_KEY (a file path).
 
 Exit status: status: 0 inside all boundaries under control (armed, law running, distance inside the shell,
 |yaw error| inside its funnel), 1 a boundary violated / fail-safe / disarmed / law not run yet, 2 rtd not
@@ -21,7 +22,8 @@ import json
 import sys
 from pathlib import Path
 
-from rtctl.client import DEFAULT_URL, ENV_URL, Unreachable, arm_disarm, default_url, fetch_snapshot, url_from_config
+from rtctl.client import (DEFAULT_URL, ENV_KEY, ENV_URL, Unreachable, arm_disarm, default_url, fetch_snapshot,
+                          signing_key, url_from_config)
 
 
 def _json_default(o):
@@ -35,6 +37,8 @@ def _add_link_args(p, timeout: float | None = 3.0):
                    help="take the URL from an rtd configuration's [links] gcs")
     p.add_argument("--system", type=int, default=1, help="rtd's MAVLink system id (links.source_system)")
     p.add_argument("--component", type=int, default=191, help="rtd's component id (links.source_component)")
+    p.add_argument("--signing-key", metavar="FILE", default=None,
+                   help=f"MAVLink 2 signing key file (64 hex characters or a passphrase; default ${ENV_KEY})")
     if timeout is not None:
         p.add_argument("--timeout", type=float, default=timeout, metavar="S",
                        help=f"seconds to wait for rtd (default {timeout:g})")
@@ -82,7 +86,8 @@ def _url(args) -> str:
 
 
 def _target(args) -> dict:
-    return {"target_system": args.system, "target_component": args.component}
+    return {"target_system": args.system, "target_component": args.component,
+            "signing_key": signing_key(args.signing_key)}
 
 
 def cmd_status(args) -> int:
@@ -115,8 +120,7 @@ def cmd_arm(args) -> int:
     url = _url(args)
     what = "arm" if args.arm else "disarm"
     try:
-        o = arm_disarm(url, args.arm, args.force, args.timeout, target_system=args.system,
-                       target_component=args.component)
+        o = arm_disarm(url, args.arm, args.force, args.timeout, **_target(args))
     except Unreachable as e:
         _err(f"{what}: {e}")
         return 2
@@ -129,8 +133,8 @@ def cmd_arm(args) -> int:
     if o.heartbeat is not None:
         hb = o.heartbeat
         armed = bool(hb.base_mode & 128)
-        from rtctl.status import MAV_STATES, MODES
-        print(f"  now: {'armed' if armed else 'disarmed'}, mode {MODES.get(hb.custom_mode, hb.custom_mode)}, "
+        from rtctl.status import MAV_STATES, mode_name
+        print(f"  now: {'armed' if armed else 'disarmed'}, mode {mode_name(hb.custom_mode)}, "
               f"system_status {MAV_STATES.get(hb.system_status, hb.system_status)}")
     if not ok:
         hint = " (odometry not healthy yet? see the text above; --force arms with neutral until it is)" \

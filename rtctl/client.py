@@ -12,6 +12,12 @@ is open, and collects what rtd sends:
   ``esc.Status`` of each ESC; decoded through `wire.mavlink_esc`, pymavlink's common dialect lacks them).
 
 Links, URL parsing and framing are `wire.mavlink.Link` (pymavlink underneath): one implementation.
+
+MAVLink 2 signing: with a key (``--signing-key FILE`` or ``$RTCTL_SIGNING_KEY``, a file of 64 hex
+characters or a passphrase, `wire.signing.load_key`) every frame rtctl sends is signed and only frames
+signed with that key are taken. rtd with signing serves no client without the key, so a wrong key looks
+like silence; the `Unreachable` message says so. rtd without signing answers unsigned: counted, and
+reported as "rtd does not sign".
 """
 from __future__ import annotations
 
@@ -23,6 +29,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from wire.mavlink import M, MAV_COMP_ID_ONBOARD_COMPUTER, Link, LinkError, heartbeat, parse_url, wait_readable
+from wire.signing import SigningKeyError, SigningState, load_key
 from wire.telemetry import decode_funnel
 
 DEFAULT_PORT = 14551
@@ -30,6 +37,8 @@ DEFAULT_PORT = 14551
 # binds udpin:0.0.0.0:14551 on the vehicle). A ground station on the same machine connects like this:
 DEFAULT_URL = f"udpout:127.0.0.1:{DEFAULT_PORT}"
 ENV_URL = "RTCTL_CONNECT"
+ENV_KEY = "RTCTL_SIGNING_KEY"               # path of a signing key file, for every rtctl command
+SIGNING_LINK_ID = 0
 
 GCS_SYSTEM = 255                           # conventional ground-station system id
 GCS_COMPONENT = M.MAV_COMP_ID_MISSIONPLANNER   # 190
@@ -76,6 +85,17 @@ def default_url() -> str:
     return os.environ.get(ENV_URL) or DEFAULT_URL
 
 
+def signing_key(path: str | None) -> bytes | None:
+    """The key of `path`, else of $RTCTL_SIGNING_KEY, else None (unsigned). ValueError if unreadable."""
+    p = path or os.environ.get(ENV_KEY) or None
+    if not p:
+        return None
+    try:
+        return load_key(p)
+    except SigningKeyError as e:
+        raise ValueError(f"signing key: {e}") from None
+
+
 def _text(v) -> str:
     if isinstance(v, (bytes, bytearray)):
         v = v.decode("ascii", "replace")
@@ -120,12 +140,14 @@ class Snapshot:
 class DaemonClient:
     """A GCS client session on rtd's GCS link. Non-blocking; `pump(timeout)` waits at most `timeout`."""
 
-    def __init__(self, url: str, target_system: int = 1, target_component: int = MAV_COMP_ID_ONBOARD_COMPUTER):
+    def __init__(self, url: str, target_system: int = 1, target_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
+                 signing_key: bytes | None = None):
         self.url = url
         self.target_system = int(target_system)
         self.target_component = int(target_component)
+        self.signing = SigningState(signing_key, SIGNING_LINK_ID) if signing_key is not None else None
         try:
-            self.link = Link(url, "rtctl", GCS_SYSTEM, GCS_COMPONENT)
+            self.link = Link(url, "rtctl", GCS_SYSTEM, GCS_COMPONENT, signing=self.signing)
         except ValueError as e:
             raise Unreachable(f"bad connection URL {url!r}: {e}") from None
         except LinkError as e:
@@ -153,6 +175,20 @@ class DaemonClient:
 
     def send(self, msg) -> bool:
         return self.link.send(msg)
+
+    def silence_hint(self) -> str:
+        """Why nothing usable arrived, as far as this side can tell (signing)."""
+        if self.signing is not None:
+            rej = self.signing.rejected
+            if rej["unsigned"]:
+                return (f" (rtd answered {rej['unsigned']} unsigned frames: it does not sign; run rtctl without "
+                        f"--signing-key / ${ENV_KEY})")
+            if rej["bad_signature"]:
+                return (f" ({rej['bad_signature']} frames signed with another key: wrong --signing-key / "
+                        f"${ENV_KEY}?)")
+            return (" (with a signing key: rtd ignores clients whose frames are not signed with its own key; "
+                    "check --signing-key)")
+        return f" (if rtd uses MAVLink signing, give its key: --signing-key FILE or ${ENV_KEY})"
 
     # ---- receive ------------------------------------------------------------------------------------
     def _from_target(self, m) -> bool:
@@ -264,7 +300,7 @@ def fetch_snapshot(url: str, timeout: float = 3.0, heartbeat_wait: float = 1.2, 
                 raise Unreachable(f"rtd at {url} answered ({s.rx_msgs} messages) but sent no RT_FUNNEL telemetry "
                                   f"within {timeout:g} s")
             raise Unreachable(f"no answer from rtd at {url} within {timeout:g} s (is rtd running? is this its "
-                              f"[links] gcs endpoint?)")
+                              f"[links] gcs endpoint?){c.silence_hint()}")
         return s
 
 
@@ -284,11 +320,11 @@ class CommandOutcome:
 
 def arm_disarm(url: str, arm: bool, force: bool = False, timeout: float = 3.0, retry_s: float = 0.5,
                confirm_wait: float = 1.5, target_system: int = 1,
-               target_component: int = MAV_COMP_ID_ONBOARD_COMPUTER) -> CommandOutcome:
+               target_component: int = MAV_COMP_ID_ONBOARD_COMPUTER, signing_key: bytes | None = None) -> CommandOutcome:
     """COMMAND_LONG MAV_CMD_COMPONENT_ARM_DISARM (param1 1/0, param2 21196 = force), resent every `retry_s`
     with confirmation + 1 until a COMMAND_ACK for it arrives or `timeout`. After an ACK, waits up to
     `confirm_wait` for the next HEARTBEAT (the state the daemon is in now). Raises Unreachable on no ACK."""
-    with DaemonClient(url, target_system, target_component) as c:
+    with DaemonClient(url, target_system, target_component, signing_key) as c:
         t0 = time.monotonic()
         end = t0 + timeout
         attempts = 0
@@ -317,7 +353,7 @@ def arm_disarm(url: str, arm: bool, force: bool = False, timeout: float = 3.0, r
         texts = [t.text for t in s.statustexts]
         if ack is None:
             raise Unreachable(f"no COMMAND_ACK from rtd at {url} within {timeout:g} s ({attempts} attempts; "
-                              f"is rtd running? is this its [links] gcs endpoint?)")
+                              f"is rtd running? is this its [links] gcs endpoint?){c.silence_hint()}")
         hb = None
         t_ack = time.monotonic()
         s.heartbeat = None

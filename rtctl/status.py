@@ -15,12 +15,18 @@ from __future__ import annotations
 import math
 import time
 
-from wire.telemetry import FIELDS, Fault
+from wire.telemetry import FIELDS, Fault, RtdMode, decode_mode
 
 from rtctl.client import Snapshot
 
 SCHEMA = "rtctl.status/1"
-MODES = {0: "disarmed", 1: "active", 2: "failsafe"}
+MODES = {m.value: m.label for m in RtdMode}       # rtd's HEARTBEAT custom_mode / telemetry `mode`
+
+
+def mode_name(code) -> str:
+    m = decode_mode(code)
+    return m.label if m is not None else f"unknown({code})"
+
 MAV_STATES = {0: "UNINIT", 1: "BOOT", 2: "CALIBRATING", 3: "STANDBY", 4: "ACTIVE", 5: "CRITICAL",
               6: "EMERGENCY", 7: "POWEROFF", 8: "FLIGHT_TERMINATION"}
 SEVERITIES = {0: "EMERGENCY", 1: "ALERT", 2: "CRITICAL", 3: "ERROR", 4: "WARNING", 5: "NOTICE", 6: "INFO",
@@ -104,12 +110,12 @@ def build_status(snap: Snapshot, now: float | None = None) -> dict:
     yaw_inside = None if yaw_m is None else yaw_m > 0
 
     problems = []
-    if mode == 2:
+    if mode == RtdMode.FAILSAFE:
         reason, reason_src = failsafe_reason(snap, f)
         problems.append(f"fail-safe active: {reason}")
     else:
         reason, reason_src = None, None
-    if mode == 0:
+    if mode == RtdMode.DISARMED:
         problems.append("disarmed: neutral thrust, not under control")
     if dist is None:
         problems.append("no funnel values: the law has not run since rtd started")
@@ -128,7 +134,7 @@ def build_status(snap: Snapshot, now: float | None = None) -> dict:
     if esc_mask:
         bad = [i + 1 for i in range(esc_mask.bit_length()) if esc_mask >> i & 1]
         problems.append("ESC status missing, stale or reporting errors: " + ", ".join(f"T{i}" for i in bad))
-    if mode == 2:
+    if mode == RtdMode.FAILSAFE:
         verdict = "failsafe"
     elif mode != 1:
         verdict = "disarmed"
@@ -154,14 +160,14 @@ def build_status(snap: Snapshot, now: float | None = None) -> dict:
         "exit_code": VERDICT_CODE[verdict],
         "problems": problems,
         "state": {
-            "mode": MODES.get(mode, f"unknown({mode})"),
+            "mode": mode_name(mode),
             "mode_code": mode,
             "armed": armed,
             "heartbeat_armed": armed_hb if hb is not None else None,
             "system_status": MAV_STATES.get(int(hb.system_status), str(hb.system_status)) if hb is not None
             else None,
             "heartbeat_age_s": (now - snap.heartbeat_rx) if hb is not None else None,
-            "failsafe": mode == 2,
+            "failsafe": mode == RtdMode.FAILSAFE,
             "failsafe_reason": reason,
             "failsafe_reason_source": reason_src,
             "fault_code": _int(f.get("fault")),

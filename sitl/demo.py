@@ -265,7 +265,7 @@ def _num(s, default=math.nan):
 
 def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, duration: float | None = None,
              controller: str = "blf", realtime: bool = False, gcs_port: int = 0, plot: bool = True,
-             sensor_errors: bool = True, on_ready=None, output: str = "mavlink") -> dict:
+             sensor_errors: bool = True, on_ready=None, output: str = "mavlink", signing_key: str = "") -> dict:
     """Run the two-process demo; returns the summary dict (also written to out/summary.json)."""
     sc = load_scenario(scenario).with_overrides(seed=seed, duration_s=duration)
     out = Path(out)
@@ -297,15 +297,25 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             raise RuntimeError(f"rt-sitl serve did not start (see {out / 'sitl.log'})")
         ready_info = json.loads(ready)
         port = int(ready_info["local"].rsplit(":", 1)[1])
-        gport = gcs_port or _free_udp_port()
+        gport, port_note = choose_gcs_port(gcs_port)
         cfg = daemon_config_for(sc, scenario, controller, port, gport, dlog_path, realtime, output,
                                 ready_info.get("can_url", ""))
-        (out / "rtd.toml").write_text("# written by rt-sitl demo\n" + toml_dumps(cfg))
-        rtd = _Proc([py, "-m", "daemon.main", "--config", str(out / "rtd.toml"), "--stats", str(stats_path)],
-                    out / "rtd.log", env)
+        if signing_key:
+            cfg["signing"] = {"key_file": str(Path(signing_key).resolve()),
+                              "state_file": str((out / "signing-state.json").resolve())}
+        for attempt in range(2):
+            (out / "rtd.toml").write_text("# written by rt-sitl demo\n" + toml_dumps(cfg))
+            rtd = _Proc([py, "-m", "daemon.main", "--config", str(out / "rtd.toml"), "--stats", str(stats_path)],
+                        out / "rtd.log", env)
+            if gcs_port or attempt or _gcs_opened(rtd, out / "rtd.log", 20.0):
+                break
+            # the default port was taken between our check and rtd's bind (another demo): a free one
+            gport, port_note = _free_udp_port(), f"port {RTCTL_DEFAULT_GCS_PORT} was taken, a free one instead"
+            cfg["links"]["gcs"] = f"udpin:127.0.0.1:{gport}"
         if on_ready is not None:
             on_ready({"sitl_port": port, "gcs_url": f"udpout:127.0.0.1:{gport}", "rtd_pid": rtd.p.pid,
-                      "sitl_pid": sitl.p.pid, "can_url": ready_info.get("can_url")})
+                      "sitl_pid": sitl.p.pid, "can_url": ready_info.get("can_url"), "gcs_port": gport,
+                      "gcs_port_note": port_note, "signing_key": signing_key or ""})
         budget = 60.0 + (sc.duration_s * 1.5 if realtime else sc.duration_s)   # lockstep rtf >= 1 assumed
         end = sitl.wait_line("END ", budget)
         if end is None:
@@ -399,6 +409,47 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     return summary
 
 
+RTCTL_DEFAULT_GCS_PORT = 14551      # rtctl's default udpout:127.0.0.1:14551 (rtctl/client.py DEFAULT_PORT)
+
+
+def _udp_port_free(port: int) -> bool:
+    import socket
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        s.bind(("127.0.0.1", port))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def _gcs_opened(rtd: "_Proc", log: Path, timeout: float) -> bool:
+    """False when rtd exited because it could not open its GCS link; True once it has (or runs on)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            text = log.read_text(errors="replace")
+        except OSError:
+            text = ""
+        if "event=link_open name=gcs" in text:
+            return True
+        if rtd.p.poll() is not None:
+            return "links.gcs: cannot open" not in text
+        time.sleep(0.05)
+    return True
+
+
+def choose_gcs_port(requested: int = 0) -> tuple[int, str]:
+    """rtd's GCS port for a demo and why: `requested` if given, else rtctl's default 14551 when it is free
+    (so `rtctl status` needs no argument), else a free one."""
+    if requested:
+        return requested, "as requested (--gcs-port)"
+    if _udp_port_free(RTCTL_DEFAULT_GCS_PORT):
+        return RTCTL_DEFAULT_GCS_PORT, "rtctl's default port: `rtctl status` needs no --connect"
+    return _free_udp_port(), f"port {RTCTL_DEFAULT_GCS_PORT} is in use, a free one instead: give rtctl --connect"
+
+
 def _free_udp_port() -> int:
     import socket
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -418,7 +469,11 @@ def add_parser(sub):
     p.add_argument("--duration", type=float, default=None, help="seconds; overrides the scenario")
     p.add_argument("--controller", default="blf", choices=("blf", "a", "b"))
     p.add_argument("--realtime", action="store_true", help="wall-clock paced SITL and rtd on its wall clock")
-    p.add_argument("--gcs-port", type=int, default=0, help="rtd's GCS link port (default: a free one)")
+    p.add_argument("--gcs-port", type=int, default=0,
+                   help="rtd's GCS link port (default: 14551, rtctl's default, when free; else a free one)")
+    p.add_argument("--signing-key", metavar="FILE", default="",
+                   help="MAVLink 2 signing key file for rtd's GCS link (64 hex characters or a passphrase); "
+                        "rtctl then needs --signing-key FILE too")
     p.add_argument("--no-sensor-errors", action="store_true", help="ignore the scenario's [sensors] table")
     p.add_argument("--output", choices=("mavlink", "can", "both"), default="mavlink",
                    help="thruster commands: MAVLink (default), DroneCAN over an emulated slcan adapter, or both")
@@ -428,12 +483,16 @@ def add_parser(sub):
 
 def cmd_demo(args) -> int:
     def ready(info):
+        key = f" --signing-key {info['signing_key']}" if info.get("signing_key") else ""
+        default = info.get("gcs_port") == RTCTL_DEFAULT_GCS_PORT
+        how = f"rtctl status{key}" if default else f"rtctl status --url {info['gcs_url']}{key}"
         sys.stderr.write(f"rt-sitl demo: rtd pid {info['rtd_pid']}, SITL pid {info['sitl_pid']} on "
-                         f"127.0.0.1:{info['sitl_port']}; watch with: rtctl status --url {info['gcs_url']}\n")
+                         f"127.0.0.1:{info['sitl_port']}; GCS link 127.0.0.1:{info.get('gcs_port')} "
+                         f"({info.get('gcs_port_note', '')}); watch with: {how}\n")
     try:
         s = run_demo(args.out, args.scenario, args.seed, args.duration, args.controller, args.realtime,
                      args.gcs_port, not args.no_plot, not args.no_sensor_errors, on_ready=ready,
-                     output=args.output)
+                     output=args.output, signing_key=args.signing_key)
     except RuntimeError as e:
         sys.stderr.write(f"rt-sitl demo: {e}\n")
         return 1

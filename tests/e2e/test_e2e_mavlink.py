@@ -166,7 +166,8 @@ def test_kill_sitl_goes_neutral_within_one_tick(procs, tmp_path):
         hb = gcs.wait(lambda m: m.get_type() == "HEARTBEAT" and m.custom_mode == 1
                       and m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED, 15.0)
         assert hb is not None, "daemon never became active"
-        assert hb.type == M.MAV_TYPE_SUBMARINE and hb.system_status == M.MAV_STATE_ACTIVE
+        assert hb.type == M.MAV_TYPE_ONBOARD_CONTROLLER and hb.autopilot == M.MAV_AUTOPILOT_INVALID
+        assert hb.system_status == M.MAV_STATE_ACTIVE
         f = gcs.wait(lambda m: (funnel_of(m) or {}).get("law_ticks", 0) > 100, 10.0)
         assert f is not None
         live = gcs.wait(lambda m: m.get_type() == "ACTUATOR_OUTPUT_STATUS" and any(m.actuator[:8]), 5.0)
