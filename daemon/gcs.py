@@ -67,6 +67,9 @@ class GcsStreams:
                 nxt[mid] = self.t0 + (math.floor((now - self.t0) / iv + 1e-9) + 1) * iv
         return out
 
+    def known(self, peer) -> bool:
+        return peer in self._next
+
     def next_due(self) -> float:
         return min((t for d in self._next.values() for t in d.values()), default=float("inf"))
 

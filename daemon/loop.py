@@ -153,6 +153,7 @@ class Daemon:
             return
         event(log, "signing_off", logging.WARNING, text=SIGNING_OFF_TEXT)
         self.links.statustext(SEV_WARNING, "rtd: " + SIGNING_OFF_TEXT)
+        self.feed.greeting = (SEV_WARNING, "rtd: " + SIGNING_OFF_TEXT)     # and to every GCS peer that joins
 
     # ---- loops --------------------------------------------------------------------------------------
     def iteration_guard(self, fn, *a):

@@ -17,6 +17,7 @@ from daemon.output_set import OutputSet
 from daemon.safety import SafetyMachine
 from daemon.tick_stats import TickStats
 from wire import telemetry
+from wire.mavlink import statustexts
 from wire.odometry import REJECT_REASONS
 
 
@@ -36,6 +37,7 @@ class TelemetryFeed:
         self.streams = GcsStreams(self.rate_hz, t0)
         self.next_gcs = t0
         self.gcs_sends = 0
+        self.greeting: tuple[int, str] | None = None   # (severity, text) each new GCS peer gets once
 
     def next_due(self) -> float:
         return min(self.next_tel, self.next_hb, self.next_gcs)
@@ -61,6 +63,8 @@ class TelemetryFeed:
         self.streams.forget_except(peers)
         msgs = None
         for peer in peers:
+            if self.greeting is not None and not self.streams.known(peer):
+                self.greet(gcs, peer)
             due = self.streams.due(peer, now)
             if not due:
                 continue
@@ -72,6 +76,15 @@ class TelemetryFeed:
                     self.gcs_sends += 1
         nd = self.streams.next_due()
         self.next_gcs = nd if peers and nd < float("inf") else now + 1.0 / self.rate_hz
+
+    def greet(self, gcs, peer) -> None:
+        """The greeting STATUSTEXT to a new peer (within the STATUSTEXT token bucket)."""
+        if not self.links.bucket.take():
+            self.links.statustext_dropped += 1
+            return
+        sev, text = self.greeting
+        for m in statustexts(sev, text, 0xFFFF):
+            gcs.send_to(peer, m)
 
     def send_one(self, link, peer, msg_id: int, now: float) -> None:
         """MAV_CMD_REQUEST_MESSAGE: message `msg_id` now, to `peer` only."""
