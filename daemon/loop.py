@@ -43,8 +43,12 @@ SIGNING_OFF_TEXT = "no MAVLink signing key: anyone on the GCS link can arm and c
 # Input is read in bounded batches so that a flood on any link cannot delay a tick (issue 15 item 7):
 # each read stops after READ_MAX datagrams or its time budget, never past the tick's deadline, and no
 # link is read after the deadline. A batch costs at most READ_MAX * (parse + judge) ~ 1 ms.
+# The GCS link also has a quota per control period (GCS_PER_PERIOD datagrams): once spent, it is left out
+# of the wait until the next period, so a GCS flood costs rtd a bounded share of the CPU (the rest stays in
+# the kernel's buffer or is dropped there). The vehicle link has no quota: its newest odometry matters.
 READ_MAX = {"vehicle": 32, "gcs": 32}
 READ_BUDGET_S = {"vehicle": 0.005, "gcs": 0.002}
+GCS_PER_PERIOD = 64
 
 
 class Daemon:
@@ -88,6 +92,8 @@ class Daemon:
         self._tick_sent = False
         self._reset_pending = True
         self._mission_start: float | None = None
+        self._gcs_quota = GCS_PER_PERIOD
+        self._quota_reset = -float("inf")
 
     @classmethod
     def from_config(cls, cfg: DaemonConfig, clock=time.perf_counter) -> "Daemon":
@@ -203,7 +209,7 @@ class Daemon:
                 rem = sched.deadline - now
                 if rem <= 0:
                     break
-                if wait_readable(self.links.all, rem):
+                if wait_readable(self.readable_links(), rem):
                     self.iteration_guard(self.service_links, False, sched.deadline)
             if self.stopping:
                 break
@@ -218,7 +224,7 @@ class Daemon:
         while not self.stopping:
             now = clock()
             timeout = min(self.period, max(0.0, self.feed.next_due() - now))
-            if wait_readable(self.links.all, timeout):
+            if wait_readable(self.readable_links(), timeout):
                 self.iteration_guard(self.service_links, True)
             now = clock()
             if self.odom.stale(now):
@@ -230,6 +236,16 @@ class Daemon:
             self.iteration_guard(self.periodic)
 
     # ---- input --------------------------------------------------------------------------------------
+    def readable_links(self) -> list:
+        """The links to wait on: all, but the GCS link only while its quota of this period lasts."""
+        now = self.clock()
+        if now >= self._quota_reset:
+            self._gcs_quota = GCS_PER_PERIOD
+            self._quota_reset = now + self.period
+        if self._gcs_quota > 0 or self.links.gcs is None:
+            return self.links.all
+        return [self.links.vehicle]
+
     def service_links(self, tick_on_odometry: bool, deadline: float | None = None):
         """Read every link once, in a bounded batch (`READ_MAX`, `READ_BUDGET_S`, and never past `deadline`:
         a link whose turn comes after the deadline is not read): ODOMETRY of the vehicle link to
@@ -241,7 +257,16 @@ class Daemon:
                 budget = min(budget, deadline - self.clock())
                 if budget <= 0:
                     return
-            pairs = lk.read_peers(READ_MAX.get(lk.name, 32), budget)
+            n_max = READ_MAX.get(lk.name, 32)
+            gcs = lk is self.links.gcs
+            if gcs:
+                n_max = min(n_max, self._gcs_quota)
+                if n_max <= 0:
+                    continue
+                d0 = lk.rx_datagrams
+            pairs = lk.read_peers(n_max, budget)
+            if gcs:
+                self._gcs_quota -= lk.rx_datagrams - d0 + (lk.rx_datagrams == d0)
             if not pairs:
                 continue
             rx = self.clock()

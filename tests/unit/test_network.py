@@ -381,3 +381,25 @@ def test_daemon_with_key_refuses_unsigned_and_wrong_key_arms_with_the_key(tmp_pa
         dm.close()
         for s in (unsigned, wrong, good):
             s.close()
+
+
+def test_gcs_flood_costs_a_bounded_quota_per_control_period():
+    from daemon.loop import GCS_PER_PERIOD
+    dm, clock = gcs_daemon()
+    g = dm.links.gcs
+    s = Sender(port_of(g))
+    try:
+        for _ in range(3 * GCS_PER_PERIOD):
+            s.send(hb())
+        time.sleep(0.1)
+        for _ in range(10):                                   # many wake-ups within one period
+            if g in dm.readable_links():
+                dm.service_links(False)
+        assert g.rx_datagrams == GCS_PER_PERIOD and dm.readable_links() == [dm.links.vehicle]
+        clock.t += dm.period                                  # next period: the quota is back
+        assert g in dm.readable_links()
+        dm.service_links(False)
+        assert g.rx_datagrams == GCS_PER_PERIOD + 32          # one batch (READ_MAX) per call
+    finally:
+        dm.close()
+        s.close()
