@@ -46,9 +46,15 @@ SIGNING_OFF_TEXT = "no MAVLink signing key: anyone on the GCS link can arm and c
 # The GCS link also has a quota per control period (GCS_PER_PERIOD datagrams): once spent, it is left out
 # of the wait until the next period, so a GCS flood costs rtd a bounded share of the CPU (the rest stays in
 # the kernel's buffer or is dropped there). The vehicle link has no quota: its newest odometry matters.
+# On the wall clock the vehicle link sheds a backlog: of one read (up to VEHICLE_RAW_MAX datagrams, a
+# receive call each) only the newest VEHICLE_KEEP are parsed and judged, the older ones are counted
+# (`rx_shed`): the tick wants the newest odometry, and a flood costs receive calls, not parses. In
+# lockstep every ODOMETRY is a tick and is answered: nothing is shed.
 READ_MAX = {"vehicle": 32, "gcs": 32}
 READ_BUDGET_S = {"vehicle": 0.005, "gcs": 0.002}
 GCS_PER_PERIOD = 64
+VEHICLE_RAW_MAX = 1024
+VEHICLE_KEEP = 8
 
 
 class Daemon:
@@ -264,7 +270,10 @@ class Daemon:
                 if n_max <= 0:
                     continue
                 d0 = lk.rx_datagrams
-            pairs = lk.read_peers(n_max, budget)
+            if lk is vlink and not tick_on_odometry:
+                pairs = lk.read_peers(VEHICLE_RAW_MAX, budget, keep_last=VEHICLE_KEEP)
+            else:
+                pairs = lk.read_peers(n_max, budget)
             if gcs:
                 self._gcs_quota -= lk.rx_datagrams - d0 + (lk.rx_datagrams == d0)
             if not pairs:

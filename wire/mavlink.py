@@ -165,6 +165,7 @@ class Link:
         self.clients: dict[tuple, float] = {}      # udpin peers -> last valid rx (monotonic)
         self.rx_msgs = 0
         self.rx_datagrams = 0
+        self.rx_shed = 0                            # datagrams shed unparsed (read_peers keep_last)
         self.rx_errors: dict[str, int] = {}
         self.tx_msgs = 0
         self.tx_errors = 0
@@ -280,8 +281,9 @@ class Link:
         nothing); what is left waits for the next call."""
         return [m for _, m in self.read_peers(max_datagrams, budget_s)]
 
-    def read_peers(self, max_datagrams: int = 4096, budget_s: float = 0.005) -> list:
-        """Like `read`, as (peer, message) pairs; peer is the sender's address on ``udpin``, else None."""
+    def read_peers(self, max_datagrams: int = 4096, budget_s: float = 0.005, keep_last: int = 0) -> list:
+        """Like `read`, as (peer, message) pairs; peer is the sender's address on ``udpin``, else None.
+        `keep_last` (datagram links): parse only the newest that many of the batch (see `_UdpLink`)."""
         raise NotImplementedError
 
     # ---- send ---------------------------------------------------------------------------------------
@@ -316,6 +318,7 @@ class Link:
 
     def counters(self) -> dict:
         c = {"up": self.up, "losses": self.losses, "reopens": self.reopens, "rx_msgs": self.rx_msgs,
+             "rx_datagrams": self.rx_datagrams, "rx_shed": self.rx_shed,
              "tx_msgs": self.tx_msgs, "tx_errors": self.tx_errors}
         if self.signing is not None:
             c["signing"] = self.signing.counters()
@@ -340,13 +343,17 @@ class _UdpLink(Link):
     def _seen(self, addr, msgs) -> None:
         """A datagram from `addr` gave valid `msgs`."""
 
-    def read_peers(self, max_datagrams: int = 4096, budget_s: float = 0.005) -> list:
+    def read_peers(self, max_datagrams: int = 4096, budget_s: float = 0.005, keep_last: int = 0) -> list:
+        """(peer, message) pairs of the pending datagrams. `keep_last` > 0: of a batch, only the newest
+        `keep_last` datagrams are parsed; older ones are shed unparsed and counted (`rx_shed`), so a flood
+        costs a receive call per datagram, not a parse."""
         out: list = []
         if budget_s <= 0 or self._sock is None:
             return out
         clock = time.perf_counter
         t_end = clock() + budget_s
         sock = self._sock
+        batch: list = []
         for _ in range(max_datagrams):
             if clock() >= t_end:
                 break
@@ -362,12 +369,24 @@ class _UdpLink(Link):
             if not self._accept(addr, time.monotonic):
                 self._count("foreign_peer")
                 continue
-            msgs = self._parse(data, per_datagram=True)
-            if msgs:
-                self._seen(addr, msgs)
-            peer = addr if self.kind == "udpin" else None
-            out.extend((peer, m) for m in msgs)
+            if keep_last > 0:
+                batch.append((data, addr))
+                continue
+            self._take(data, addr, out)
+        if batch:
+            if len(batch) > keep_last:
+                self.rx_shed += len(batch) - keep_last
+                del batch[:-keep_last]
+            for data, addr in batch:
+                self._take(data, addr, out)
         return out
+
+    def _take(self, data: bytes, addr, out: list) -> None:
+        msgs = self._parse(data, per_datagram=True)
+        if msgs:
+            self._seen(addr, msgs)
+        peer = addr if self.kind == "udpin" else None
+        out.extend((peer, m) for m in msgs)
 
 
 class UdpInLink(_UdpLink):
@@ -562,7 +581,7 @@ class _StreamLink(Link):
     def _recv(self) -> bytes:
         raise NotImplementedError
 
-    def read_peers(self, max_datagrams: int = 4096, budget_s: float = 0.005) -> list:
+    def read_peers(self, max_datagrams: int = 4096, budget_s: float = 0.005, keep_last: int = 0) -> list:
         out: list = []
         if budget_s <= 0 or not self.up or self._connecting or not self.is_open:
             return out

@@ -95,6 +95,13 @@ class Vehicle:
     def usec(self) -> int:
         return int((time.perf_counter() - self.t0) * 1e6)
 
+    def drain(self) -> None:
+        while True:
+            try:
+                self.sock.recvfrom(65535)
+            except BlockingIOError:
+                return
+
     def run(self, dur: float, odom_hz: float | None) -> list[float]:
         """Receive commands for `dur` s (their arrival times), sending ODOMETRY at `odom_hz` if given."""
         arrivals = []
@@ -177,6 +184,7 @@ def test_bench_floods_do_not_delay_the_tick(procs, tmp_path):
                                          stdout=subprocess.PIPE, text=True, env=env(), pass_fds=(veh.sock.fileno(),))
                 # the child owns the odometry stream now; the parent only listens
             time.sleep(0.3 if child else 0.0)
+            veh.drain()                                       # commands queued meanwhile: not timed
             arr = veh.run(PHASE_S - 0.6 if child else PHASE_S, None if name == "vehicle_flood" else 100.0)
             sent = ""
             if child is not None:
@@ -187,7 +195,7 @@ def test_bench_floods_do_not_delay_the_tick(procs, tmp_path):
             row = figures(arr, PHASE_S - 0.6 if child else PHASE_S)
             if before and after:
                 row.update(overruns=int(after["overruns"] - before["overruns"]),
-                           skipped=int(after["skipped"] - before["skipped"]) if "skipped" in after else None,
+                           skipped=None if math.isnan(after["skipped"]) else int(after["skipped"] - before["skipped"]),
                            reported_rate_hz=round(after["rate_hz"], 1), mode=int(after["mode"]),
                            bad_frames=int(after["bad_frames"]), gcs_clients=int(after["gcs_clients"]))
             row["flood"] = sent

@@ -403,3 +403,24 @@ def test_gcs_flood_costs_a_bounded_quota_per_control_period():
     finally:
         dm.close()
         s.close()
+
+
+def test_vehicle_backlog_is_shed_to_the_newest_on_the_wall_clock():
+    from daemon.loop import VEHICLE_KEEP
+    dm, clock = gcs_daemon()
+    v = dm.links.vehicle
+    s = Sender(port_of(v), sys_id=1)
+    try:
+        for k in range(100):
+            s.send(M.MAVLink_named_value_int_message(k, b"seq", k))
+        time.sleep(0.1)
+        got = v.read_peers(1024, 1.0, keep_last=VEHICLE_KEEP)
+        assert [m.value for _, m in got] == list(range(100 - VEHICLE_KEEP, 100)) and v.rx_shed == 100 - VEHICLE_KEEP
+        for k in range(20):
+            s.send(M.MAVLink_named_value_int_message(k, b"seq", k))
+        time.sleep(0.1)
+        dm.service_links(True)                                 # lockstep: every message is read and judged
+        assert v.rx_shed == 100 - VEHICLE_KEEP and v.rx_msgs == VEHICLE_KEEP + 20
+    finally:
+        dm.close()
+        s.close()
