@@ -293,3 +293,32 @@ def test_rtctl_status_without_arguments_during_a_realtime_demo(tmp_path):
         assert demo.p.returncode == 0, "\n".join(demo.err[-20:])
     finally:
         demo.kill()
+
+
+def test_signed_demo_rtctl_with_the_key_from_the_environment(tmp_path):
+    key = tmp_path / "demo.key"
+    key.write_text("demo passphrase\n")
+    out = tmp_path / "demo"
+    demo = Proc([PY, "-m", "sitl.cli", "demo", "--out", str(out), "--duration", "8", "--realtime", "--no-plot",
+                 "--signing-key", str(key)])
+    try:
+        line = demo.wait_err(r"watch with:", 60.0)
+        assert line and f"--signing-key {key}" in line, "\n".join(demo.err[-20:])
+        port = int(re.search(r"GCS link 127\.0\.0\.1:(\d+)", line).group(1))
+        url = () if port == 14551 else ("--connect", f"udpout:127.0.0.1:{port}")
+        r = rtctl("status", "--timeout", "1", *url)                          # no key: silence, a hint
+        assert r.returncode == 2 and "--signing-key" in r.stderr, r.stderr
+        rc = None
+        for _ in range(20):
+            r = rtctl("status", "--json", *url, extra_env={"RTCTL_SIGNING_KEY": str(key)})
+            rc = r.returncode
+            if rc == 0:
+                break
+            time.sleep(0.5)
+        assert rc == 0, r.stdout + r.stderr
+        demo.p.wait(90)
+        assert demo.p.returncode == 0, "\n".join(demo.err[-20:])
+        cfg = (out / "rtd.toml").read_text()
+        assert "[signing]" in cfg and (out / "signing-state.json").exists()
+    finally:
+        demo.kill()
