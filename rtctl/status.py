@@ -211,6 +211,8 @@ def build_status(snap: Snapshot, now: float | None = None) -> dict:
             "tick_us": _num(f.get("tick_us")),
             "tick_us_max": _num(f.get("tick_us_max")),
             "overruns": _int(f.get("overruns")),
+            "skipped": _int(f.get("skipped")),
+            "auth_rejected": _int(f.get("auth_rejected")),
             "ticks": _int(f.get("ticks")),
             "law_ticks": _int(f.get("law_ticks")),
             "saturated": bool(f.get("saturated")) if _num(f.get("saturated")) is not None else None,
@@ -317,7 +319,8 @@ def status_lines(st: dict) -> list[tuple[str, str]]:
     ob = st["observer"]
     out.append((f"observer   d1 {_vec(ob['d1_hat_m_s2'])} m/s^2  d2 {_vec(ob['d2_hat_rad_s2'])} rad/s^2", ""))
     out.append((f"loop       rate {_f(lp['rate_hz'], '.1f')} Hz  tick {_f(lp['tick_us'], '.0f')} us "
-                f"(max {_f(lp['tick_us_max'], '.0f')} us)  overruns {lp['overruns']}  ticks {lp['ticks']} "
+                f"(max {_f(lp['tick_us_max'], '.0f')} us)  overruns {lp['overruns']} (skipped {lp['skipped']})  "
+                f"ticks {lp['ticks']} "
                 f"(law {lp['law_ticks']})  saturated {'yes' if lp['saturated'] else 'no'}", ""))
     rej = ", ".join(f"{k} {n}" for k, n in od["rejected"].items() if n)
     ostyle = "" if (od["age_s"] is not None and od["age_s"] < 0.5) else "red"

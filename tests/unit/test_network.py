@@ -398,8 +398,10 @@ def test_gcs_flood_costs_a_bounded_quota_per_control_period():
         assert g.rx_datagrams == GCS_PER_PERIOD and dm.readable_links() == [dm.links.vehicle]
         clock.t += dm.period                                  # next period: the quota is back
         assert g in dm.readable_links()
-        dm.service_links(False)
-        assert g.rx_datagrams == GCS_PER_PERIOD + 32          # one batch (READ_MAX) per call
+        for _ in range(20):
+            if g in dm.readable_links():
+                dm.service_links(False)
+        assert g.rx_datagrams == 2 * GCS_PER_PERIOD and dm.readable_links() == [dm.links.vehicle]
     finally:
         dm.close()
         s.close()
