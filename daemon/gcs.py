@@ -15,6 +15,7 @@ import math
 from wire.mavlink import M
 
 MAX_RATE_HZ = 50.0
+EPS_S = 1e-6                      # a service call this close before a grid point is on it (float rounding)
 #: rtd's telemetry messages whose rate a client may set (HEARTBEAT goes at telemetry.heartbeat_hz to all)
 STREAM_IDS = (M.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY, M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT,
               M.MAVLINK_MSG_ID_ACTUATOR_OUTPUT_STATUS, 291, 290)     # 291 ESC_STATUS, 290 ESC_INFO
@@ -62,9 +63,9 @@ class GcsStreams:
             if iv <= 0:
                 continue
             t = nxt.get(mid)
-            if t is None or now >= t:
+            if t is None or now + EPS_S >= t:
                 out.add(mid)
-                nxt[mid] = self.t0 + (math.floor((now - self.t0) / iv + 1e-9) + 1) * iv
+                nxt[mid] = self.t0 + (math.floor((now + EPS_S - self.t0) / iv) + 1) * iv
         return out
 
     def known(self, peer) -> bool:

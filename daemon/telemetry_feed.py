@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 
-from daemon.gcs import GcsStreams
+from daemon.gcs import EPS_S, GcsStreams
 from daemon.link_set import LinkSet
 from daemon.odometry_input import OdometryInput
 from daemon.output_set import OutputSet
@@ -46,7 +46,7 @@ class TelemetryFeed:
         if now >= self.next_hb:
             self.heartbeat()
             self.next_hb = max(self.next_hb + 1.0 / self.heartbeat_hz, now)
-        if now >= min(self.next_tel, self.next_gcs):
+        if now + EPS_S >= min(self.next_tel, self.next_gcs):
             self.send(now)
 
     def heartbeat(self) -> None:
@@ -177,7 +177,7 @@ class TelemetryFeed:
         else:
             self.next_tel = float("inf")
         gcs = self.links.gcs
-        if gcs is not None and now >= self.next_gcs:
+        if gcs is not None and now + EPS_S >= self.next_gcs:
             self.serve_gcs(gcs, now)
         elif gcs is None:
             self.next_gcs = float("inf")

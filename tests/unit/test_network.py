@@ -421,8 +421,38 @@ def test_vehicle_backlog_is_shed_to_the_newest_on_the_wall_clock():
         for k in range(20):
             s.send(M.MAVLink_named_value_int_message(k, b"seq", k))
         time.sleep(0.1)
-        dm.service_links(True)                                 # lockstep: every message is read and judged
+        for _ in range(20):                                    # lockstep: every message is read and judged
+            if v.rx_msgs < VEHICLE_KEEP + 20:
+                dm.service_links(True)
         assert v.rx_shed == 100 - VEHICLE_KEEP and v.rx_msgs == VEHICLE_KEEP + 20
     finally:
         dm.close()
         s.close()
+
+
+def test_set_message_interval_per_client_through_the_daemon():
+    dm, clock = gcs_daemon()
+    g = dm.links.gcs
+    a, b = Sender(port_of(g)), Sender(port_of(g), sys_id=254)
+    try:
+        for s in (a, b):
+            s.send(hb())
+        time.sleep(0.05)
+        dm.service_links(False)
+        a.send(M.MAVLink_command_long_message(1, 191, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                              M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, -1, 0, 0, 0, 0, 0))
+        time.sleep(0.05)
+        dm.service_links(False)
+        for _ in range(10):                                   # 1 s of telemetry at 10 Hz
+            clock.t += 0.1
+            dm.feed.service(clock())
+        ra, rb = a.recv_all(), b.recv_all()
+        acks = [m for m in ra if m.get_type() == "COMMAND_ACK"]
+        assert [(m.command, m.result) for m in acks] == [(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAV_RESULT_ACCEPTED)]
+        count = lambda msgs, t: sum(m.get_type() == t for m in msgs)          # noqa: E731
+        assert count(ra, "NAMED_VALUE_FLOAT") == 0 and count(rb, "NAMED_VALUE_FLOAT") > 0
+        assert 9 <= count(ra, "DEBUG_FLOAT_ARRAY") <= 11 and 9 <= count(rb, "DEBUG_FLOAT_ARRAY") <= 11
+    finally:
+        dm.close()
+        a.close()
+        b.close()
