@@ -53,6 +53,22 @@ from wire.telemetry import BreachPolicy, Fault
 
 log = logging.getLogger("rtd")
 MAX_LOOP_ERRORS = 100            # consecutive internal errors of one part of the loop -> exit 1
+SIGNING_OFF_TEXT = "no MAVLink signing key: anyone on the GCS link can arm and command rtd"
+# Input is read in bounded batches so that a flood on any link cannot delay a tick (issue 15 item 7):
+# each read stops after READ_MAX datagrams or its time budget, never past the tick's deadline, and no
+# link is read after the deadline. A batch costs at most READ_MAX * (parse + judge) ~ 1 ms.
+# The GCS link also has a quota per control period (GCS_PER_PERIOD datagrams): once spent, it is left out
+# of the wait until the next period, so a GCS flood costs rtd a bounded share of the CPU (the rest stays in
+# the kernel's buffer or is dropped there). The vehicle link has no quota: its newest odometry matters.
+# On the wall clock the vehicle link sheds a backlog: of one read (up to VEHICLE_RAW_MAX datagrams, a
+# receive call each) only the newest VEHICLE_KEEP are parsed and judged, the older ones are counted
+# (`rx_shed`): the tick wants the newest odometry, and a flood costs receive calls, not parses. In
+# lockstep every ODOMETRY is a tick and is answered: nothing is shed.
+READ_MAX = {"vehicle": 32, "gcs": 32}
+READ_BUDGET_S = {"vehicle": 0.005, "gcs": 0.002}
+GCS_PER_PERIOD = 64
+VEHICLE_RAW_MAX = 1024
+VEHICLE_KEEP = 8
 
 
 class Daemon:
@@ -85,13 +101,13 @@ class Daemon:
         self.anchored = is_anchored(self.ctrl.reference)
         self._anchor_pending = self.anchored
         self.safety.arm_check = self.arm_check
-        self.commands = CommandHandler(self.safety, cfg.links.source_system, cfg.links.source_component)
         self.stats = TickStats(self.period)
         self.feed = TelemetryFeed(cfg.telemetry, clock(), self.safety, self.odom, self.stats, links, self.outputs)
+        self.commands = CommandHandler(self.safety, cfg.links.source_system, cfg.links.source_component,
+                                       self.feed.streams)
         self.feed.last_cmd = self.neutral
         self.feed.monitor, self.feed.breach_policy, self.feed.autopilot = self.monitor, self.breach_policy, \
             (self.autopilot if self.outputs.rc else None)
-        self.feed.companion = cfg.ardupilot
         self.mission = MissionManager(cfg.mission, self.ctrl, self.safety, self.odom, self.stats, links,
                                       cfg.links.source_system, cfg.links.source_component)
         self.ticklog = None
@@ -120,6 +136,8 @@ class Daemon:
         self._tick_sent = False
         self._reset_pending = True
         self._mission_start: float | None = None
+        self._gcs_quota = GCS_PER_PERIOD
+        self._quota_reset = -float("inf")
 
     @classmethod
     def from_config(cls, cfg: DaemonConfig, clock=time.perf_counter) -> "Daemon":
@@ -157,7 +175,9 @@ class Daemon:
         event(log, "started", clock=cfg.loop.clock, rate_hz=cfg.loop.rate_hz, controller=cfg.controller_type,
               output=cfg.output, vehicle=cfg.vehicle_file, config=cfg.source)
         for lk in self.links:
-            event(log, "link_open", name=lk.name, url=lk.url, local=lk.local_address)
+            event(log, "link_open", name=lk.name, url=lk.url, local=lk.local_address,
+                  signed=lk.signing is not None)
+        self.announce_signing()
         for o in self.outputs.can:
             st = getattr(o.dev, "settings", None)
             kw = dict(st.bus_kwargs) if st is not None else {}
@@ -180,6 +200,17 @@ class Daemon:
         finally:
             self._shutdown()
         return self.exit_code
+
+    def announce_signing(self) -> None:
+        """Without a signing key rtd says loudly, once at start, that anyone on the link can command it."""
+        if self.cfg.signing.enabled:
+            event(log, "signing_on", key_file=self.cfg.signing.key_file, state_file=self.cfg.signing.state_path,
+                  vehicle_link=self.cfg.signing.vehicle_link,
+                  allow_unsigned=",".join(self.cfg.signing.allow_unsigned) or "none")
+            return
+        event(log, "signing_off", logging.WARNING, text=SIGNING_OFF_TEXT)
+        self.links.statustext(SEV_WARNING, "rtd: " + SIGNING_OFF_TEXT)
+        self.feed.greeting = (SEV_WARNING, "rtd: " + SIGNING_OFF_TEXT)     # and to every GCS peer that joins
 
     # ---- loops --------------------------------------------------------------------------------------
     def iteration_guard(self, fn, *a):
@@ -229,11 +260,11 @@ class Daemon:
                 rem = sched.deadline - now
                 if rem <= 0:
                     break
-                if wait_readable(self.links.all, rem):
-                    self.iteration_guard(self.service_links, False)
+                if wait_readable(self.readable_links(), rem):
+                    self.iteration_guard(self.service_links, False, sched.deadline)
             if self.stopping:
                 break
-            self.iteration_guard(self.service_links, False)
+            # no read after the deadline: the tick takes the latest odometry read before it
             self.iteration_guard(self.tick_wall, sched.deadline)
             self.iteration_guard(self.periodic)
             sched.advance(clock())
@@ -244,7 +275,7 @@ class Daemon:
         while not self.stopping:
             now = clock()
             timeout = min(self.period, max(0.0, self.feed.next_due() - now))
-            if wait_readable(self.links.all, timeout):
+            if wait_readable(self.readable_links(), timeout):
                 self.iteration_guard(self.service_links, True)
             now = clock()
             if self.odom.stale(now):
@@ -256,18 +287,47 @@ class Daemon:
             self.iteration_guard(self.periodic)
 
     # ---- input --------------------------------------------------------------------------------------
-    def service_links(self, tick_on_odometry: bool):
-        """Read every link once: ODOMETRY of the vehicle link to `on_odometry`, COMMAND_LONG to `on_command`."""
+    def readable_links(self) -> list:
+        """The links to wait on: all, but the GCS link only while its quota of this period lasts."""
+        now = self.clock()
+        if now >= self._quota_reset:
+            self._gcs_quota = GCS_PER_PERIOD
+            self._quota_reset = now + self.period
+        if self._gcs_quota > 0 or self.links.gcs is None:
+            return self.links.all
+        return [self.links.vehicle]
+
+    def service_links(self, tick_on_odometry: bool, deadline: float | None = None):
+        """Read every link once, in a bounded batch (`READ_MAX`, `READ_BUDGET_S`, and never past `deadline`:
+        a link whose turn comes after the deadline is not read): ODOMETRY of the vehicle link to
+        `on_odometry`, COMMAND_LONG to `on_command`."""
         vlink = self.links.vehicle
         odom_ids, tick_id = self.odom.msg_ids, self.odom.tick_msg_id
         source, autopilot = self.odom.source, self.autopilot
         for lk in self.links:
-            msgs = lk.read()
-            if not msgs:
+            budget = READ_BUDGET_S.get(lk.name, 0.002)
+            if deadline is not None:
+                budget = min(budget, deadline - self.clock())
+                if budget <= 0:
+                    return
+            n_max = READ_MAX.get(lk.name, 32)
+            gcs = lk is self.links.gcs
+            if gcs:
+                n_max = min(n_max, self._gcs_quota)
+                if n_max <= 0:
+                    continue
+                d0 = lk.rx_datagrams
+            if lk is vlink and not tick_on_odometry:
+                pairs = lk.read_peers(VEHICLE_RAW_MAX, budget, keep_last=VEHICLE_KEEP)
+            else:
+                pairs = lk.read_peers(n_max, budget)
+            if gcs:
+                self._gcs_quota -= lk.rx_datagrams - d0 + (lk.rx_datagrams == d0)
+            if not pairs:
                 continue
             rx = self.clock()
-            backlog = lk is vlink and self.odom.read_backlog(rx, sum(1 for m in msgs if m.get_msgId() == tick_id))
-            for m in msgs:
+            backlog = lk is vlink and self.odom.read_backlog(rx, sum(1 for _, m in pairs if m.get_msgId() == tick_id))
+            for peer, m in pairs:
                 mid = m.get_msgId()
                 if lk is vlink:
                     if autopilot is not None:
@@ -280,7 +340,7 @@ class Daemon:
                         self.on_odometry(m, rx, backlog, tick_on_odometry)
                         continue
                 if mid == M.MAVLINK_MSG_ID_COMMAND_LONG:
-                    self.on_command(lk, m)
+                    self.on_command(lk, m, peer)
                 elif mid in PARAM_MSG_IDS:
                     self.params.on_message(lk, m)
                 elif self.mission.handles(m):
@@ -307,14 +367,24 @@ class Daemon:
             self._tick(self.safety_now, None, m.time_usec)
         return accepted, insane
 
-    def on_command(self, lk, m):
-        if self.commands.addressed_to_us(m) and self._mission_call(self.mission.on_command, lk, m):
-            return                     # hold / mission start: answered when the controller has switched
-        r = self.commands.handle(m, self.safety_now, lk.name)
+    def on_command(self, lk, m, peer=None):
+        """A COMMAND_LONG from `peer` on `lk`: handled if addressed to rtd; the ACK goes to the sender only.
+        With signing, the stream timestamps are saved first: a restart cannot accept a replay of it. Hold and
+        mission start go to daemon.mission (answered when the controller has switched)."""
+        if not self.commands.addressed_to_us(m):
+            self.commands.handle(m, self.safety_now, lk.name, peer)      # counts the ignored command
+            return
+        if lk.signing is not None:
+            self.links.save_signing(force=True)
+        if self._mission_call(self.mission.on_command, lk, m):
+            return
+        r = self.commands.handle(m, self.safety_now, lk.name, peer)
         if r is None:
             return
         self._emit(r.events)
-        lk.send(r.ack)
+        lk.send_to(peer, r.ack)
+        if r.request is not None:
+            self.feed.send_one(lk, peer, r.request, self.clock())
 
     def tick_wall(self, deadline: float):
         """The wall-clock tick at `deadline` (latest accepted odometry)."""
@@ -508,6 +578,7 @@ class Daemon:
              "ticks": st.ticks, "law_ticks": st.law_ticks, "watchdog_ticks": st.watchdog_ticks}
         c.update(od.counters())
         c.update(self.links.counters())
+        c["commands"] = self.commands.counters()
         c.update({
             "overruns": self.sched.overruns if self.sched else 0,
             "skipped": self.sched.skipped if self.sched else 0,

@@ -93,6 +93,18 @@ def write_stats(path: str | Path, stats: dict) -> None:
     os.replace(tmp, p)
 
 
+def check_warnings(cfg) -> list[str]:
+    """What `--check` warns about in a valid configuration (no signing key: anyone can command rtd)."""
+    out = []
+    if not cfg.signing.enabled:
+        where = f"links.gcs ({cfg.links.gcs})" if cfg.links.gcs else f"links.vehicle ({cfg.links.vehicle})"
+        out.append(f"no [signing] key_file: anyone who can reach {where} can arm and command rtd "
+                   f"(MAVLink 2 signing: docs/daemon.md, Security)")
+    elif cfg.signing.allow_unsigned:
+        out.append(f"signing.allow_unsigned accepts {', '.join(cfg.signing.allow_unsigned)} unsigned")
+    return out
+
+
 def main(argv=None) -> int:
     args = _parser().parse_args(argv)
     from daemon.config import load_config
@@ -142,6 +154,8 @@ def _run(args, cfg) -> int:
             sys.stderr.write(f"rtd: {line}\n")
         for line in check_report(cfg):
             sys.stderr.write(f"rtd:   {line}\n")
+        for w in check_warnings(cfg):
+            sys.stderr.write(f"rtd: warning: {w}\n")
         return 0
     if args.setup_autopilot or args.restore_autopilot:
         return _autopilot_tool(args, cfg)

@@ -173,6 +173,18 @@ class CanOutput:
     def status_rx(self) -> int:
         return int(getattr(self.dev, "status_rx", 0))
 
+    @property
+    def junk_rx(self) -> int:
+        """Received CAN frames/lines that were no valid DroneCAN (garbage, broken transfers)."""
+        extra = getattr(self.dev, "counters", None)
+        if not callable(extra):
+            return 0
+        try:
+            c = extra()
+        except Exception:
+            return 0
+        return int(c.get("garbage_rx", 0)) + int(c.get("transfer_errors", 0))
+
     def close(self) -> None:
         try:
             self.dev.close()
@@ -231,7 +243,7 @@ class RcOverrideOutput:
         self.session = session
         self.channels = tuple(int(c) for c in channels)
         self.n = len(self.channels)
-        self.mav = new_mav(int(system_id), int(component), getattr(link, "dialect", "common"))
+        self.mav = new_mav(int(system_id), int(component), dialect=getattr(link, "dialect", "common"))
         self.fmax, self.frev = float(max_forward_n), float(max_reverse_n)
         self.curve = pwm_curve                 # thrust (N) -> PWM (us), `pwm_curve_for`
         self.neutral_pwm = np.asarray(self.curve(np.zeros(self.n)), dtype=int)

@@ -28,7 +28,7 @@ A = dialect_module("ardupilotmega")
 
 def wire_msg(msg, sysid=1, comp=1):
     """`msg` as received: packed with (sysid, comp) and parsed back (header fields set)."""
-    mav = new_mav(sysid, comp, "ardupilotmega")
+    mav = new_mav(sysid, comp, dialect="ardupilotmega")
     return mav.parse_buffer(msg.pack(mav))[0]
 
 
@@ -212,7 +212,7 @@ class SinkLink:
 
     def __init__(self):
         self.frames = []
-        self.mav = new_mav(1, 191, "ardupilotmega")
+        self.mav = new_mav(1, 191, dialect="ardupilotmega")
 
     def send(self, msg):
         return self.write(msg.pack(self.mav))
@@ -222,7 +222,7 @@ class SinkLink:
         return True
 
     def decoded(self):
-        mav = new_mav(0, 0, "ardupilotmega")
+        mav = new_mav(0, 0, dialect="ardupilotmega")
         return [mav.parse_buffer(b)[0] for b in self.frames]
 
 
