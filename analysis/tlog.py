@@ -15,7 +15,10 @@ from pathlib import Path
 import numpy as np
 
 from wire.mavlink import new_mav
-from wire.telemetry import FIELDS, decode_funnel
+from wire.telemetry import DERIVED, FIELDS, decode_funnel
+
+#: the columns of `read_funnel`: the array's fields, then the derived values (margins)
+KEYS = tuple(f.key for f in FIELDS) + tuple(DERIVED)
 
 ACTIVE = 1                      # telemetry `mode` while the law runs
 
@@ -50,7 +53,7 @@ def read_frames(path: str | Path):
 
 
 def read_funnel(path: str | Path) -> dict[str, np.ndarray]:
-    """rtd's telemetry of a .tlog as columns: every `wire.telemetry.FIELDS` key plus ``tlog_time`` (s since
+    """rtd's telemetry of a .tlog as columns: every key of `KEYS` (the array's fields and the derived margins) plus ``tlog_time`` (s since
     the epoch) and, for the plots, ``boundary_breach`` / ``yaw_breach`` (from the margins). Only the
     periods with the law running and a reference time newer than the previous row's are kept; when the
     reference time restarts (a new arm) the longest stretch is returned."""
@@ -59,10 +62,10 @@ def read_funnel(path: str | Path) -> dict[str, np.ndarray]:
         f = decode_funnel(m)
         if f is None or f["mode"] != ACTIVE or not math.isfinite(f["t"]):
             continue
-        rows.append([f[k.key] for k in FIELDS])
+        rows.append([f[k] for k in KEYS])
         stamps.append(usec * 1e-6)
     if not rows:
-        return {k.key: np.zeros(0) for k in FIELDS} | {"tlog_time": np.zeros(0)}
+        return {k: np.zeros(0) for k in KEYS} | {"tlog_time": np.zeros(0)}
     a = np.asarray(rows, dtype=float)
     ts = np.asarray(stamps)
     t = a[:, 0]
@@ -73,7 +76,7 @@ def read_funnel(path: str | Path) -> dict[str, np.ndarray]:
     bounds = np.concatenate(([0], cuts, [len(t)]))
     k = int(np.argmax(np.diff(bounds)))
     sl = slice(bounds[k], bounds[k + 1])
-    out = {f.key: a[sl, i] for i, f in enumerate(FIELDS)}
+    out = {k: a[sl, i] for i, k in enumerate(KEYS)}
     out["tlog_time"] = ts[sl]
     out["boundary_breach"] = ((out["margin_outer"] <= 0) | (out["margin_inner"] <= 0)).astype(float)
     out["yaw_breach"] = (out["yaw_margin"] <= 0).astype(float)

@@ -107,8 +107,6 @@ class TelemetryFeed:
             v[F["t"]] = out.t
             v[F["dist"]], v[F["r_inner"]], v[F["r_outer"]] = out.distance, out.r_inner, out.r_outer
             v[F["yaw_err"]], v[F["yaw_bound"]] = out.yaw_error, out.yaw_bound
-            v[F["margin_outer"]], v[F["margin_inner"]] = out.margin_outer, out.margin_inner
-            v[F["yaw_margin"]] = out.yaw_margin
             for i, k in enumerate(("d1_x", "d1_y", "d1_z")):
                 v[F[k]] = out.d1_hat[i]
             for i, k in enumerate(("d2_p", "d2_q", "d2_r")):
@@ -129,7 +127,6 @@ class TelemetryFeed:
         v[F["odom_age_s"]] = od.age(now)
         v[F["odom_rate_hz"]] = od.rate.value
         v[F["odom_rx"]] = od.rx
-        v[F["rej_total"]] = sum(od.rejected.values())
         for r in REJECT_REASONS:
             v[F["rej_" + r]] = od.rejected[r]
         v[F["bad_frames"]] = self.links.bad_frames

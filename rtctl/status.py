@@ -33,7 +33,7 @@ SEVERITIES = {0: "EMERGENCY", 1: "ALERT", 2: "CRITICAL", 3: "ERROR", 4: "WARNING
               7: "DEBUG"}
 VERDICT_CODE = {"inside": 0, "violated": 1, "failsafe": 1, "disarmed": 1, "no_control_data": 1,
                 "unreachable": 2}
-REJECT_KEYS = tuple(f.key[4:] for f in FIELDS if f.key.startswith("rej_") and f.key != "rej_total")
+REJECT_KEYS = tuple(f.key[4:] for f in FIELDS if f.key.startswith("rej_"))
 ESC_NOT_AVAILABLE = ("not available: rtd's telemetry carries no ESC status (no ESC_STATUS/ESC_INFO received; "
                      "rtd sends them only when it drives the thrusters over CAN: output = \"can\" or \"both\")")
 

@@ -2,7 +2,8 @@
 
 At ``telemetry.rate_hz`` on the GCS link (and the vehicle link if ``telemetry.on_vehicle_link``):
 
-* ``DEBUG_FLOAT_ARRAY`` (#350), name ``RT_FUNNEL``, array_id 1: every value of `FIELDS`, by index.
+* ``DEBUG_FLOAT_ARRAY`` (#350), name ``RT_FUNNEL``, array_id 1: every value of `FIELDS`, by index (the
+  message holds 58 floats; values that follow from others, `DERIVED`, are computed by the decoder).
 * ``NAMED_VALUE_FLOAT`` (#251): the fields that have a name (`FIELDS[i].nvf`), one message each
   (``telemetry.named_value_float = false`` turns these off).
 * ``ACTUATOR_OUTPUT_STATUS`` (#375): the normalised thruster commands last sent, ``active`` = bitmask of
@@ -48,9 +49,6 @@ FIELDS: tuple[Field, ...] = (
     Field("r_outer", "m", "outer radius sqrt(eps_1a(t))", "r_out"),
     Field("yaw_err", "rad", "yaw error psi - psi_d, wrapped", "yaw_err"),
     Field("yaw_bound", "rad", "yaw funnel sqrt(eps_2a(t))", "yaw_bnd"),
-    Field("margin_outer", "m", "r_outer - dist (< 0: outside the shell)", "m_out"),
-    Field("margin_inner", "m", "dist - r_inner (< 0: inside the inner sphere)", "m_in"),
-    Field("yaw_margin", "rad", "yaw_bound - |yaw_err|", "m_yaw"),
     Field("d1_x", "m/s^2", "observer estimate d1_hat, x"),
     Field("d1_y", "m/s^2", "observer estimate d1_hat, y"),
     Field("d1_z", "m/s^2", "observer estimate d1_hat, z"),
@@ -65,7 +63,6 @@ FIELDS: tuple[Field, ...] = (
     Field("odom_age_s", "s", "age of the last accepted ODOMETRY at the last tick", "odom_age"),
     Field("odom_rate_hz", "Hz", "rate of accepted ODOMETRY (EMA)", "odom_hz"),
     Field("odom_rx", "count", "ODOMETRY accepted"),
-    Field("rej_total", "count", "ODOMETRY rejected, all reasons", "rej_odom"),
     Field("rej_nonfinite", "count", "rejected: NaN/inf field"),
     Field("rej_quaternion", "count", "rejected: quaternion not unit"),
     Field("rej_frame", "count", "rejected: frame_id / child_frame_id not allowed"),
@@ -161,10 +158,29 @@ class BreachPolicy(IntEnum):
 BREACH_POLICY_NAMES = {BreachPolicy.NEUTRAL: "neutral", BreachPolicy.HOLD: "hold", BreachPolicy.DISARM: "disarm"}
 
 
+#: values derived from FIELDS, not sent in the array (DEBUG_FLOAT_ARRAY holds 58 floats): `decode_funnel`
+#: adds them, their NAMED_VALUE_FLOATs are still sent. key -> (unit, meaning, nvf, f(values by key))
+DERIVED: dict = {
+    "margin_outer": ("m", "r_outer - dist (< 0: outside the shell)", "m_out", lambda v: v["r_outer"] - v["dist"]),
+    "margin_inner": ("m", "dist - r_inner (< 0: inside the inner sphere)", "m_in", lambda v: v["dist"] - v["r_inner"]),
+    "yaw_margin": ("rad", "yaw_bound - |yaw_err|", "m_yaw", lambda v: v["yaw_bound"] - abs(v["yaw_err"])),
+    "rej_total": ("count", "ODOMETRY rejected, all reasons (sum of rej_*)", "rej_odom",
+                  lambda v: sum(v[f.key] for f in FIELDS if f.key.startswith("rej_"))),
+}
+
 INDEX = {f.key: i for i, f in enumerate(FIELDS)}
-assert len(FIELDS) <= ARRAY_LEN
+assert len(FIELDS) <= ARRAY_LEN, f"{len(FIELDS)} telemetry fields do not fit DEBUG_FLOAT_ARRAY ({ARRAY_LEN})"
 assert all(len(f.nvf) <= 10 for f in FIELDS)
 _NVF = [(i, f.nvf.encode()) for i, f in enumerate(FIELDS) if f.nvf]
+_NVF_DERIVED = [(d[2].encode(), d[3]) for d in DERIVED.values() if d[2]]
+
+
+def with_derived(values: dict) -> dict:
+    """`values` ({key: value} of FIELDS) with the DERIVED keys added (NaN in, NaN out)."""
+    out = dict(values)
+    for k, d in DERIVED.items():
+        out[k] = float(d[3](values))
+    return out
 
 
 def build(values: list, time_usec: int, time_boot_ms: int, commands, named_value_float: bool = True) -> list:
@@ -173,6 +189,10 @@ def build(values: list, time_usec: int, time_boot_ms: int, commands, named_value
     msgs = [M.MAVLink_debug_float_array_message(time_usec, ARRAY_NAME.encode(), ARRAY_ID, data)]
     if named_value_float:
         msgs.extend(M.MAVLink_named_value_float_message(time_boot_ms, name, data[i]) for i, name in _NVF)
+        if _NVF_DERIVED:
+            by_key = {f.key: data[i] for i, f in enumerate(FIELDS)}
+            msgs.extend(M.MAVLink_named_value_float_message(time_boot_ms, name, float(fn(by_key)))
+                        for name, fn in _NVF_DERIVED)
     act = [0.0] * 32
     n = 0
     for i, c in enumerate(commands):
@@ -228,7 +248,7 @@ def decode_funnel(msg) -> dict | None:
     name = msg.name.decode() if isinstance(msg.name, (bytes, bytearray)) else str(msg.name)
     if name.rstrip("\x00") != ARRAY_NAME or msg.array_id != ARRAY_ID:
         return None
-    return {f.key: msg.data[i] for i, f in enumerate(FIELDS)}
+    return with_derived({f.key: msg.data[i] for i, f in enumerate(FIELDS)})
 
 
 class RtdMode(IntEnum):
@@ -275,6 +295,9 @@ def markdown_table() -> str:
     rows = ["| index | key | NAMED_VALUE_FLOAT | unit | meaning |", "|---:|---|---|---|---|"]
     for i, f in enumerate(FIELDS):
         rows.append(f"| {i} | `{f.key}` | {('`' + f.nvf + '`') if f.nvf else '-'} | {f.unit} | {f.text} |")
+    for k, (unit, text, nvf, _) in DERIVED.items():
+        rows.append(f"| - | `{k}` | {('`' + nvf + '`') if nvf else '-'} | {unit} | {text} (derived: not in the "
+                    f"array, added by `decode_funnel`) |")
     return "\n".join(rows)
 
 

@@ -30,7 +30,7 @@ import pytest
 from runtime.events import parse_kv_line
 from wire.mavlink import M, Link, heartbeat
 from tracking.record import load_log
-from wire.telemetry import FIELDS, decode_funnel
+from wire.telemetry import DERIVED, FIELDS, decode_funnel
 from sitl.demo import toml_dumps
 from procs import PY, ROOT, Proc, env
 
@@ -189,7 +189,7 @@ def test_status_json_matches_daemon_telemetry(inside):
     assert dt < 5.0
     # the same RT_FUNNEL array, decoded directly by this test's own client: every field identical
     tel = st["telemetry"]
-    assert set(tel) == {f.key for f in FIELDS}
+    assert set(tel) == {f.key for f in FIELDS} | set(DERIVED)
     ref = col.by_ticks(tel["ticks"])
     assert ref is not None, "the test's client did not see the array rtctl reported"
     for k, v in ref.items():

@@ -377,7 +377,7 @@ def test_rtctl_status_shows_breach_policy_and_state():
         values = dm.telemetry_values(clock())
     finally:
         dm.close()
-    funnel = {f.key: values[i] for i, f in enumerate(telemetry.FIELDS)}
+    funnel = telemetry.with_derived({f.key: values[i] for i, f in enumerate(telemetry.FIELDS)})
     st = build_status(Snapshot(url="udpout:127.0.0.1:1", opened=0.0, funnel=funnel, funnel_rx=0.0), now=0.0)
     assert st["state"]["breach_policy"] == "neutral" and st["state"]["breach"] == "lost"
     assert "breach     policy neutral; GUARANTEE LOST: policy applied" in status_text(st)

@@ -556,7 +556,9 @@ def test_telemetry_roundtrip_and_doc_table():
     msgs = telemetry.build(vals, 123, 4, np.linspace(-1, 1, 8))
     back = [wire(m) for m in msgs]
     d = telemetry.decode_funnel(back[0])
-    assert d == {f.key: float(i) for i, f in enumerate(telemetry.FIELDS)}
+    assert d == telemetry.with_derived({f.key: float(i) for i, f in enumerate(telemetry.FIELDS)})
+    assert d["margin_outer"] == d["r_outer"] - d["dist"] and d["rej_total"] == sum(
+        d[f.key] for f in telemetry.FIELDS if f.key.startswith("rej_"))
     nvf = {m.name.decode() if isinstance(m.name, bytes) else m.name: m.value
            for m in back if m.get_type() == "NAMED_VALUE_FLOAT"}
     assert nvf["dist"] == telemetry.INDEX["dist"]
