@@ -124,7 +124,7 @@ def _telemetry_tlog(path: Path, n: int = 40, rearm_at: int | None = None):
         d = ro + 0.1 if i == 10 else 0.3 + 0.01 * i
         v[F["t"]], v[F["mode"]], v[F["dist"]], v[F["r_inner"]], v[F["r_outer"]] = ti, 1, d, 0.3 - 0.01, ro
         v[F["yaw_err"]], v[F["yaw_bound"]] = 0.01, 0.4
-        v[F["margin_outer"]], v[F["margin_inner"]], v[F["yaw_margin"]] = ro - d, d - 0.29, 0.39
+        # margins follow from these (wire.telemetry.DERIVED): r_out - d, d - 0.29, 0.4 - 0.01
         reps = 2 if i % 5 == 0 else 1                   # telemetry faster than ticks: same t twice
         for _ in range(reps):
             for m in telemetry.build(v, int(ti * 1e6), int(ti * 1e3), [0.0] * 8):
