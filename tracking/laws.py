@@ -1,4 +1,8 @@
-"""Controller factory: one place that maps a name (`blf`, `a`, `b`) and its config table to an object."""
+"""Controller factory: one place that maps a name (`blf`, `a`, `b`) and its config table to an object.
+
+The BLF law has two implementations of the same equations: `impl="float"` (default, tracking/blf_float.py:
+the whole tick in plain floats) and `impl="reference"` (tracking/blf.py: the readable numpy formulation
+the tests hold the float one to)."""
 from __future__ import annotations
 
 from vehicle.dynamics import FastModel
@@ -8,6 +12,7 @@ from .tables import dataclass_from_table
 from .controller import Boundaries
 
 CONTROLLERS = ("blf", "a", "b")
+BLF_IMPLS = ("float", "reference")
 
 
 def gains_for(kind: str, table: dict | None, where: str):
@@ -29,16 +34,22 @@ def validate_tables(tables: dict, where: str = "controller") -> None:
 
 
 def make_controller(kind: str, params: VehicleParams, reference, boundaries: Boundaries,
-                    tables: dict | None = None, where: str = "controller", period: float = 0.01):
+                    tables: dict | None = None, where: str = "controller", period: float = 0.01,
+                    impl: str = "float"):
     """tables: {"blf": {...}, "a": {...}, "b": {...}} gain overrides (TOML tables); period: the
-    nominal control period in seconds."""
+    nominal control period in seconds; impl: the BLF implementation, one of BLF_IMPLS."""
     tables = tables or {}
     model = FastModel(params)
     if kind in CONTROLLERS:
         gains = gains_for(kind, tables.get(kind), f"{where}.{kind}")
     if kind == "blf":
-        from .blf import BlfController
-        return BlfController(model, reference, boundaries, gains, period=period)
+        if impl == "float":
+            from .blf_float import BlfFloatController
+            return BlfFloatController(model, reference, boundaries, gains, period=period)
+        if impl == "reference":
+            from .blf import BlfController
+            return BlfController(model, reference, boundaries, gains, period=period)
+        raise ValueError(f"impl: expected one of {', '.join(BLF_IMPLS)}, got {impl!r}")
     if kind == "a":
         from .comparison_a import ComparisonA
         return ComparisonA(model, reference, boundaries, gains, period=period)

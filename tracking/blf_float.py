@@ -1,0 +1,542 @@
+"""The BLF law's whole control step in plain floats: the fast implementation of tracking/blf.py.
+
+Same equations, same order, as the numpy formulation (tracking/blf.py, the readable reference the tests
+compare this against to 1e-9): reference sample -> errors -> funnels (tracking/funnel.py) -> alpha_1,
+alpha_2 and their derivatives -> observer (18)-(19) (tracking/observer.py, implicit Euler) -> wrench (24),
+(25) -> allocation (allocation/solver.py: weighted pseudo-inverse, null-space shift, priority groups) ->
+thrust map (allocation/thrust_map.py) -> the observer's model input for the next interval.
+
+Why: a tick is ~60 numpy calls on 3-vectors, each 260-840 ns against 30-110 ns for the same work on
+plain floats. Here every matrix is a tuple of floats built once at construction; the per-tick path has no
+numpy call except wrapping the outputs into the arrays ControlOutput carries.
+
+The inner functions are written in the subset numba's @njit compiles (plain functions over floats,
+tuples and preallocated float buffers; no dicts, no objects) and are decorated with
+`tracking.jit.maybe_njit`: plain Python unless RT_JIT=1 and numba is installed (SITL campaigns).
+Buffers are Python lists in plain mode (fast element access) and numpy float arrays when compiled.
+
+Notation as tracking/blf.py (ERRATA): s = ||z_a1||^2, a = eps_1a, b = eps_1b, m = (a+b)/2,
+D = (a-s)(s-b), W = dV1/ds; yaw: z_2 = psi - psi_d, e = eps_2a, W2 = dV2/d(z_2^2).
+"""
+from __future__ import annotations
+
+import bisect
+import math
+
+import numpy as np
+
+from .blf import BlfGains
+from .controller import Boundaries, ControlOutput, Controller
+from .jit import JIT_ACTIVE, maybe_njit
+
+PI = math.pi
+TWO_PI = 2.0 * math.pi
+
+# ---- layout of the state buffer S (one per controller) -------------------------------------------
+S_STARTED = 0        # 1.0 once the observer has a previous interval (f_prev, t_obs valid)
+S_T_OBS = 1          # time of the last observer update
+S_V_HAT = 2          # observer v_hat (6): [v; omega] estimate
+S_D_HAT = 8          # observer d_hat (6): [d1; d2] disturbance estimate
+S_V_TILDE = 14       # observer v_tilde (6)
+S_F_PREV = 20        # [M1^-1 (tau1 - n1); M2^-1 (tau2 - n2)] over the last interval (6)
+S_N = 26             # n(eta, nu) of this tick (6), eq. (4)
+S_F_EST = 32         # modelled thruster forces through their first-order lag (n_thr)
+
+# ---- layout of the output buffer O ------------------------------------------------------------------
+O_WRENCH = 0         # demanded body wrench (6), after the non-finite guard and the limits
+O_ACHIEVED = 6       # B f (6)
+O_Z3 = 12            # z_3 = v - alpha_1 (3)
+O_ALPHA1 = 15        # alpha_1 (3)
+O_ZA1 = 18           # z_a1 = p - p_d (3), NED
+O_THRUST = 21        # f (n_thr), then the commands u (n_thr)
+
+# ---- the scalar tuple returned by blf_control_step --------------------------------------------------
+R_FIELDS = ("saturated", "guard", "nonfinite", "V1", "V2", "W", "W2", "z4", "alpha2",
+            "distance", "r_inner", "r_outer", "yaw_error", "yaw_bound")
+
+
+def state_size(n_thr: int) -> int:
+    return S_F_EST + n_thr
+
+
+def output_size(n_thr: int) -> int:
+    return O_THRUST + 2 * n_thr
+
+
+@maybe_njit
+def wrap_angle_f(a):
+    """Wrap to (-pi, pi], bit-identical to vehicle.kinematics.wrap_angle (Python's float % is fmod plus
+    the same +2 pi correction; numba has no math.fmod but compiles %)."""
+    w = (a + PI) % TWO_PI
+    if w <= 0.0:
+        w += TWO_PI
+    return w - PI
+
+
+@maybe_njit
+def funnel_eps(rho_0, rho_inf, lam, t):
+    """(rho, eps, eps_dot, eps_ddot) with sqrt(eps) = rho = rho_inf + (rho_0 - rho_inf) e^{-lambda t}
+    (paper, below (5) and (9); tracking/funnel.py)."""
+    e = math.exp(-lam * t)
+    d = rho_0 - rho_inf
+    rho = rho_inf + d * e
+    rho_d = -lam * d * e
+    rho_dd = lam * lam * d * e
+    return rho, rho * rho, 2.0 * rho * rho_d, 2.0 * (rho_d * rho_d + rho * rho_dd)
+
+
+@maybe_njit
+def shell_terms(s, a, a_dot, b):
+    """V1 (5), W = dV1/ds (6) with C_a = (a-b)^2/2 (ERRATA), and c(s, a, a_dot) of alpha_1 (14) corrected
+    with its partials (c, dc/ds, dc/da, dc/da_dot); tracking/blf.py V1 .. alpha1_gain in one pass."""
+    m = 0.5 * (a + b)
+    ab = a - b
+    ab2 = ab * ab
+    D = (a - s) * (s - b)
+    sm = s - m
+    V1 = sm * sm / D                                          # (5)
+    W = sm * ab2 / (2.0 * D * D)                              # (6)
+    W_s = ab2 * (D + 4.0 * sm * sm) / (2.0 * D * D * D)       # dW/ds
+    W_a = ((-0.5 * ab2 + 2.0 * sm * ab) / (2.0 * D * D)       # dW/da (dm/da = 1/2, dD/da = s - b)
+           - sm * ab2 * (s - b) / (D * D * D))
+    c = (s - b) * a_dot / (2.0 * s * ab) - (a + b) * sm / ab2 - 0.5 * W     # (14), ERRATA
+    c_s = a_dot * b / (2.0 * ab * s * s) - (a + b) / ab2 - 0.5 * W_s
+    c_a = (-(s - b) * a_dot / (2.0 * s * ab2)
+           - ((s - a - b) / ab2 - 2.0 * (a + b) * sm / (ab2 * ab))
+           - 0.5 * W_a)
+    c_ad = (s - b) / (2.0 * s * ab)
+    return V1, W, c, c_s, c_a, c_ad
+
+
+@maybe_njit
+def yaw_terms(z, e, e_dot):
+    """V2 (9), W2 = dV2/d(z^2) (10), and g(z, eps, eps_dot) of psi_dot* = psi_d_dot + g z (15) with its
+    partials (g, dg/dz, dg/deps, dg/deps_dot); tracking/blf.py V2, V2_z2, yaw_gain in one pass."""
+    z2 = z * z
+    q = e - z2
+    q3 = q * q * q
+    W2 = e / (q * q)
+    g = e_dot / (2.0 * e) - 1.0 - 0.5 * W2
+    W2_z = 4.0 * e * z / q3
+    W2_e = -(e + z2) / q3
+    return z2 / q, W2, g, -0.5 * W2_z, -e_dot / (2.0 * e * e) - 0.5 * W2_e, 1.0 / (2.0 * e)
+
+
+@maybe_njit
+def nominal_terms(eta, nu, MC):
+    """n(eta, nu) = C_RB(nu) nu + C_A(nu) nu + D(nu) nu + g(eta), no current: the known part of eq. (4)
+    (Fossen 3.60, 6.43, 6.59-6.61, 4.6); vehicle.dynamics.FastModel.n_terms with nu_c = 0.
+    MC: (m, xg, yg, zg, I_o (9, row-major), M_A diag (6), D_l (6), D_q (6), W - B, gx, gy, gz)."""
+    (m, xg, yg, zg, I00, I01, I02, I10, I11, I12, I20, I21, I22,
+     ma0, ma1, ma2, ma3, ma4, ma5, dl0, dl1, dl2, dl3, dl4, dl5, dq0, dq1, dq2, dq3, dq4, dq5,
+     WB, gx, gy, gz) = MC
+    u, v, w, p, q, r = nu
+    # C_RB(nu) nu = [m (w x v - w x (r_g x w)); m r_g x (w x v) + w x I_o w]   (Fossen 3.60)
+    c0 = q * w - r * v
+    c1 = r * u - p * w
+    c2 = p * v - q * u
+    gw0 = yg * r - zg * q
+    gw1 = zg * p - xg * r
+    gw2 = xg * q - yg * p
+    t0 = m * (c0 - (q * gw2 - r * gw1))
+    t1 = m * (c1 - (r * gw0 - p * gw2))
+    t2 = m * (c2 - (p * gw1 - q * gw0))
+    h0 = I00 * p + I01 * q + I02 * r
+    h1 = I10 * p + I11 * q + I12 * r
+    h2 = I20 * p + I21 * q + I22 * r
+    t3 = m * (yg * c2 - zg * c1) + (q * h2 - r * h1)
+    t4 = m * (zg * c0 - xg * c2) + (r * h0 - p * h2)
+    t5 = m * (xg * c1 - yg * c0) + (p * h1 - q * h0)
+    # C_A(nu) nu = [w x a1; v x a1 + w x a2], a = M_A nu   (Fossen 6.43)
+    a0, a1, a2 = ma0 * u, ma1 * v, ma2 * w
+    b0, b1, b2 = ma3 * p, ma4 * q, ma5 * r
+    t0 += q * a2 - r * a1
+    t1 += r * a0 - p * a2
+    t2 += p * a1 - q * a0
+    t3 += (v * a2 - w * a1) + (q * b2 - r * b1)
+    t4 += (w * a0 - u * a2) + (r * b0 - p * b2)
+    t5 += (u * a1 - v * a0) + (p * b1 - q * b0)
+    # D(nu) nu   (Fossen 6.59-6.61)
+    t0 += (dl0 + dq0 * abs(u)) * u
+    t1 += (dl1 + dq1 * abs(v)) * v
+    t2 += (dl2 + dq2 * abs(w)) * w
+    t3 += (dl3 + dq3 * abs(p)) * p
+    t4 += (dl4 + dq4 * abs(q)) * q
+    t5 += (dl5 + dq5 * abs(r)) * r
+    # g(eta)   (Fossen 4.6)
+    sph, cph = math.sin(eta[3]), math.cos(eta[3])
+    sth, cth = math.sin(eta[4]), math.cos(eta[4])
+    t0 += WB * sth
+    t1 += -WB * cth * sph
+    t2 += -WB * cth * cph
+    t3 += -gy * cth * cph + gz * cth * sph
+    t4 += gz * sth + gx * cth * cph
+    t5 += -gx * cth * sph - gy * sth
+    return t0, t1, t2, t3, t4, t5
+
+
+@maybe_njit
+def observer_step(S, nu, h, K1, K2, K3, K4):
+    """Observer (18)-(19), implicit (backward) Euler to the measurement nu over h, per component
+    (tracking/observer.py). f_prev, v_hat, d_hat, v_tilde live in S. h <= 0 (first tick, repeated time)
+    only re-initialises v_hat = nu."""
+    if h <= 0.0:
+        for i in range(6):
+            S[S_V_HAT + i] = nu[i]
+        return
+    hh = h * h
+    for i in range(6):
+        k1, k2, k3, k4 = K1[i], K2[i], K3[i], K4[i]
+        es = nu[i] - S[S_V_HAT + i] - h * (S[S_F_PREV + i] + S[S_D_HAT + i])   # prediction e*
+        c0 = hh * k3
+        mag = abs(es)
+        e = 0.0
+        if mag <= c0:                       # on the sliding set: e = 0, sigma = e*/(h^2 k3)
+            dd = h * k3 * (es / c0) if c0 > 0 else 0.0
+        else:
+            A = 1.0 + h * k2 + hh * k4
+            B = h * k1
+            c = mag - c0
+            # A y^2 + B y - c = 0 with y = |e|^1/2 >= 0 (rationalised root)
+            y = 2.0 * c / (B + math.sqrt(B * B + 4.0 * A * c)) if B > 0 else math.sqrt(c / A)
+            sg = 1.0 if es > 0 else -1.0
+            e = sg * y * y
+            dd = h * (k3 * sg + k4 * e)
+        S[S_D_HAT + i] = S[S_D_HAT + i] + dd
+        S[S_V_HAT + i] = nu[i] - e
+        S[S_V_TILDE + i] = e
+
+
+@maybe_njit
+def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
+    """The BLF law's body wrench [X, Y, Z, 0, 0, N] (eq. (24) corrected, (25)) into O[O_WRENCH:+6];
+    z_3, alpha_1 into O; n(eta, nu) and the observer state into S.
+    ref: (p_d (3), p_d_dot (3), p_d_ddot (3), psi_d, psi_d_dot, psi_d_ddot), NED.
+    LP: (beta_1, beta_2, guard_fraction, rho_01, rho_inf1, lambda_1, eps_1b, rho_02, rho_inf2, lambda_2,
+         M1 (9, row-major), M2^-1 (9, row-major)).
+    Returns (guard, V1, V2, W, W2, z4, alpha2, rho_1(t), rho_2(t))."""
+    (beta_1, beta_2, gf, rho_01, rho_inf1, lam_1, b, rho_02, rho_inf2, lam_2,
+     M00, M01, M02, M10, M11, M12, M20, M21, M22,
+     Mi00, Mi01, Mi02, Mi10, Mi11, Mi12, Mi20, Mi21, Mi22) = LP
+    (pdx, pdy, pdz, vdx, vdy, vdz, adx, ady, adz, psi_d, psi_d_dot, psi_d_ddot) = ref
+    n0, n1, n2, n3, n4, n5 = nominal_terms(eta, nu, MC)
+    S[S_N + 0], S[S_N + 1], S[S_N + 2] = n0, n1, n2
+    S[S_N + 3], S[S_N + 4], S[S_N + 5] = n3, n4, n5
+    # observer (18)-(19), implicit Euler to this measurement
+    h = t - S[S_T_OBS] if S[S_STARTED] != 0.0 else 0.0
+    observer_step(S, nu, h, K1, K2, K3, K4)
+    d1x, d1y, d1z = S[S_D_HAT + 0], S[S_D_HAT + 1], S[S_D_HAT + 2]
+    d2q, d2r = S[S_D_HAT + 4], S[S_D_HAT + 5]
+
+    x, y, zp, phi, theta, psi = eta
+    u, v, w, p_, q_, r_ = nu
+    # R_B^E, eq. (1) (Fossen 2.18)
+    cph, sph = math.cos(phi), math.sin(phi)
+    cth, sth = math.cos(theta), math.sin(theta)
+    cps, sps = math.cos(psi), math.sin(psi)
+    R00, R01, R02 = cps * cth, cps * sth * sph - sps * cph, cps * sth * cph + sps * sph
+    R10, R11, R12 = sps * cth, sps * sth * sph + cps * cph, sps * sth * cph - cps * sph
+    R20, R21, R22 = -sth, cth * sph, cth * cph
+
+    # ---- translational channel -----------------------------------------------------------------
+    zx, zy, zz = x - pdx, y - pdy, zp - pdz                          # z_a1
+    rho_1, a, a_dot, a_ddot = funnel_eps(rho_01, rho_inf1, lam_1, t)
+    s_true = zx * zx + zy * zy + zz * zz
+    band = a - b
+    lo, hi = b + gf * band, a - gf * band
+    s = min(max(s_true, lo), hi)
+    guard = s != s_true
+    V1, W, c, c_s, c_a, c_ad = shell_terms(s, a, a_dot, b)
+    qx, qy, qz = vdx + c * zx, vdy + c * zy, vdz + c * zz           # eq. (14): alpha_1 = R^T q
+    al0 = R00 * qx + R10 * qy + R20 * qz
+    al1 = R01 * qx + R11 * qy + R21 * qz
+    al2 = R02 * qx + R12 * qy + R22 * qz
+    zdx = R00 * u + R01 * v + R02 * w - vdx                          # eq. (1): z_dot = R v - p_d_dot
+    zdy = R10 * u + R11 * v + R12 * w - vdy
+    zdz = R20 * u + R21 * v + R22 * w - vdz
+    s_dot = 2.0 * (zx * zdx + zy * zdy + zz * zdz)
+    c_dot = c_s * s_dot + c_a * a_dot + c_ad * a_ddot
+    qdx = adx + c_dot * zx + c * zdx
+    qdy = ady + c_dot * zy + c * zdy
+    qdz = adz + c_dot * zz + c * zdz
+    # alpha_1_dot = -S(omega) alpha_1 + R^T q_dot  (d/dt R^T = -S(omega) R^T)
+    ad0 = -(q_ * al2 - r_ * al1) + (R00 * qdx + R10 * qdy + R20 * qdz)
+    ad1 = -(r_ * al0 - p_ * al2) + (R01 * qdx + R11 * qdy + R21 * qdz)
+    ad2 = -(p_ * al1 - q_ * al0) + (R02 * qdx + R12 * qdy + R22 * qdz)
+    z30, z31, z32 = u - al0, v - al1, w - al2                        # z_3
+    rz0 = R00 * zx + R10 * zy + R20 * zz                              # R^T z_a1
+    rz1 = R01 * zx + R11 * zy + R21 * zz
+    rz2 = R02 * zx + R12 * zy + R22 * zz
+    # eq. (24), corrected: tau_1 = n_1 + M_1 (alpha_1_dot - beta_1 z_3 - d_1 - 2 W R^T z_a1)
+    W2x = 2.0 * W
+    k0 = ad0 - beta_1 * z30 - d1x - W2x * rz0
+    k1 = ad1 - beta_1 * z31 - d1y - W2x * rz1
+    k2 = ad2 - beta_1 * z32 - d1z - W2x * rz2
+    tau_X = n0 + (M00 * k0 + M01 * k1 + M02 * k2)
+    tau_Y = n1 + (M10 * k0 + M11 * k1 + M12 * k2)
+    tau_Z = n2 + (M20 * k0 + M21 * k1 + M22 * k2)
+
+    # ---- yaw channel ---------------------------------------------------------------------------
+    rho_2, e, e_dot, e_ddot = funnel_eps(rho_02, rho_inf2, lam_2, t)
+    z2_true = wrap_angle_f(psi - psi_d)
+    zmax = math.sqrt(e * (1.0 - gf))
+    z2 = min(max(z2_true, -zmax), zmax)
+    guard = guard or z2 != z2_true
+    V2, W2, gy, gy_z, gy_e, gy_ed = yaw_terms(z2, e, e_dot)
+    phi_dot = p_ + (sph * q_ + cph * r_) * sth / cth                 # eq. (2)
+    theta_dot = cph * q_ - sph * r_
+    psi_dot = (sph * q_ + cph * r_) / cth
+    z2_dot = psi_dot - psi_d_dot
+    psi_star = psi_d_dot + gy * z2                                   # eq. (15), yaw row
+    gy_dot = gy_z * z2_dot + gy_e * e_dot + gy_ed * e_ddot
+    psi_star_dot = psi_d_ddot + gy_dot * z2 + gy * z2_dot
+    # virtual yaw-rate command: psi_dot = (s_phi q + c_phi r)/c_theta = psi_star when r = alpha_2
+    F, G = cth / cph, sph / cph
+    F_dot = (-sth * theta_dot * cph + cth * sph * phi_dot) / (cph * cph)
+    G_dot = phi_dot / (cph * cph)
+    alpha2 = F * psi_star - G * q_
+    z4 = r_ - alpha2
+    # r_dot and q_dot under tau_2 = [0, 0, N] in the nominal model (4): omega_dot = M2^-1 (tau2 - n2) + d2
+    u2q = Mi10 * n3 + Mi11 * n4 + Mi12 * n5
+    u2r = Mi20 * n3 + Mi21 * n4 + Mi22 * n5
+    # alpha2_dot = A0 - G q_dot; target r_dot = alpha2_dot - beta_2 z4 - 2 W2 (c_phi/c_theta) z2, eq. (25)
+    A0 = F_dot * psi_star + F * psi_star_dot - G_dot * q_
+    rhs = (A0 - G * (d2q - u2q) - beta_2 * z4 - 2.0 * W2 * (cph / cth) * z2 + u2r - d2r)
+    tau_N = rhs / (Mi22 + G * Mi12)
+
+    O[O_WRENCH + 0], O[O_WRENCH + 1], O[O_WRENCH + 2] = tau_X, tau_Y, tau_Z
+    O[O_WRENCH + 3], O[O_WRENCH + 4], O[O_WRENCH + 5] = 0.0, 0.0, tau_N
+    O[O_Z3 + 0], O[O_Z3 + 1], O[O_Z3 + 2] = z30, z31, z32
+    O[O_ALPHA1 + 0], O[O_ALPHA1 + 1], O[O_ALPHA1 + 2] = al0, al1, al2
+    O[O_ZA1 + 0], O[O_ZA1 + 1], O[O_ZA1 + 2] = zx, zy, zz
+    return guard, V1, V2, W, W2, z4, alpha2, rho_1, rho_2
+
+
+@maybe_njit
+def allocate(O, B, Bp, lower, upper, centre, masks):
+    """Weighted pseudo-inverse allocation with prioritised saturation (allocation/solver.py) of the
+    wrench O[O_WRENCH:+6] into the thrusts O[O_THRUST:+n] and B f into O[O_ACHIEVED:+6].
+    Unsaturated: f = B_W^+ tau (Fossen 11.2.2). Saturated: f = clip(null-space centre), then per priority
+    group f += lam B_W^+ (tau * mask) with the largest lam in [0, 1] inside the limits. Returns saturated."""
+    n = len(lower)
+    t0, t1, t2 = O[O_WRENCH + 0], O[O_WRENCH + 1], O[O_WRENCH + 2]
+    t3, t4, t5 = O[O_WRENCH + 3], O[O_WRENCH + 4], O[O_WRENCH + 5]
+    inside = True
+    for i in range(n):
+        r = Bp[i]
+        f = r[0] * t0 + r[1] * t1 + r[2] * t2 + r[3] * t3 + r[4] * t4 + r[5] * t5
+        O[O_THRUST + i] = f
+        if not (f >= lower[i] and f <= upper[i]):
+            inside = False
+    if not inside:
+        for i in range(n):
+            O[O_THRUST + i] = min(max(centre[i], lower[i]), upper[i])
+        for mk in masks:
+            m0, m1, m2 = t0 * mk[0], t1 * mk[1], t2 * mk[2]
+            m3, m4, m5 = t3 * mk[3], t4 * mk[4], t5 * mk[5]
+            lam = 1.0
+            for i in range(n):          # largest lam in [0, 1] with lower <= f + lam df <= upper
+                r = Bp[i]
+                df = r[0] * m0 + r[1] * m1 + r[2] * m2 + r[3] * m3 + r[4] * m4 + r[5] * m5
+                if abs(df) > 1e-12:
+                    f = O[O_THRUST + i]
+                    ratio = ((upper[i] - f) if df > 0.0 else (lower[i] - f)) / df
+                    if ratio < lam:
+                        lam = ratio
+            if lam < 0.0:
+                lam = 0.0
+            for i in range(n):
+                r = Bp[i]
+                df = r[0] * m0 + r[1] * m1 + r[2] * m2 + r[3] * m3 + r[4] * m4 + r[5] * m5
+                O[O_THRUST + i] = O[O_THRUST + i] + lam * df
+        for i in range(n):              # guards rounding only
+            O[O_THRUST + i] = min(max(O[O_THRUST + i], lower[i]), upper[i])
+    for k in range(6):
+        row = B[k]
+        acc = 0.0
+        for i in range(n):
+            acc += row[i] * O[O_THRUST + i]
+        O[O_ACHIEVED + k] = acc
+    return not inside
+
+
+@maybe_njit
+def thrust_to_command(O, n, f_fwd, f_rev):
+    """Signed-square map u = sign(f) sqrt(min(|f| / F, 1)), F = F_fwd for f >= 0 else F_rev
+    (allocation/thrust_map.py), from O[O_THRUST:+n] into O[O_THRUST + n:+n]; NaN -> 0."""
+    for i in range(n):
+        f = O[O_THRUST + i]
+        scale = f_fwd if f >= 0.0 else f_rev
+        u = math.copysign(math.sqrt(min(abs(f) / scale, 1.0)), f)
+        O[O_THRUST + n + i] = 0.0 if u != u else u
+
+
+@maybe_njit
+def observer_input(S, O, B, MBi, n, lag, lag_keep, lag_mean):
+    """The observer's model input over the next interval: f_prev = [M1^-1 (tau1 - n1); M2^-1 (tau2 - n2)]
+    (MBi: the block-diagonal inverse, 6x6) with tau the achieved wrench, or with lag the wrench of the mean
+    thrust of a first-order lag over the coming interval:
+    f(s) = f_c + (f_0 - f_c) e^{-s/T}, mean over h = f_c + (f_0 - f_c) T/h (1 - e^{-h/T}).
+    lag_keep = e^{-h/T}; lag_mean = T/h."""
+    if lag:
+        for k in range(6):
+            S[S_F_PREV + k] = 0.0         # scratch: tau = B f_mean, accumulated below
+        for i in range(n):
+            f_c = O[O_THRUST + i]
+            f_0 = S[S_F_EST + i]
+            f_mean = f_c + (f_0 - f_c) * lag_mean * (1.0 - lag_keep)
+            S[S_F_EST + i] = f_c + (f_0 - f_c) * lag_keep
+            for k in range(6):
+                S[S_F_PREV + k] += B[k][i] * f_mean
+        r0, r1, r2 = S[S_F_PREV + 0] - S[S_N + 0], S[S_F_PREV + 1] - S[S_N + 1], S[S_F_PREV + 2] - S[S_N + 2]
+        r3, r4, r5 = S[S_F_PREV + 3] - S[S_N + 3], S[S_F_PREV + 4] - S[S_N + 4], S[S_F_PREV + 5] - S[S_N + 5]
+    else:
+        r0, r1, r2 = O[O_ACHIEVED + 0] - S[S_N + 0], O[O_ACHIEVED + 1] - S[S_N + 1], O[O_ACHIEVED + 2] - S[S_N + 2]
+        r3, r4, r5 = O[O_ACHIEVED + 3] - S[S_N + 3], O[O_ACHIEVED + 4] - S[S_N + 4], O[O_ACHIEVED + 5] - S[S_N + 5]
+    for k in range(6):
+        m = MBi[k]
+        S[S_F_PREV + k] = m[0] * r0 + m[1] * r1 + m[2] * r2 + m[3] * r3 + m[4] * r4 + m[5] * r5
+
+
+@maybe_njit
+def blf_control_step(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, AB, ABp, lower, upper, centre, masks,
+                     wlim, MBi, f_fwd, f_rev, lag, lag_keep, lag_mean, S, O):
+    """One whole control tick of the BLF law (tracking/blf.py BlfController.step): law -> non-finite
+    guard and wrench limits -> allocation -> thrust map -> boundary report -> observer input.
+    Fills O (see O_*) and S (see S_*); returns the scalars named in R_FIELDS."""
+    guard, V1, V2, W, W2, z4, alpha2, rho_1, rho_2 = blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O)
+    tot = 0.0
+    for k in range(6):
+        tot += abs(O[O_WRENCH + k])
+    nonfinite = not math.isfinite(tot)        # any NaN/inf makes the sum so
+    for k in range(6):
+        O[O_WRENCH + k] = 0.0 if nonfinite else min(max(O[O_WRENCH + k], -wlim[k]), wlim[k])
+    n = len(lower)
+    saturated = allocate(O, AB, ABp, lower, upper, centre, masks)
+    thrust_to_command(O, n, f_fwd, f_rev)
+    # the boundary report (tracking/controller.py Controller.report)
+    zx, zy, zz = O[O_ZA1 + 0], O[O_ZA1 + 1], O[O_ZA1 + 2]
+    dist = math.sqrt(zx * zx + zy * zy + zz * zz)
+    r_in = math.sqrt(LP[6])
+    yaw_err = wrap_angle_f(eta[5] - ref[9])
+    observer_input(S, O, AB, MBi, n, lag, lag_keep, lag_mean)
+    S[S_T_OBS] = t
+    S[S_STARTED] = 1.0
+    return (saturated, guard, nonfinite, V1, V2, W, W2, z4, alpha2, dist, r_in, rho_1, yaw_err, rho_2)
+
+
+def _flat(a) -> tuple:
+    return tuple(float(x) for x in np.asarray(a, dtype=float).ravel())
+
+
+def _rows(a) -> tuple:
+    return tuple(tuple(float(x) for x in row) for row in np.asarray(a, dtype=float))
+
+
+class BlfFloatController(Controller):
+    """BlfController (tracking/blf.py) with the whole tick in plain floats (`blf_control_step`).
+
+    Same API and outputs: step(t, eta, nu) -> ControlOutput with the same flags and extras; reset().
+    `observer_state()` gives (v_hat, d_hat, v_tilde) as arrays (v_hat None before the first tick), as
+    BlfController.obs holds them."""
+
+    name = "blf"
+
+    def __init__(self, model, reference, boundaries: Boundaries, gains: BlfGains = BlfGains(), **kw):
+        super().__init__(model, reference, boundaries, **kw)
+        self.gains = g = gains
+        bd = boundaries
+        M1 = model.M1
+        self._LP = ((float(g.beta_1), float(g.beta_2), float(g.guard_fraction), float(bd.rho_01),
+                     float(bd.rho_inf1), float(bd.lambda_1), float(bd.eps_1b), float(bd.rho_02),
+                     float(bd.rho_inf2), float(bd.lambda_2)) + _flat(M1) + _flat(model.M2_inv))
+        p = model.p
+        W, B = float(p.weight), float(p.buoyancy)
+        xg, yg, zg = (float(v) for v in p.r_g)
+        xb, yb, zb = (float(v) for v in p.r_b)
+        self._MC = ((float(p.mass), xg, yg, zg) + _flat(model.I_o) + _flat(np.diag(model.MA))
+                    + _flat(p.damping_linear) + _flat(p.damping_quadratic)
+                    + (W - B, xg * W - xb * B, yg * W - yb * B, zg * W - zb * B))
+        # (18) on v with k1..k4 and (19) on omega with p1..p4
+        self._K = tuple((float(k),) * 3 + (float(pp),) * 3 for k, pp in (
+            (g.k1, g.p1), (g.k2, g.p2), (g.k3, g.p3), (g.k4, g.p4)))
+        al = self.allocator
+        self._AB = _rows(al.B)
+        self._ABp = _rows(al.B_pinv)
+        self._lower, self._upper = _flat(al.lower), _flat(al.upper)
+        self._centre = _flat(al.centre_offset)
+        self._masks = _rows(al.groups)
+        self._wlim = _flat(self.wrench_limit)
+        MBi = np.zeros((6, 6))
+        MBi[:3, :3] = model.M1_inv
+        MBi[3:, 3:] = model.M2_inv
+        self._MBi = _rows(MBi)
+        h = self.period
+        T = float(p.thrusters.time_constant_s)
+        self._lag = bool(g.observer_thruster_lag)
+        self._lag_keep = math.exp(-h / T)
+        self._lag_mean = T / h
+        self._n_thr = n = len(self._lower)
+        self._r_inner = math.sqrt(bd.eps_1b)
+        self._S = self._buffer(state_size(n))
+        self._O = self._buffer(output_size(n))
+        self._last_extra = {}
+
+    @staticmethod
+    def _buffer(size: int):
+        return np.zeros(size) if JIT_ACTIVE else [0.0] * size
+
+    def reset(self):
+        super().reset()
+        self._S = self._buffer(state_size(self._n_thr))
+
+    def observer_state(self):
+        S = self._S
+        v_hat = None if S[S_STARTED] == 0.0 else np.array(S[S_V_HAT:S_V_HAT + 6], dtype=float)
+        return (v_hat, np.array(S[S_D_HAT:S_D_HAT + 6], dtype=float),
+                np.array(S[S_V_TILDE:S_V_TILDE + 6], dtype=float))
+
+    def law(self, t, eta, nu, ref):
+        raise NotImplementedError("BlfFloatController runs the whole tick in step(); the law alone is "
+                                  "tracking.blf.BlfController.law")
+
+    def step(self, t: float, eta: np.ndarray, nu: np.ndarray) -> ControlOutput:
+        t = float(t)
+        ref = self.reference.sample(t)
+        jump = False
+        if self._t_prev is not None and self._jumps:
+            jump = bisect.bisect_right(self._jumps, t) > bisect.bisect_right(self._jumps, self._t_prev)
+        rp, rv, ra = ref.p.tolist(), ref.v.tolist(), ref.a.tolist()
+        rt = (rp[0], rp[1], rp[2], rv[0], rv[1], rv[2], ra[0], ra[1], ra[2],
+              float(ref.psi), float(ref.psi_dot), float(ref.psi_ddot))
+        et = tuple(eta.tolist()) if isinstance(eta, np.ndarray) else tuple(float(x) for x in eta)
+        nt = tuple(nu.tolist()) if isinstance(nu, np.ndarray) else tuple(float(x) for x in nu)
+        S, O = self._S, self._O
+        K1, K2, K3, K4 = self._K
+        (saturated, guard, nonfinite, V1, V2, W, W2, z4, alpha2, dist, r_in, r_out, yaw_err,
+         yaw_bound) = blf_control_step(
+            t, et, nt, rt, self._LP, self._MC, K1, K2, K3, K4, self._AB, self._ABp, self._lower,
+            self._upper, self._centre, self._masks, self._wlim, self._MBi, self._fmax, self._frev,
+            self._lag, self._lag_keep, self._lag_mean, S, O)
+        n = self._n_thr
+        d1 = np.array(S[S_D_HAT:S_D_HAT + 3], dtype=float)
+        d2 = np.array(S[S_D_HAT + 3:S_D_HAT + 6], dtype=float)
+        achieved = np.array(O[O_ACHIEVED:O_ACHIEVED + 6], dtype=float)
+        self.last_achieved = achieved
+        self._t_prev = t
+        extra = {"V1": V1, "V2": V2, "W": W, "W2": W2, "z3": np.array(O[O_Z3:O_Z3 + 3], dtype=float),
+                 "z4": z4, "alpha1": np.array(O[O_ALPHA1:O_ALPHA1 + 3], dtype=float), "alpha2": alpha2,
+                 "guard": float(guard), "d1_hat": d1, "d2_hat": d2}
+        self._last_extra = extra
+        yaw_err = float(yaw_err)
+        yaw_bound = float(yaw_bound)
+        dist = float(dist)
+        return ControlOutput(
+            t=t, wrench=np.array(O[O_WRENCH:O_WRENCH + 6], dtype=float), achieved=achieved,
+            thrust=np.array(O[O_THRUST:O_THRUST + n], dtype=float),
+            command=np.array(O[O_THRUST + n:O_THRUST + 2 * n], dtype=float), ref=ref,
+            z_a1=np.array(O[O_ZA1:O_ZA1 + 3], dtype=float), distance=dist, r_inner=float(r_in),
+            r_outer=float(r_out), yaw_error=yaw_err, yaw_bound=yaw_bound, d1_hat=d1, d2_hat=d2,
+            saturated=bool(saturated), boundary_breach=not (r_in < dist < r_out),
+            yaw_breach=not abs(yaw_err) < yaw_bound, guard_active=bool(guard), reference_jump=jump,
+            nonfinite=bool(nonfinite), extra=extra)
