@@ -313,11 +313,12 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
 
 
 @maybe_njit
-def allocate(O, B, Bp, lower, upper, centre, masks):
+def allocate(O, BT, Bp, lower, upper, centre, masks):
     """Weighted pseudo-inverse allocation with prioritised saturation (allocation/solver.py) of the
     wrench O[O_WRENCH:+6] into the thrusts O[O_THRUST:+n] and B f into O[O_ACHIEVED:+6].
     Unsaturated: f = B_W^+ tau (Fossen 11.2.2). Saturated: f = clip(null-space centre), then per priority
-    group f += lam B_W^+ (tau * mask) with the largest lam in [0, 1] inside the limits. Returns saturated."""
+    group f += lam B_W^+ (tau * mask) with the largest lam in [0, 1] inside the limits. BT = B^T (n x 6).
+    Returns saturated."""
     n = len(lower)
     t0, t1, t2 = O[O_WRENCH + 0], O[O_WRENCH + 1], O[O_WRENCH + 2]
     t3, t4, t5 = O[O_WRENCH + 3], O[O_WRENCH + 4], O[O_WRENCH + 5]
@@ -351,12 +352,18 @@ def allocate(O, B, Bp, lower, upper, centre, masks):
                 O[O_THRUST + i] = O[O_THRUST + i] + lam * df
         for i in range(n):              # guards rounding only
             O[O_THRUST + i] = min(max(O[O_THRUST + i], lower[i]), upper[i])
-    for k in range(6):
-        row = B[k]
-        acc = 0.0
-        for i in range(n):
-            acc += row[i] * O[O_THRUST + i]
-        O[O_ACHIEVED + k] = acc
+    a0 = a1 = a2 = a3 = a4 = a5 = 0.0          # achieved = B f, B^T row by row (column i of B)
+    for i in range(n):
+        f = O[O_THRUST + i]
+        col = BT[i]
+        a0 += col[0] * f
+        a1 += col[1] * f
+        a2 += col[2] * f
+        a3 += col[3] * f
+        a4 += col[4] * f
+        a5 += col[5] * f
+    O[O_ACHIEVED + 0], O[O_ACHIEVED + 1], O[O_ACHIEVED + 2] = a0, a1, a2
+    O[O_ACHIEVED + 3], O[O_ACHIEVED + 4], O[O_ACHIEVED + 5] = a3, a4, a5
     return not inside
 
 
@@ -372,34 +379,38 @@ def thrust_to_command(O, n, f_fwd, f_rev):
 
 
 @maybe_njit
-def observer_input(S, O, B, MBi, n, lag, lag_keep, lag_mean):
+def observer_input(S, O, BT, MBi, n, lag, lag_keep, lag_mean):
     """The observer's model input over the next interval: f_prev = [M1^-1 (tau1 - n1); M2^-1 (tau2 - n2)]
-    (MBi: the block-diagonal inverse, 6x6) with tau the achieved wrench, or with lag the wrench of the mean
+    (MBi: the block-diagonal inverse, 6x6; BT = B^T) with tau the achieved wrench, or with lag the wrench of the mean
     thrust of a first-order lag over the coming interval:
     f(s) = f_c + (f_0 - f_c) e^{-s/T}, mean over h = f_c + (f_0 - f_c) T/h (1 - e^{-h/T}).
     lag_keep = e^{-h/T}; lag_mean = T/h."""
     if lag:
-        for k in range(6):
-            S[S_F_PREV + k] = 0.0         # scratch: tau = B f_mean, accumulated below
+        t0 = t1 = t2 = t3 = t4 = t5 = 0.0      # tau = B f_mean
         for i in range(n):
             f_c = O[O_THRUST + i]
             f_0 = S[S_F_EST + i]
             f_mean = f_c + (f_0 - f_c) * lag_mean * (1.0 - lag_keep)
             S[S_F_EST + i] = f_c + (f_0 - f_c) * lag_keep
-            for k in range(6):
-                S[S_F_PREV + k] += B[k][i] * f_mean
-        r0, r1, r2 = S[S_F_PREV + 0] - S[S_N + 0], S[S_F_PREV + 1] - S[S_N + 1], S[S_F_PREV + 2] - S[S_N + 2]
-        r3, r4, r5 = S[S_F_PREV + 3] - S[S_N + 3], S[S_F_PREV + 4] - S[S_N + 4], S[S_F_PREV + 5] - S[S_N + 5]
+            col = BT[i]
+            t0 += col[0] * f_mean
+            t1 += col[1] * f_mean
+            t2 += col[2] * f_mean
+            t3 += col[3] * f_mean
+            t4 += col[4] * f_mean
+            t5 += col[5] * f_mean
     else:
-        r0, r1, r2 = O[O_ACHIEVED + 0] - S[S_N + 0], O[O_ACHIEVED + 1] - S[S_N + 1], O[O_ACHIEVED + 2] - S[S_N + 2]
-        r3, r4, r5 = O[O_ACHIEVED + 3] - S[S_N + 3], O[O_ACHIEVED + 4] - S[S_N + 4], O[O_ACHIEVED + 5] - S[S_N + 5]
+        t0, t1, t2 = O[O_ACHIEVED + 0], O[O_ACHIEVED + 1], O[O_ACHIEVED + 2]
+        t3, t4, t5 = O[O_ACHIEVED + 3], O[O_ACHIEVED + 4], O[O_ACHIEVED + 5]
+    r0, r1, r2 = t0 - S[S_N + 0], t1 - S[S_N + 1], t2 - S[S_N + 2]
+    r3, r4, r5 = t3 - S[S_N + 3], t4 - S[S_N + 4], t5 - S[S_N + 5]
     for k in range(6):
         m = MBi[k]
         S[S_F_PREV + k] = m[0] * r0 + m[1] * r1 + m[2] * r2 + m[3] * r3 + m[4] * r4 + m[5] * r5
 
 
 @maybe_njit
-def blf_control_step(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, AB, ABp, lower, upper, centre, masks,
+def blf_control_step(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, ABT, ABp, lower, upper, centre, masks,
                      wlim, MBi, f_fwd, f_rev, lag, lag_keep, lag_mean, S, O):
     """One whole control tick of the BLF law (tracking/blf.py BlfController.step): law -> non-finite
     guard and wrench limits -> allocation -> thrust map -> boundary report -> observer input.
@@ -412,14 +423,14 @@ def blf_control_step(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, AB, ABp, lower, up
     for k in range(6):
         O[O_WRENCH + k] = 0.0 if nonfinite else min(max(O[O_WRENCH + k], -wlim[k]), wlim[k])
     n = len(lower)
-    saturated = allocate(O, AB, ABp, lower, upper, centre, masks)
+    saturated = allocate(O, ABT, ABp, lower, upper, centre, masks)
     thrust_to_command(O, n, f_fwd, f_rev)
     # the boundary report (tracking/controller.py Controller.report)
     zx, zy, zz = O[O_ZA1 + 0], O[O_ZA1 + 1], O[O_ZA1 + 2]
     dist = math.sqrt(zx * zx + zy * zy + zz * zz)
     r_in = math.sqrt(LP[6])
     yaw_err = wrap_angle_f(eta[5] - ref[9])
-    observer_input(S, O, AB, MBi, n, lag, lag_keep, lag_mean)
+    observer_input(S, O, ABT, MBi, n, lag, lag_keep, lag_mean)
     S[S_T_OBS] = t
     S[S_STARTED] = 1.0
     return (saturated, guard, nonfinite, V1, V2, W, W2, z4, alpha2, dist, r_in, rho_1, yaw_err, rho_2)
@@ -461,7 +472,7 @@ class BlfFloatController(Controller):
         self._K = tuple((float(k),) * 3 + (float(pp),) * 3 for k, pp in (
             (g.k1, g.p1), (g.k2, g.p2), (g.k3, g.p3), (g.k4, g.p4)))
         al = self.allocator
-        self._AB = _rows(al.B)
+        self._ABT = _rows(al.B.T)
         self._ABp = _rows(al.B_pinv)
         self._lower, self._upper = _flat(al.lower), _flat(al.upper)
         self._centre = _flat(al.centre_offset)
@@ -515,28 +526,24 @@ class BlfFloatController(Controller):
         K1, K2, K3, K4 = self._K
         (saturated, guard, nonfinite, V1, V2, W, W2, z4, alpha2, dist, r_in, r_out, yaw_err,
          yaw_bound) = blf_control_step(
-            t, et, nt, rt, self._LP, self._MC, K1, K2, K3, K4, self._AB, self._ABp, self._lower,
+            t, et, nt, rt, self._LP, self._MC, K1, K2, K3, K4, self._ABT, self._ABp, self._lower,
             self._upper, self._centre, self._masks, self._wlim, self._MBi, self._fmax, self._frev,
             self._lag, self._lag_keep, self._lag_mean, S, O)
         n = self._n_thr
-        d1 = np.array(S[S_D_HAT:S_D_HAT + 3], dtype=float)
-        d2 = np.array(S[S_D_HAT + 3:S_D_HAT + 6], dtype=float)
-        achieved = np.array(O[O_ACHIEVED:O_ACHIEVED + 6], dtype=float)
+        Oa = np.array(O, dtype=float)           # one copy per tick; the fields below are views of it
+        d = np.array(S[S_D_HAT:S_D_HAT + 6], dtype=float)
+        d1, d2 = d[:3], d[3:]
+        achieved = Oa[O_ACHIEVED:O_ACHIEVED + 6]
         self.last_achieved = achieved
         self._t_prev = t
-        extra = {"V1": V1, "V2": V2, "W": W, "W2": W2, "z3": np.array(O[O_Z3:O_Z3 + 3], dtype=float),
-                 "z4": z4, "alpha1": np.array(O[O_ALPHA1:O_ALPHA1 + 3], dtype=float), "alpha2": alpha2,
-                 "guard": float(guard), "d1_hat": d1, "d2_hat": d2}
+        extra = {"V1": V1, "V2": V2, "W": W, "W2": W2, "z3": Oa[O_Z3:O_Z3 + 3], "z4": z4,
+                 "alpha1": Oa[O_ALPHA1:O_ALPHA1 + 3], "alpha2": alpha2, "guard": float(guard),
+                 "d1_hat": d1, "d2_hat": d2}
         self._last_extra = extra
-        yaw_err = float(yaw_err)
-        yaw_bound = float(yaw_bound)
-        dist = float(dist)
         return ControlOutput(
-            t=t, wrench=np.array(O[O_WRENCH:O_WRENCH + 6], dtype=float), achieved=achieved,
-            thrust=np.array(O[O_THRUST:O_THRUST + n], dtype=float),
-            command=np.array(O[O_THRUST + n:O_THRUST + 2 * n], dtype=float), ref=ref,
-            z_a1=np.array(O[O_ZA1:O_ZA1 + 3], dtype=float), distance=dist, r_inner=float(r_in),
-            r_outer=float(r_out), yaw_error=yaw_err, yaw_bound=yaw_bound, d1_hat=d1, d2_hat=d2,
-            saturated=bool(saturated), boundary_breach=not (r_in < dist < r_out),
-            yaw_breach=not abs(yaw_err) < yaw_bound, guard_active=bool(guard), reference_jump=jump,
-            nonfinite=bool(nonfinite), extra=extra)
+            t=t, wrench=Oa[O_WRENCH:O_WRENCH + 6], achieved=achieved, thrust=Oa[O_THRUST:O_THRUST + n],
+            command=Oa[O_THRUST + n:O_THRUST + 2 * n], ref=ref, z_a1=Oa[O_ZA1:O_ZA1 + 3],
+            distance=float(dist), r_inner=float(r_in), r_outer=float(r_out), yaw_error=float(yaw_err),
+            yaw_bound=float(yaw_bound), d1_hat=d1, d2_hat=d2, saturated=bool(saturated),
+            boundary_breach=not (r_in < dist < r_out), yaw_breach=not abs(yaw_err) < yaw_bound,
+            guard_active=bool(guard), reference_jump=jump, nonfinite=bool(nonfinite), extra=extra)
