@@ -1,0 +1,175 @@
+"""A lean MAVLink 2 codec for the three messages of the control loop's hot path, with `struct`.
+
+* decode ODOMETRY (#331): `decode_odometry(frame) -> Odometry | None`
+* encode HIL_ACTUATOR_CONTROLS (#93): `encode_actuator_controls(...)`, `pack_actuator_controls(mav, ...)`
+* encode RC_CHANNELS_OVERRIDE (#70): `encode_rc_channels_override(...)`
+
+The frames are byte-identical to pymavlink's (`pymavlink.dialects.v20.common`, the codec for everything
+else; tests/unit/test_fastlink.py proves it on random inputs): MAVLink 2 header, the payload in wire
+order (fields sorted by type size, extensions last), trailing zero bytes of the payload truncated on
+encode and zero-extended on decode, and the X.25 checksum (CRC-16/MCRF4XX) over header[1:] + payload +
+CRC_EXTRA. Anything this codec does not handle is left to pymavlink: `decode_odometry` returns None for a
+signed frame or any other incompatibility flag, a MAVLink 1 frame, another message, a bad length or a bad
+CRC (the caller hands such a datagram to pymavlink, which parses or counts it), and
+`pack_actuator_controls` packs with pymavlink when the link signs its outgoing frames.
+Pure: no I/O.
+"""
+from __future__ import annotations
+
+import binascii
+import struct
+from typing import NamedTuple
+
+STX_V2 = 0xFD
+HEADER_LEN = 10                 # magic, len, incompat, compat, seq, sysid, compid, msgid (3 bytes)
+IFLAG_SIGNED = 0x01
+
+ODOMETRY_ID = 331
+HIL_ACTUATOR_CONTROLS_ID = 93
+RC_CHANNELS_OVERRIDE_ID = 70
+#: CRC_EXTRA of each message (the seed MAVLink derives from the message's definition in common.xml)
+CRC_EXTRA = {ODOMETRY_ID: 91, HIL_ACTUATOR_CONTROLS_ID: 47, RC_CHANNELS_OVERRIDE_ID: 124}
+
+_HEADER = struct.Struct("<BBBBBBBHB")
+# ODOMETRY in wire order: time_usec, x, y, z, q[4], vx, vy, vz, rollspeed, pitchspeed, yawspeed,
+# pose_covariance[21], velocity_covariance[21] (skipped here), frame_id, child_frame_id, then the
+# MAVLink 2 extensions reset_counter, estimator_type, quality (int8)
+_ODOMETRY = struct.Struct("<Q13f168xBBBBb")
+ODOMETRY_LEN = _ODOMETRY.size   # 233
+# HIL_ACTUATOR_CONTROLS in wire order: time_usec, flags (uint64), controls[16], mode
+_HIL_ACTUATOR_CONTROLS = struct.Struct("<QQ16fB")
+# RC_CHANNELS_OVERRIDE in wire order: chan1..8_raw, target_system, target_component, chan9..18_raw
+_RC_CHANNELS_OVERRIDE = struct.Struct("<8HBB10H")
+_MAV_MODE_FLAG_SAFETY_ARMED = 128
+_ZERO16 = (0.0,) * 16
+
+try:                            # the C CRC-16/MCRF4XX pymavlink itself uses (fastcrc is its dependency)
+    from fastcrc.crc16 import mcrf4xx as _mcrf4xx
+except ImportError:             # pragma: no cover - exercised by the tests through crc_x25_binascii
+    _mcrf4xx = None
+
+_REV8 = bytes(int(f"{i:08b}"[::-1], 2) for i in range(256))
+
+
+def crc_x25_binascii(data: bytes, crc: int = 0xFFFF) -> int:
+    """CRC-16/MCRF4XX (MAVLink's X.25 checksum: reflected poly 0x8408, init 0xFFFF, no final xor) from
+    binascii's CRC-CCITT (poly 0x1021, not reflected): a reflected CRC is the bit-reversed CRC of the
+    bit-reversed bytes with the bit-reversed initial value."""
+    r = binascii.crc_hqx(data.translate(_REV8), int(f"{crc:016b}"[::-1], 2))
+    return int(f"{r:016b}"[::-1], 2)
+
+
+def crc_x25(data: bytes, crc: int = 0xFFFF) -> int:
+    """MAVLink's X.25 checksum of `data` continuing from `crc`."""
+    return _mcrf4xx(data, crc) if _mcrf4xx is not None else crc_x25_binascii(data, crc)
+
+
+class Odometry(NamedTuple):
+    """The ODOMETRY fields rtd reads, with the attribute names of pymavlink's message (so
+    wire.odometry.check_odometry and odometry_state take it as they take pymavlink's)."""
+    time_usec: int
+    x: float
+    y: float
+    z: float
+    q: tuple
+    vx: float
+    vy: float
+    vz: float
+    rollspeed: float
+    pitchspeed: float
+    yawspeed: float
+    frame_id: int
+    child_frame_id: int
+    reset_counter: int
+    estimator_type: int
+    quality: int
+    seq: int
+    src_system: int
+    src_component: int
+
+    def get_srcSystem(self) -> int:
+        return self.src_system
+
+    def get_srcComponent(self) -> int:
+        return self.src_component
+
+    def get_seq(self) -> int:
+        return self.seq
+
+    def get_type(self) -> str:
+        return "ODOMETRY"
+
+
+def decode_odometry(frame) -> Odometry | None:
+    """One unsigned MAVLink 2 ODOMETRY frame (exactly the bytes of `frame`, e.g. one UDP datagram) ->
+    its fields; None for anything else (not MAVLink 2, incompatibility flags set (signed), another
+    message, length not matching, bad CRC): hand those bytes to pymavlink."""
+    n = len(frame)
+    if n < HEADER_LEN + 2 or frame[0] != STX_V2 or frame[2] != 0:
+        return None
+    if frame[7] | (frame[8] << 8) | (frame[9] << 16) != ODOMETRY_ID:
+        return None
+    plen = frame[1]
+    end = HEADER_LEN + plen
+    if n != end + 2:
+        return None
+    body = bytes(frame[1:end])
+    crc = crc_x25(body + b"\x5b")                               # CRC_EXTRA[ODOMETRY_ID] == 91
+    if crc != frame[end] | (frame[end + 1] << 8):
+        return None
+    payload = body[HEADER_LEN - 1:]
+    if plen < ODOMETRY_LEN:                                     # MAVLink 2: trailing zeros were cut
+        payload += bytes(ODOMETRY_LEN - plen)
+    elif plen > ODOMETRY_LEN:                                   # longer (a newer definition): as pymavlink
+        payload = payload[:ODOMETRY_LEN]
+    (t, x, y, z, q0, q1, q2, q3, vx, vy, vz, p, q, r, frame_id, child, reset, est,
+     quality) = _ODOMETRY.unpack(payload)
+    return Odometry(t, x, y, z, (q0, q1, q2, q3), vx, vy, vz, p, q, r, frame_id, child, reset, est, quality,
+                    frame[4], frame[5], frame[6])
+
+
+def encode_frame(msg_id: int, payload: bytes, seq: int, src_system: int, src_component: int) -> bytes:
+    """An unsigned MAVLink 2 frame of `payload` (in wire order, full length): trailing zero bytes cut
+    (at least one byte kept), header, X.25 CRC with the message's CRC_EXTRA."""
+    plen = len(payload)
+    while plen > 1 and payload[plen - 1] == 0:
+        plen -= 1
+    head = _HEADER.pack(STX_V2, plen, 0, 0, seq, src_system, src_component, msg_id & 0xFFFF, msg_id >> 16)
+    body = head[1:] + payload[:plen]
+    crc = crc_x25(body + bytes((CRC_EXTRA[msg_id],)))
+    return b"\xfd" + body + bytes((crc & 0xFF, crc >> 8))
+
+
+def encode_actuator_controls(seq: int, src_system: int, src_component: int, time_usec: int, controls,
+                             mode: int, flags: int) -> bytes:
+    """HIL_ACTUATOR_CONTROLS (#93): controls (up to 16, padded with 0.0), mode (MAV_MODE_FLAG bits),
+    flags (bit 0: lockstep)."""
+    c = tuple(controls)
+    if len(c) < 16:
+        c = c + _ZERO16[len(c):]
+    payload = _HIL_ACTUATOR_CONTROLS.pack(time_usec, flags, *c[:16], mode)
+    return encode_frame(HIL_ACTUATOR_CONTROLS_ID, payload, seq, src_system, src_component)
+
+
+def pack_actuator_controls(mav, time_usec: int, commands, armed: bool, lockstep: bool) -> bytes:
+    """The frame of wire.mavlink.actuator_controls(time_usec, commands, armed, lockstep).pack(mav), with
+    mav's seq and ids (mav.seq is not advanced, as with pymavlink's pack); pymavlink packs it when mav
+    signs its outgoing frames."""
+    if mav.signing.sign_outgoing:
+        from .mavlink import actuator_controls
+        return actuator_controls(time_usec, commands, armed, lockstep).pack(mav)
+    c = commands.tolist() if hasattr(commands, "tolist") else [float(v) for v in commands]
+    return encode_actuator_controls(mav.seq, mav.srcSystem, mav.srcComponent, int(time_usec), c,
+                                    _MAV_MODE_FLAG_SAFETY_ARMED if armed else 0, 1 if lockstep else 0)
+
+
+def encode_rc_channels_override(seq: int, src_system: int, src_component: int, target_system: int,
+                                target_component: int, channels) -> bytes:
+    """RC_CHANNELS_OVERRIDE (#70): channels = chan1_raw .. chan18_raw (PWM us; up to 18, the missing ones
+    0: for chan9..18 "ignore", for chan1..8 "release to RC"; UINT16_MAX: ignore)."""
+    ch = tuple(channels)
+    if len(ch) > 18:
+        raise ValueError("RC_CHANNELS_OVERRIDE: at most 18 channels")
+    ch = ch + (0,) * (18 - len(ch))
+    payload = _RC_CHANNELS_OVERRIDE.pack(*ch[:8], target_system, target_component, *ch[8:])
+    return encode_frame(RC_CHANNELS_OVERRIDE_ID, payload, seq, src_system, src_component)
