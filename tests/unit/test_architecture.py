@@ -10,6 +10,7 @@ Libraries under them import no program, and each imports only the libraries belo
     analysis                     plots and analysis of recorded runs
 """
 import ast
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -30,6 +31,9 @@ LIBRARIES = {
 PROJECT = set(PROGRAMS) | set(LIBRARIES)
 TRANSPORTS = {"pymavlink", "can", "dronecan", "socket", "serial", "subprocess", "threading"}
 HEAVY = {"sitl", "matplotlib", "sympy", "rtctl", "scipy", "numba", "dask", "distributed"}
+#: the one place a heavy package may be imported from, lazily and only on request: tracking/jit.py loads
+#: numba when RT_JIT=1 (SITL campaigns); importing the daemon with RT_JIT unset must still load none
+OPTIONAL_HEAVY = {("tracking/jit.py", "numba")}
 
 
 def imports(path: Path):
@@ -90,7 +94,8 @@ def test_math_libraries_do_no_io(lib):
 
 def test_daemon_imports_no_plotting_or_simulator():
     bad = [f"{f.relative_to(ROOT)}:{ln} imports {top}" for pkg in ("daemon", "tracking", "wire", "runtime")
-           for f in sources(pkg) for top, ln in imports(f) if top in HEAVY | {"analysis"}]
+           for f in sources(pkg) for top, ln in imports(f) if top in HEAVY | {"analysis"}
+           and (f.relative_to(ROOT).as_posix(), top) not in OPTIONAL_HEAVY]
     assert not bad, bad
 
 
@@ -126,9 +131,12 @@ def test_graph_is_acyclic_and_programs_are_leaves():
 
 def test_importing_the_daemon_loads_no_simulator_or_plotting():
     code = ("import sys, importlib\n"
-            "for m in ('daemon.main', 'daemon.loop', 'daemon.config', 'tracking.laws', 'tracking.blf'):\n"
+            "for m in ('daemon.main', 'daemon.loop', 'daemon.config', 'tracking.laws', 'tracking.blf',\n"
+            "          'tracking.blf_float', 'tracking.jit', 'wire.fastlink'):\n"
             "    importlib.import_module(m)\n"
             f"bad = sorted(m for m in sys.modules if m.split('.')[0] in {sorted(HEAVY | {'analysis'})!r})\n"
             "print(bad); sys.exit(1 if bad else 0)\n")
-    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60)
+    env = {k: v for k, v in os.environ.items() if k != "RT_JIT"}
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60,
+                       env=env)
     assert r.returncode == 0, r.stdout + r.stderr
