@@ -3,8 +3,17 @@
     rt-sitl bench [--duration 200] [--ticks 3000] [--scenario paper] [--controller blf] [--out DIR]
 
 tick_us_p50/p99     one daemon tick in process, on states of a closed-loop run: ODOMETRY decode (pymavlink)
-                    + sanity check + quaternion->Euler + observer/law/allocation (Controller.step) +
-                    HIL_ACTUATOR_CONTROLS encode. Also reported split: law_us_*, io_us_*.
+                    + sanity check + quaternion->Euler + observer/law/allocation (Controller.step; for blf
+                    the float law, tracking/blf_float.py) + HIL_ACTUATOR_CONTROLS encode. Also reported
+                    split: law_us_*, io_us_*. In the same run, interleaved on the same states:
+                    tick_reference_us_* (the tick with the numpy law tracking/blf.py), tick_lean_us_* (float
+                    law + the lean codec wire/fastlink.py), law_reference_us_* (numpy law alone),
+                    decode_/encode_pymavlink_us_* / decode_/encode_lean_us_*, and their ratios law_speedup,
+                    tick_speedup (tick_reference / tick_lean), decode_speedup, encode_speedup.
+instructions        `python -m sitl.bench --callgrind [PATH ...]` (valgrind): instructions per tick of each
+                    path above (tick, tick_reference, tick_lean, law, law_reference, decode_pymavlink,
+                    decode_lean, encode_pymavlink, encode_lean) and their ratios, from two runs of 50 and
+                    250 ticks with the same setup, (I(250) - I(50)) / 200: a figure machine noise leaves alone.
 latency_us_p50/p99  ODOMETRY sent by the SITL -> the command answering it received back (loopback UDP,
                     measured in the SITL process during the demo).
 lockstep_rtf        simulated seconds per wall second of the lockstep demo loop over sockets.
@@ -42,62 +51,193 @@ def _pct(a, q):
     return round(float(np.percentile(np.asarray(a), q)), 1)
 
 
-def bench_tick(scenario: str = "paper", controller: str = "blf", ticks: int = 3000) -> dict:
-    """In-process timing of the daemon's per-tick work on realistic states."""
+TICK_PATHS = ("tick", "tick_reference", "tick_lean", "law", "law_reference", "decode_pymavlink",
+              "decode_lean", "encode_pymavlink", "encode_lean")
+
+
+def _tick_setup(scenario: str, controller: str, ticks: int):
+    """Closed-loop states of `scenario` and their ODOMETRY frames (recorded, not timed), and one callable
+    per path of TICK_PATHS (None where it does not apply: the reference/float pair is the BLF law's):
+
+    tick            the daemon's tick as wired today: ODOMETRY decode (pymavlink) + sanity check +
+                    quaternion->Euler + Controller.step (make_controller's default: for blf the float
+                    law) + HIL_ACTUATOR_CONTROLS encode (pymavlink)
+    tick_reference  the same with the numpy law (tracking/blf.py): the tick before the float law
+    tick_lean       the same with the float law and the lean codec (wire/fastlink.py): once it is wired in
+    law             Controller.step alone (make_controller's default: for blf the float law)
+    law_reference   the same with the numpy law (blf only)
+    decode_*, encode_*   the codec alone, pymavlink / lean
+    """
     from tracking.laws import make_controller
+    from vehicle.kinematics import euler_to_quaternion
+    from wire import fastlink
     from wire.mavlink import actuator_controls, new_mav, odometry
     from wire.odometry import OdometryLimits, check_odometry, odometry_state
-    from vehicle.kinematics import euler_to_quaternion
 
     from sitl.scenario import load_scenario
 
     sc = load_scenario(scenario).with_overrides(duration_s=max(ticks, 10) / 100.0)
-    ctrl = make_controller(controller, sc.vehicle, sc.reference(), sc.boundaries, sc.controller_tables,
-                           period=sc.dt)
+
+    def new_ctrl(**kw):
+        return make_controller(controller, sc.vehicle, sc.reference(), sc.boundaries, sc.controller_tables,
+                               period=sc.dt, **kw)
+
+    ctrl = new_ctrl()
     plant = sc.make_plant()
     tx = new_mav(1, 197)
-    rx = new_mav(1, 191)
-    enc = new_mav(1, 191)
-    lim = OdometryLimits()
     dt = sc.dt
-    # record states and their ODOMETRY frames from a closed loop (not timed)
-    frames, plant_us = [], []
+    frames, states, plant_us = [], [], []
     for k in range(ticks):
         eta, nu = plant.eta, plant.nu
         q = euler_to_quaternion(*eta[3:])
         frames.append(odometry(int(round(k * dt * 1e6)), eta, nu, quat=q).pack(tx))
         tx.seq = (tx.seq + 1) % 256
+        states.append((k * dt, eta, nu))
         out = ctrl.step(k * dt, eta, nu)
         t0 = time.perf_counter()
         plant.advance(out.command, dt)
         plant_us.append((time.perf_counter() - t0) * 1e6)
-    ctrl.reset()
-    gc.collect()
-    total, law, io = [], [], []
-    last = None
-    pc = time.perf_counter
-    for k, buf in enumerate(frames):
-        t0 = pc()
+    lim = OdometryLimits()
+    u_rec = [np.clip(out.command, -1, 1)] * ticks      # a realistic command vector for the codec-only paths
+    blf = controller == "blf"
+    ctrls = {"tick": new_ctrl(), "tick_lean": new_ctrl(), "law": new_ctrl()}
+    if blf:
+        ctrls.update(tick_reference=new_ctrl(impl="reference"), law_reference=new_ctrl(impl="reference"))
+
+    def daemon_tick(c, rx, enc):
+        last = [None]
+
+        def run(k):
+            rx.buf = bytearray()
+            rx.buf_index = 0
+            m = rx.parse_buffer(frames[k])[0]
+            reason = check_odometry(m, last[0], None, lim)
+            if reason is not None:
+                raise RuntimeError(reason)
+            last[0] = m.time_usec
+            eta, nu = odometry_state(m)
+            out = c.step(m.time_usec * 1e-6, eta, nu)
+            actuator_controls(m.time_usec, np.clip(out.command, -1, 1), True, True).pack(enc)
+        return run
+
+    def lean_tick(c, enc):
+        last = [None]
+
+        def run(k):
+            m = fastlink.decode_odometry(frames[k])
+            reason = check_odometry(m, last[0], None, lim)
+            if reason is not None:
+                raise RuntimeError(reason)
+            last[0] = m.time_usec
+            eta, nu = odometry_state(m)
+            out = c.step(m.time_usec * 1e-6, eta, nu)
+            fastlink.pack_actuator_controls(enc, m.time_usec, np.clip(out.command, -1, 1), True, True)
+        return run
+
+    def law(c):
+        return lambda k: c.step(*states[k])
+
+    rx = new_mav(1, 191)
+
+    def decode_pymavlink(k):
         rx.buf = bytearray()
         rx.buf_index = 0
-        m = rx.parse_buffer(buf)[0]
-        reason = check_odometry(m, last, None, lim)
-        if reason is not None:
-            raise RuntimeError(reason)
-        last = m.time_usec
-        eta, nu = odometry_state(m)
-        t1 = pc()
-        out = ctrl.step(m.time_usec * 1e-6, eta, nu)
-        t2 = pc()
-        actuator_controls(m.time_usec, np.clip(out.command, -1, 1), True, True).pack(enc)
-        t3 = pc()
-        total.append((t3 - t0) * 1e6)
-        law.append((t2 - t1) * 1e6)
-        io.append((t3 - t2 + t1 - t0) * 1e6)
-    return {"tick_us_p50": _pct(total, 50), "tick_us_p99": _pct(total, 99),
-            "law_us_p50": _pct(law, 50), "law_us_p99": _pct(law, 99),
-            "io_us_p50": _pct(io, 50), "io_us_p99": _pct(io, 99),
-            "plant_us_p50": _pct(plant_us, 50), "plant_us_p99": _pct(plant_us, 99), "ticks": ticks}
+        return rx.parse_buffer(frames[k])[0]
+
+    enc = new_mav(1, 191)
+    paths = {
+        "tick": daemon_tick(ctrls["tick"], new_mav(1, 191), new_mav(1, 191)),
+        "tick_reference": daemon_tick(ctrls["tick_reference"], new_mav(1, 191), new_mav(1, 191)) if blf else None,
+        "tick_lean": lean_tick(ctrls["tick_lean"], new_mav(1, 191)),
+        "law": law(ctrls["law"]),
+        "law_reference": law(ctrls["law_reference"]) if blf else None,
+        "decode_pymavlink": decode_pymavlink,
+        "decode_lean": lambda k: fastlink.decode_odometry(frames[k]),
+        "encode_pymavlink": lambda k: actuator_controls(k, u_rec[k], True, True).pack(enc),
+        "encode_lean": lambda k: fastlink.pack_actuator_controls(enc, k, u_rec[k], True, True),
+    }
+    return paths, plant_us
+
+
+def bench_tick(scenario: str = "paper", controller: str = "blf", ticks: int = 3000) -> dict:
+    """In-process timing of the daemon's per-tick work on realistic states: every path of TICK_PATHS
+    (see `_tick_setup`) on the same recorded states, interleaved tick by tick so machine noise hits them
+    alike; the ratios (reference / float law, pymavlink / lean codec) are from the same run. Keys:
+    tick_us_* (today's daemon tick), law_us_* and io_us_* (its split), <path>_us_p50/p99, law_speedup,
+    tick_speedup (tick_reference / tick_lean: before and after both changes), decode_speedup, encode_speedup.
+    Instruction counts independent of machine noise: `python -m sitl.bench --callgrind` (see the module
+    docstring)."""
+    paths, plant_us = _tick_setup(scenario, controller, ticks)
+    active = [(name, f) for name, f in paths.items() if f is not None]
+    times = {name: [] for name, _ in active}
+    gc.collect()
+    pc = time.perf_counter
+    for k in range(ticks):
+        for name, f in active:
+            t0 = pc()
+            f(k)
+            times[name].append((pc() - t0) * 1e6)
+    # the split of today's tick: the law alone on the same states, and the pymavlink codec
+    io = np.asarray(times["decode_pymavlink"]) + np.asarray(times["encode_pymavlink"])
+    res = {"io_us_p50": _pct(io, 50), "io_us_p99": _pct(io, 99)}
+    for name in times:
+        res[f"{name}_us_p50"], res[f"{name}_us_p99"] = _pct(times[name], 50), _pct(times[name], 99)
+
+    def ratio(a, b):
+        return round(res[f"{a}_us_p50"] / res[f"{b}_us_p50"], 2) if a in times and b in times else None
+
+    res.update({"law_speedup": ratio("law_reference", "law"),
+                "tick_speedup": ratio("tick_reference", "tick_lean"),
+                "decode_speedup": ratio("decode_pymavlink", "decode_lean"),
+                "encode_speedup": ratio("encode_pymavlink", "encode_lean"),
+                "plant_us_p50": _pct(plant_us, 50), "plant_us_p99": _pct(plant_us, 99), "ticks": ticks})
+    return res
+
+
+def _instructions_child(path: str, n: int, scenario: str, controller: str, ticks: int) -> int:
+    """Child of `callgrind_tick_instructions`: set up, then run `path` for ticks 0 .. n-1."""
+    paths, _ = _tick_setup(scenario, controller, ticks)
+    f = paths[path]
+    if f is None:
+        raise SystemExit(f"{path}: not available for controller {controller!r}")
+    for k in range(n):
+        f(k)
+    return 0
+
+
+def callgrind_tick_instructions(paths=TICK_PATHS, n1: int = 50, n2: int = 250, scenario: str = "paper",
+                                controller: str = "blf") -> dict:
+    """Instructions per tick of each path under valgrind's callgrind: two runs with the same setup
+    (n2 recorded states) executing n1 and n2 ticks; per tick = (I(n2) - I(n1)) / (n2 - n1). The figure
+    does not depend on machine load. Needs valgrind; ~10-20 s per run."""
+    import re
+    import shutil
+
+    if shutil.which("valgrind") is None:
+        raise RuntimeError("valgrind not found (apt-get install valgrind)")
+    env = dict(os.environ)
+    root = str(Path(__file__).resolve().parent.parent)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    env.pop("RT_JIT", None)
+    out = {}
+    for path in paths:
+        counts = []
+        for n in (n1, n2):
+            r = subprocess.run(["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", sys.executable,
+                                "-m", "sitl.bench", "--instructions", path, str(n), scenario, controller, str(n2)],
+                               capture_output=True, text=True, env=env, timeout=900)
+            m = re.search(r"Collected\s*:\s*(\d+)", r.stderr)
+            if r.returncode != 0 or m is None:
+                raise RuntimeError(f"callgrind run of {path} failed: {r.stderr[-500:]}")
+            counts.append(int(m.group(1)))
+        out[f"{path}_instr"] = round((counts[1] - counts[0]) / (n2 - n1))
+    for a, b, key in (("law_reference", "law", "law_instr_ratio"),
+                      ("tick_reference", "tick_lean", "tick_instr_ratio"),
+                      ("decode_pymavlink", "decode_lean", "decode_instr_ratio"),
+                      ("encode_pymavlink", "encode_lean", "encode_instr_ratio")):
+        if f"{a}_instr" in out and f"{b}_instr" in out:
+            out[key] = round(out[f"{a}_instr"] / out[f"{b}_instr"], 2)
+    return out
 
 
 def _can_sink(n_transfers: int, timeout_s: float, status_rate_hz: float) -> int:
@@ -309,7 +449,13 @@ def cmd_bench(args) -> int:
     return 0
 
 
-if __name__ == "__main__":      # python -m sitl.bench --can-sink N TIMEOUT_S STATUS_HZ (child of bench_can)
-    if len(sys.argv) == 5 and sys.argv[1] == "--can-sink":
+if __name__ == "__main__":
+    if len(sys.argv) == 5 and sys.argv[1] == "--can-sink":          # child of bench_can
         sys.exit(_can_sink(int(sys.argv[2]), float(sys.argv[3]), float(sys.argv[4])))
-    sys.exit("usage: python -m sitl.bench --can-sink N TIMEOUT_S STATUS_HZ (use rt-sitl bench)")
+    if len(sys.argv) == 7 and sys.argv[1] == "--instructions":      # child of callgrind_tick_instructions
+        sys.exit(_instructions_child(sys.argv[2], int(sys.argv[3]), sys.argv[4], sys.argv[5], int(sys.argv[6])))
+    if len(sys.argv) >= 2 and sys.argv[1] == "--callgrind":         # python -m sitl.bench --callgrind [PATH ...]
+        print(json.dumps(callgrind_tick_instructions(tuple(sys.argv[2:]) or TICK_PATHS), indent=2))
+        sys.exit(0)
+    sys.exit("usage: python -m sitl.bench --callgrind [PATH ...] (instructions per tick; use rt-sitl bench for "
+             "timings)")
