@@ -313,12 +313,11 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
 
 
 @maybe_njit
-def allocate(O, BT, Bp, lower, upper, centre, masks):
+def allocate(O, Bp, lower, upper, centre, masks):
     """Weighted pseudo-inverse allocation with prioritised saturation (allocation/solver.py) of the
-    wrench O[O_WRENCH:+6] into the thrusts O[O_THRUST:+n] and B f into O[O_ACHIEVED:+6].
+    wrench O[O_WRENCH:+6] into the thrusts O[O_THRUST:+n] (B f: `thruster_outputs`).
     Unsaturated: f = B_W^+ tau (Fossen 11.2.2). Saturated: f = clip(null-space centre), then per priority
-    group f += lam B_W^+ (tau * mask) with the largest lam in [0, 1] inside the limits. BT = B^T (n x 6).
-    Returns saturated."""
+    group f += lam B_W^+ (tau * mask) with the largest lam in [0, 1] inside the limits. Returns saturated."""
     n = len(lower)
     t0, t1, t2 = O[O_WRENCH + 0], O[O_WRENCH + 1], O[O_WRENCH + 2]
     t3, t4, t5 = O[O_WRENCH + 3], O[O_WRENCH + 4], O[O_WRENCH + 5]
@@ -352,9 +351,26 @@ def allocate(O, BT, Bp, lower, upper, centre, masks):
                 O[O_THRUST + i] = O[O_THRUST + i] + lam * df
         for i in range(n):              # guards rounding only
             O[O_THRUST + i] = min(max(O[O_THRUST + i], lower[i]), upper[i])
-    a0 = a1 = a2 = a3 = a4 = a5 = 0.0          # achieved = B f, B^T row by row (column i of B)
+    return not inside
+
+
+@maybe_njit
+def thruster_outputs(O, S, BT, n, f_fwd, f_rev, lag, lag_keep, lag_mean):
+    """One pass over the thrusters f = O[O_THRUST:+n] (BT = B^T, row i = column i of B):
+    * the command map u = sign(f) sqrt(min(|f| / F, 1)), F = F_fwd for f >= 0 else F_rev
+      (allocation/thrust_map.py; NaN -> 0) into O[O_THRUST + n:+n];
+    * the achieved wrench B f into O[O_ACHIEVED:+6];
+    * with lag, the thrust through the thrusters' first-order lag over the coming interval h:
+      f(s) = f_c + (f_0 - f_c) e^{-s/T}, mean over h = f_c + (f_0 - f_c) T/h (1 - e^{-h/T})
+      (lag_keep = e^{-h/T}, lag_mean = T/h; the state f_0 in S[S_F_EST:+n]).
+    Returns the wrench the observer models over the coming interval: B f_mean with lag, else B f."""
+    a0 = a1 = a2 = a3 = a4 = a5 = 0.0
+    t0 = t1 = t2 = t3 = t4 = t5 = 0.0
     for i in range(n):
         f = O[O_THRUST + i]
+        scale = f_fwd if f >= 0.0 else f_rev
+        u = math.copysign(math.sqrt(min(abs(f) / scale, 1.0)), f)
+        O[O_THRUST + n + i] = 0.0 if u != u else u
         col = BT[i]
         a0 += col[0] * f
         a1 += col[1] * f
@@ -362,48 +378,29 @@ def allocate(O, BT, Bp, lower, upper, centre, masks):
         a3 += col[3] * f
         a4 += col[4] * f
         a5 += col[5] * f
-    O[O_ACHIEVED + 0], O[O_ACHIEVED + 1], O[O_ACHIEVED + 2] = a0, a1, a2
-    O[O_ACHIEVED + 3], O[O_ACHIEVED + 4], O[O_ACHIEVED + 5] = a3, a4, a5
-    return not inside
-
-
-@maybe_njit
-def thrust_to_command(O, n, f_fwd, f_rev):
-    """Signed-square map u = sign(f) sqrt(min(|f| / F, 1)), F = F_fwd for f >= 0 else F_rev
-    (allocation/thrust_map.py), from O[O_THRUST:+n] into O[O_THRUST + n:+n]; NaN -> 0."""
-    for i in range(n):
-        f = O[O_THRUST + i]
-        scale = f_fwd if f >= 0.0 else f_rev
-        u = math.copysign(math.sqrt(min(abs(f) / scale, 1.0)), f)
-        O[O_THRUST + n + i] = 0.0 if u != u else u
-
-
-@maybe_njit
-def observer_input(S, O, BT, MBi, n, lag, lag_keep, lag_mean):
-    """The observer's model input over the next interval: f_prev = [M1^-1 (tau1 - n1); M2^-1 (tau2 - n2)]
-    (MBi: the block-diagonal inverse, 6x6; BT = B^T) with tau the achieved wrench, or with lag the wrench of the mean
-    thrust of a first-order lag over the coming interval:
-    f(s) = f_c + (f_0 - f_c) e^{-s/T}, mean over h = f_c + (f_0 - f_c) T/h (1 - e^{-h/T}).
-    lag_keep = e^{-h/T}; lag_mean = T/h."""
-    if lag:
-        t0 = t1 = t2 = t3 = t4 = t5 = 0.0      # tau = B f_mean
-        for i in range(n):
-            f_c = O[O_THRUST + i]
+        if lag:
             f_0 = S[S_F_EST + i]
-            f_mean = f_c + (f_0 - f_c) * lag_mean * (1.0 - lag_keep)
-            S[S_F_EST + i] = f_c + (f_0 - f_c) * lag_keep
-            col = BT[i]
+            f_mean = f + (f_0 - f) * lag_mean * (1.0 - lag_keep)
+            S[S_F_EST + i] = f + (f_0 - f) * lag_keep
             t0 += col[0] * f_mean
             t1 += col[1] * f_mean
             t2 += col[2] * f_mean
             t3 += col[3] * f_mean
             t4 += col[4] * f_mean
             t5 += col[5] * f_mean
-    else:
-        t0, t1, t2 = O[O_ACHIEVED + 0], O[O_ACHIEVED + 1], O[O_ACHIEVED + 2]
-        t3, t4, t5 = O[O_ACHIEVED + 3], O[O_ACHIEVED + 4], O[O_ACHIEVED + 5]
-    r0, r1, r2 = t0 - S[S_N + 0], t1 - S[S_N + 1], t2 - S[S_N + 2]
-    r3, r4, r5 = t3 - S[S_N + 3], t4 - S[S_N + 4], t5 - S[S_N + 5]
+    O[O_ACHIEVED + 0], O[O_ACHIEVED + 1], O[O_ACHIEVED + 2] = a0, a1, a2
+    O[O_ACHIEVED + 3], O[O_ACHIEVED + 4], O[O_ACHIEVED + 5] = a3, a4, a5
+    if lag:
+        return t0, t1, t2, t3, t4, t5
+    return a0, a1, a2, a3, a4, a5
+
+
+@maybe_njit
+def observer_input(S, MBi, tau):
+    """The observer's model input over the next interval, f_prev = [M1^-1 (tau1 - n1); M2^-1 (tau2 - n2)]
+    (MBi: the block-diagonal inverse, 6x6) into S[S_F_PREV:+6]."""
+    r0, r1, r2 = tau[0] - S[S_N + 0], tau[1] - S[S_N + 1], tau[2] - S[S_N + 2]
+    r3, r4, r5 = tau[3] - S[S_N + 3], tau[4] - S[S_N + 4], tau[5] - S[S_N + 5]
     for k in range(6):
         m = MBi[k]
         S[S_F_PREV + k] = m[0] * r0 + m[1] * r1 + m[2] * r2 + m[3] * r3 + m[4] * r4 + m[5] * r5
@@ -413,7 +410,8 @@ def observer_input(S, O, BT, MBi, n, lag, lag_keep, lag_mean):
 def blf_control_step(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, ABT, ABp, lower, upper, centre, masks,
                      wlim, MBi, f_fwd, f_rev, lag, lag_keep, lag_mean, S, O):
     """One whole control tick of the BLF law (tracking/blf.py BlfController.step): law -> non-finite
-    guard and wrench limits -> allocation -> thrust map -> boundary report -> observer input.
+    guard and wrench limits -> allocation -> thrust map and achieved wrench -> boundary report ->
+    observer input.
     Fills O (see O_*) and S (see S_*); returns the scalars named in R_FIELDS."""
     guard, V1, V2, W, W2, z4, alpha2, rho_1, rho_2 = blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O)
     tot = 0.0
@@ -423,14 +421,14 @@ def blf_control_step(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, ABT, ABp, lower, u
     for k in range(6):
         O[O_WRENCH + k] = 0.0 if nonfinite else min(max(O[O_WRENCH + k], -wlim[k]), wlim[k])
     n = len(lower)
-    saturated = allocate(O, ABT, ABp, lower, upper, centre, masks)
-    thrust_to_command(O, n, f_fwd, f_rev)
+    saturated = allocate(O, ABp, lower, upper, centre, masks)
+    tau_obs = thruster_outputs(O, S, ABT, n, f_fwd, f_rev, lag, lag_keep, lag_mean)
     # the boundary report (tracking/controller.py Controller.report)
     zx, zy, zz = O[O_ZA1 + 0], O[O_ZA1 + 1], O[O_ZA1 + 2]
     dist = math.sqrt(zx * zx + zy * zy + zz * zz)
     r_in = math.sqrt(LP[6])
     yaw_err = wrap_angle_f(eta[5] - ref[9])
-    observer_input(S, O, ABT, MBi, n, lag, lag_keep, lag_mean)
+    observer_input(S, MBi, tau_obs)
     S[S_T_OBS] = t
     S[S_STARTED] = 1.0
     return (saturated, guard, nonfinite, V1, V2, W, W2, z4, alpha2, dist, r_in, rho_1, yaw_err, rho_2)
