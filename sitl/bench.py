@@ -195,21 +195,27 @@ def bench_tick(scenario: str = "paper", controller: str = "blf", ticks: int = 30
 
 
 def _instructions_child(path: str, n: int, scenario: str, controller: str, ticks: int) -> int:
-    """Child of `callgrind_tick_instructions`: set up, then run `path` for ticks 0 .. n-1."""
+    """Child of `callgrind_tick_instructions`: set up `ticks` states, then run `path` n times (the codec
+    paths cycle through the recorded frames; the others need n <= ticks: time must move forward)."""
     paths, _ = _tick_setup(scenario, controller, ticks)
     f = paths[path]
     if f is None:
         raise SystemExit(f"{path}: not available for controller {controller!r}")
+    if n > ticks and not path.startswith(("decode_", "encode_")):
+        raise SystemExit(f"{path}: at most {ticks} ticks")
+    gc.collect()
     for k in range(n):
-        f(k)
+        f(k % ticks)
     return 0
 
 
 def callgrind_tick_instructions(paths=TICK_PATHS, n1: int = 50, n2: int = 250, scenario: str = "paper",
-                                controller: str = "blf") -> dict:
+                                controller: str = "blf", codec_n2: int = 2050) -> dict:
     """Instructions per tick of each path under valgrind's callgrind: two runs with the same setup
-    (n2 recorded states) executing n1 and n2 ticks; per tick = (I(n2) - I(n1)) / (n2 - n1). The figure
-    does not depend on machine load. Needs valgrind; ~10-20 s per run."""
+    (n2 recorded states, PYTHONHASHSEED=0) executing n1 and n2 ticks (codec paths: n1 and codec_n2, they
+    are cheap); per tick = (I(n2) - I(n1)) / (n2 - n1). The figure does not depend on machine load (the
+    setup's own run-to-run spread is ~1e6 instructions, ~5k per tick over 200 ticks). Needs valgrind;
+    ~20 s per run."""
     import re
     import shutil
 
@@ -219,10 +225,12 @@ def callgrind_tick_instructions(paths=TICK_PATHS, n1: int = 50, n2: int = 250, s
     root = str(Path(__file__).resolve().parent.parent)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     env.pop("RT_JIT", None)
+    env["PYTHONHASHSEED"] = "0"
     out = {}
     for path in paths:
         counts = []
-        for n in (n1, n2):
+        top = codec_n2 if path.startswith(("decode_", "encode_")) else n2
+        for n in (n1, top):
             r = subprocess.run(["valgrind", "--tool=callgrind", "--callgrind-out-file=/dev/null", sys.executable,
                                 "-m", "sitl.bench", "--instructions", path, str(n), scenario, controller, str(n2)],
                                capture_output=True, text=True, env=env, timeout=900)
@@ -230,7 +238,7 @@ def callgrind_tick_instructions(paths=TICK_PATHS, n1: int = 50, n2: int = 250, s
             if r.returncode != 0 or m is None:
                 raise RuntimeError(f"callgrind run of {path} failed: {r.stderr[-500:]}")
             counts.append(int(m.group(1)))
-        out[f"{path}_instr"] = round((counts[1] - counts[0]) / (n2 - n1))
+        out[f"{path}_instr"] = round((counts[1] - counts[0]) / (top - n1))
     for a, b, key in (("law_reference", "law", "law_instr_ratio"),
                       ("tick_reference", "tick_lean", "tick_instr_ratio"),
                       ("decode_pymavlink", "decode_lean", "decode_instr_ratio"),
