@@ -65,8 +65,9 @@ def crc_x25(data: bytes, crc: int = 0xFFFF) -> int:
 
 
 class Odometry(NamedTuple):
-    """The ODOMETRY fields rtd reads, with the attribute names of pymavlink's message (so
-    wire.odometry.check_odometry and odometry_state take it as they take pymavlink's)."""
+    """The ODOMETRY fields rtd reads, with the attribute names and getters of pymavlink's message (so
+    wire.odometry.check_odometry, odometry_state and the daemon's dispatch on get_msgId() take it as they
+    take pymavlink's). Covariances are not decoded."""
     time_usec: int
     x: float
     y: float
@@ -98,6 +99,9 @@ class Odometry(NamedTuple):
 
     def get_type(self) -> str:
         return "ODOMETRY"
+
+    def get_msgId(self) -> int:
+        return ODOMETRY_ID
 
 
 def decode_odometry(frame) -> Odometry | None:

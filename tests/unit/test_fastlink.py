@@ -121,6 +121,7 @@ def test_odometry_decodes_as_pymavlink(seq, sysid, compid, f):
         assert _same(getattr(got, name), getattr(want, name)), name
     assert all(_same(a, b) for a, b in zip(got.q, want.q))
     assert (got.seq, got.get_srcSystem(), got.get_srcComponent()) == (seq, sysid, compid)
+    assert (got.get_msgId(), got.get_type(), got.get_seq()) == (want.get_msgId(), want.get_type(), want.get_seq())
     assert (want.get_seq(), want.get_srcSystem(), want.get_srcComponent()) == (seq, sysid, compid)
 
 
