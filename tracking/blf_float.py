@@ -447,7 +447,9 @@ class BlfFloatController(Controller):
 
     Same API and outputs: step(t, eta, nu) -> ControlOutput with the same flags and extras; reset().
     `observer_state()` gives (v_hat, d_hat, v_tilde) as arrays (v_hat None before the first tick), as
-    BlfController.obs holds them."""
+    BlfController.obs holds them. Everything constant is captured at construction (gains, boundaries,
+    model, allocator, `period`); n(eta, nu) assumes diagonal M_A and damping, as vehicle.dynamics.FastModel
+    (the model make_controller gives every law)."""
 
     name = "blf"
 
