@@ -213,3 +213,16 @@ def test_numba_compiled_law_equals_the_plain_one():
         runs[jit] = json.loads(r.stdout.splitlines()[-1])
     assert runs["1"]["jit"] and not runs["0"]["jit"]
     np.testing.assert_allclose(np.array(runs["1"]["rows"]), np.array(runs["0"]["rows"]), rtol=1e-9, atol=1e-9)
+
+
+def test_bench_tick_reports_both_laws_and_both_codecs():
+    """sitl.bench.bench_tick runs every path on the same states and reports the ratios (figures are
+    printed by `rt-sitl bench`, never asserted)."""
+    from sitl.bench import TICK_PATHS, bench_tick
+
+    res = bench_tick("paper", "blf", ticks=30)
+    for path in TICK_PATHS:
+        assert res[f"{path}_us_p50"] > 0 and res[f"{path}_us_p99"] >= res[f"{path}_us_p50"], path
+    for key in ("law_speedup", "tick_speedup", "decode_speedup", "encode_speedup"):
+        assert res[key] > 0, key
+    assert res["ticks"] == 30 and res["tick_us_p50"] > 0 and res["io_us_p50"] > 0
