@@ -213,11 +213,12 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
     z_3, alpha_1 into O; n(eta, nu) and the observer state into S.
     ref: (p_d (3), p_d_dot (3), p_d_ddot (3), psi_d, psi_d_dot, psi_d_ddot), NED.
     LP: (beta_1, beta_2, guard_fraction, rho_01, rho_inf1, lambda_1, eps_1b, rho_02, rho_inf2, lambda_2,
-         M1 (9, row-major), M2^-1 (9, row-major)).
+         M1 (9, row-major), M2^-1 (9, row-major), t0_1, t0_2): the funnels' start radii and start times are
+         those of the funnels now in use (restarted at a reference switch: tracking/funnel.py `restarted`).
     Returns (guard, V1, V2, W, W2, z4, alpha2, rho_1(t), rho_2(t))."""
     (beta_1, beta_2, gf, rho_01, rho_inf1, lam_1, b, rho_02, rho_inf2, lam_2,
      M00, M01, M02, M10, M11, M12, M20, M21, M22,
-     Mi00, Mi01, Mi02, Mi10, Mi11, Mi12, Mi20, Mi21, Mi22) = LP
+     Mi00, Mi01, Mi02, Mi10, Mi11, Mi12, Mi20, Mi21, Mi22, t0_1, t0_2) = LP
     (pdx, pdy, pdz, vdx, vdy, vdz, adx, ady, adz, psi_d, psi_d_dot, psi_d_ddot) = ref
     n0, n1, n2, n3, n4, n5 = nominal_terms(eta, nu, MC)
     S[S_N + 0], S[S_N + 1], S[S_N + 2] = n0, n1, n2
@@ -240,7 +241,7 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
 
     # ---- translational channel -----------------------------------------------------------------
     zx, zy, zz = x - pdx, y - pdy, zp - pdz                          # z_a1
-    rho_1, a, a_dot, a_ddot = funnel_eps(rho_01, rho_inf1, lam_1, t)
+    rho_1, a, a_dot, a_ddot = funnel_eps(rho_01, rho_inf1, lam_1, t - t0_1)
     s_true = zx * zx + zy * zy + zz * zz
     band = a - b
     lo, hi = b + gf * band, a - gf * band
@@ -277,7 +278,7 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
     tau_Z = n2 + (M20 * k0 + M21 * k1 + M22 * k2)
 
     # ---- yaw channel ---------------------------------------------------------------------------
-    rho_2, e, e_dot, e_ddot = funnel_eps(rho_02, rho_inf2, lam_2, t)
+    rho_2, e, e_dot, e_ddot = funnel_eps(rho_02, rho_inf2, lam_2, t - t0_2)
     z2_true = wrap_angle_f(psi - psi_d)
     zmax = math.sqrt(e * (1.0 - gf))
     z2 = min(max(z2_true, -zmax), zmax)
@@ -458,9 +459,8 @@ class BlfFloatController(Controller):
         self.gains = g = gains
         bd = boundaries
         M1 = model.M1
-        self._LP = ((float(g.beta_1), float(g.beta_2), float(g.guard_fraction), float(bd.rho_01),
-                     float(bd.rho_inf1), float(bd.lambda_1), float(bd.eps_1b), float(bd.rho_02),
-                     float(bd.rho_inf2), float(bd.lambda_2)) + _flat(M1) + _flat(model.M2_inv))
+        self._M_flat = _flat(M1) + _flat(model.M2_inv)
+        self._LP = self._law_parameters()
         p = model.p
         W, B = float(p.weight), float(p.buoyancy)
         xg, yg, zg = (float(v) for v in p.r_g)
@@ -497,9 +497,18 @@ class BlfFloatController(Controller):
     def _buffer(size: int):
         return np.zeros(size) if JIT_ACTIVE else [0.0] * size
 
+    def _law_parameters(self) -> tuple:
+        """LP of `blf_law` for the funnels now in use (configured, or restarted by a reference switch)."""
+        g, f1, f2 = self.gains, self._f1, self._f2
+        self._lp_funnels = (f1, f2)
+        return ((float(g.beta_1), float(g.beta_2), float(g.guard_fraction), float(f1.rho_0), float(f1.rho_inf),
+                 float(f1.lam), float(self.boundaries.eps_1b), float(f2.rho_0), float(f2.rho_inf), float(f2.lam))
+                + self._M_flat + (float(f1.t0), float(f2.t0)))
+
     def reset(self):
         super().reset()
         self._S = self._buffer(state_size(self._n_thr))
+        self._LP = self._law_parameters()
 
     def observer_state(self):
         S = self._S
@@ -513,6 +522,10 @@ class BlfFloatController(Controller):
 
     def step(self, t: float, eta: np.ndarray, nu: np.ndarray) -> ControlOutput:
         t = float(t)
+        if self._pending is not None:                # a reference switch (Controller.request_switch)
+            self._apply_switch(t, eta)
+        if self._lp_funnels[0] is not self._f1 or self._lp_funnels[1] is not self._f2:
+            self._LP = self._law_parameters()
         ref = self.reference.sample(t)
         jump = False
         if self._t_prev is not None and self._jumps:

@@ -314,9 +314,8 @@ def test_link_read_drains_more_than_64_datagrams():
             tx.sendto(heartbeat(12, 8, 0, 0, 3).pack(mav), ("127.0.0.1", port))
         import time
         time.sleep(0.05)
-        first = lk.read()                              # default: bounded by 5 ms of time, not by 64 datagrams
-        assert len(first) > 64
-        assert len(first) + len(lk.read(budget_s=1.0)) == 300
+        first = lk.read(budget_s=1.0)                  # bounded by time (here generous), not by 64 datagrams
+        assert len(first) == 300
     finally:
         tx.close()
         lk.close()

@@ -3,6 +3,7 @@ ControlOutput field, the extras and the observer state to 1e-9, on seeded random
 both barriers of the shell, at and beyond the yaw funnel, saturating, non-finite, across a reference
 jump) and over closed-loop runs of the paper scenario; make_controller's selection; the jit decorator."""
 import functools
+import math
 import json
 import os
 import subprocess
@@ -226,3 +227,34 @@ def test_bench_tick_reports_both_laws_and_both_codecs():
     for key in ("law_speedup", "tick_speedup", "decode_speedup", "encode_speedup"):
         assert res[key] > 0, key
     assert res["ticks"] == 30 and res["tick_us_p50"] > 0 and res["io_us_p50"] > 0
+
+
+def test_switched_reference_and_restarted_funnels_equal_the_numpy_law(paper):
+    """A run-time reference switch (tracking/switching.py) restarts both funnels at t_s: the float law must
+    follow the restarted funnels exactly as the numpy law does (same states, 1e-9)."""
+    from tracking.reference import PlanLimits, Route, Stop, plan_routes
+    from tracking.switching import Margins
+
+    sc = paper.with_overrides(duration_s=6.0)
+    ca, cb = _pair(sc)
+    plant = sc.make_plant()
+    lim = PlanLimits(1.0, 2.0, 0.3)
+
+    def hold(t, eta, old):
+        p = tuple(float(x) for x in eta[:3])
+        return plan_routes(eta[:3], float(eta[5]), t, [Route((p,), (-1,), 0.1, Stop(p, math.inf, float(eta[5])),
+                                                              path_yaw=False)], lim)
+    switched = 0
+    for k in range(int(round(sc.duration_s / sc.dt))):
+        t = k * sc.dt
+        if k == 250:
+            ca.request_switch(hold, Margins(), "hold")
+            cb.request_switch(hold, Margins(), "hold")
+        eta, nu = plant.eta, plant.nu
+        oa, ob = ca.step(t, eta, nu), cb.step(t, eta, nu)
+        sa, sb = ca.take_switches(), cb.take_switches()
+        assert [r.accepted for r in sa] == [r.accepted for r in sb]
+        switched += sum(r.accepted for r in sa)
+        assert_same_output(oa, ob, ca, cb, f"tick {k}")
+        plant.advance(oa.command, sc.dt)
+    assert switched == 1 and cb._f1.t0 == pytest.approx(2.5)
