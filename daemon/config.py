@@ -84,6 +84,9 @@ class SafetyConfig:
     quaternion_tolerance: float = 0.01          # | |q| - 1 | above -> insane
     frame_ids: tuple[int, ...] = (1, 20)        # MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD
     child_frame_ids: tuple[int, ...] = (12,)    # MAV_FRAME_BODY_FRD
+    insane_trip_count: int = 1                  # this many insane ODOMETRY within insane_window_s trip the
+    insane_window_s: float = 1.0                #   fail-safe, even when a sane one follows before the tick
+    time_base_confirm: int = 5                  # self-consistent messages that confirm a new time base
 
     def validate(self):
         for k in ("freshness_timeout_s", "max_speed_m_s", "max_rate_rad_s", "max_position_m",
@@ -102,6 +105,12 @@ class SafetyConfig:
         for k in ("frame_ids", "child_frame_ids"):
             if any(not 0 <= f <= 255 for f in getattr(self, k)):
                 raise ValueError(f"{k}: MAV_FRAME values are 0..255")
+        if not 1 <= self.insane_trip_count <= 1000:
+            raise ValueError("insane_trip_count: must be in 1..1000")
+        if not (math.isfinite(self.insane_window_s) and 0 < self.insane_window_s <= 60.0):
+            raise ValueError("insane_window_s: must be in (0, 60] s")
+        if not 2 <= self.time_base_confirm <= 100:
+            raise ValueError("time_base_confirm: must be in 2..100")
 
 
 @dataclass(frozen=True)
@@ -273,14 +282,58 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
     return cfg
 
 
-def load_config(path: str | Path) -> DaemonConfig:
-    p = Path(path)
+MAX_CONFIG_BYTES = 1 << 20      # a configuration is a few kB; anything beyond 1 MiB is not one
+MAX_DEPTH = 16                  # tables / arrays nested deeper than this are no rtd configuration
+
+
+def _depth(v, limit: int, name: str) -> None:
+    """ConfigError when `v` nests tables/arrays deeper than `limit` (iterative: no recursion limit)."""
+    stack = [(v, 0, "")]
+    while stack:
+        x, d, w = stack.pop()
+        if d > limit:
+            raise ConfigError(f"config {name}: {w} nested deeper than {limit} levels")
+        items = x.items() if isinstance(x, dict) else enumerate(x)
+        for k, y in items:
+            if isinstance(y, (dict, list)):
+                stack.append((y, d + 1, f"{w}.{k}".lstrip(".") if isinstance(x, dict) else f"{w}[{k}]"))
+
+
+def parse_config_bytes(raw: bytes, name: str) -> dict:
+    """The TOML document in `raw` (from file `name`) as a dict. ConfigError (one line, naming the file)
+    for anything that is not a UTF-8 TOML document of sane size and nesting: UTF-16 (a BOM or NUL
+    bytes), other non-UTF-8 bytes, more than MAX_CONFIG_BYTES, nesting beyond MAX_DEPTH, invalid TOML."""
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"config {name}: {len(raw)} bytes, more than {MAX_CONFIG_BYTES} (not a configuration)")
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")) or b"\x00" in raw:
+        raise ConfigError(f"config {name}: looks like UTF-16 (BOM or NUL bytes); save it as UTF-8")
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]                                     # a UTF-8 BOM: harmless, drop it
     try:
-        text = p.read_text()
-    except OSError as e:
-        raise ConfigError(f"config {p}: {e.strerror or e}") from None
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise ConfigError(f"config {name}: not UTF-8 (byte 0x{raw[e.start]:02x} on line {line}); "
+                          "TOML files are UTF-8") from None
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"config {p}: not valid TOML: {e}") from None
+        raise ConfigError(f"config {name}: not valid TOML: {e}") from None
+    except RecursionError:
+        raise ConfigError(f"config {name}: nested deeper than {MAX_DEPTH} levels") from None
+    _depth(d, MAX_DEPTH, name)
+    return d
+
+
+def load_config(path: str | Path) -> DaemonConfig:
+    """The validated configuration in file `path`; every error is a one-line ConfigError (rtd: exit 2)."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+    except OSError as e:
+        raise ConfigError(f"config {p}: {e.strerror or e}") from None
+    except ValueError as e:                               # e.g. a NUL byte in the path
+        raise ConfigError(f"config {p}: {e}") from None
+    d = parse_config_bytes(raw, str(p))
     return config_from_dict(d, str(p), p.parent)

@@ -35,6 +35,7 @@ from daemon.ticklog import TickLogger
 from runtime.events import dropped as events_dropped, event
 from runtime.scheduler import DeadlineScheduler
 from wire.mavlink import M, wait_readable
+from wire.odometry import REJ_TIME
 from wire.telemetry import Fault
 
 log = logging.getLogger("rtd")
@@ -81,6 +82,7 @@ class Daemon:
         self._tick_sent = False
         self._reset_pending = True
         self._mission_start: float | None = None
+        self.time_rejected_answers = 0          # lockstep: neutral answers to time-rejected ODOMETRY
 
     @classmethod
     def from_config(cls, cfg: DaemonConfig, clock=time.perf_counter) -> "Daemon":
@@ -214,22 +216,29 @@ class Daemon:
         """Read every link once: ODOMETRY of the vehicle link to `on_odometry`, COMMAND_LONG to `on_command`."""
         vlink = self.links.vehicle
         for lk in self.links:
+            t0 = self.clock()
             msgs = lk.read()
             if not msgs:
                 continue
             rx = self.clock()
             backlog = lk is vlink and self.odom.read_backlog(
                 rx, sum(1 for m in msgs if m.get_msgId() == M.MAVLINK_MSG_ID_ODOMETRY))
-            for m in msgs:
+            span, n = rx - t0, len(msgs)
+            for i, m in enumerate(msgs):
                 mid = m.get_msgId()
                 if mid == M.MAVLINK_MSG_ID_ODOMETRY and lk is vlink:
-                    self.on_odometry(m, rx, backlog, tick_on_odometry)
+                    # its own receipt estimate: spread over the read, in read order (not the batch's end)
+                    self.on_odometry(m, receipt_time(t0, span, i, n), backlog, tick_on_odometry)
                 elif mid == M.MAVLINK_MSG_ID_COMMAND_LONG:
                     self.on_command(lk, m)
 
     def on_odometry(self, m, rx: float, backlog: bool = False, tick: bool = False) -> tuple[bool, bool]:
         """One ODOMETRY of the vehicle link; with `tick` (lockstep) an accepted or insane one runs a tick.
-        Returns (accepted, insane) of `OdometryInput.on_message`."""
+        Returns (accepted, insane) of `OdometryInput.on_message`.
+
+        Lockstep: every ODOMETRY the source sent is answered once. One rejected for its time_usec (duplicate,
+        out of order, an unconfirmed time base) runs no tick (it says nothing about the state) but is
+        answered with neutral and its time_usec, so the SITL does not wait out its timeout."""
         accepted, insane = self.odom.on_message(m, rx, backlog)
         if self.odom.take_reset_request():
             self._reset_pending = True
@@ -238,6 +247,9 @@ class Daemon:
             self._tick(self.safety_now, self.safety_now, m.time_usec)
         elif tick and insane:
             self._tick(self.safety_now, None, m.time_usec)
+        elif tick and self.odom.last_rejected == REJ_TIME:
+            self.time_rejected_answers += 1
+            self._safe(self._send, self.neutral, m.time_usec, False)
         return accepted, insane
 
     def on_command(self, lk, m):
@@ -378,6 +390,7 @@ class Daemon:
         c = {"tick_us_p50": p50, "tick_us_p99": p99,
              "ticks": st.ticks, "law_ticks": st.law_ticks, "watchdog_ticks": st.watchdog_ticks}
         c.update(od.counters())
+        c["time_rejected_answers"] = self.time_rejected_answers
         c.update(self.links.counters())
         c.update({
             "overruns": self.sched.overruns if self.sched else 0,
@@ -399,6 +412,12 @@ class Daemon:
         self.final_stats = dict(self.counters(), maxrss_mb=round(rss, 1))
         event(log, "stopped", neutral_sent=True, maxrss_mb=round(rss, 1), **_flat(self.counters()))
         self.close()
+
+
+def receipt_time(t0: float, span: float, i: int, n: int) -> float:
+    """Receipt estimate of message `i` of the `n` one read returned: the read started at `t0` and took
+    `span`; the messages came out in order, so message i is placed at t0 + span * (i + 1) / n."""
+    return t0 + span * (i + 1) / n
 
 
 def _flat(d: dict, prefix: str = "") -> dict:

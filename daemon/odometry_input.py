@@ -3,6 +3,15 @@
 `OdometryInput.on_message(m, rx, backlog)` judges one received ODOMETRY; `fault(now)` is the odometry part
 of a tick's fault (None when fresh and sane); `state()` the accepted (eta, nu). No I/O besides events.
 
+Rules besides the per-message checks (docs/daemon.md, *Faults and exits*):
+
+* insane window: `safety.insane_trip_count` insane ODOMETRY received within `safety.insane_window_s`
+  trip the fail-safe at the next tick even when a sane one arrived after them (default 1 in 1 s: every
+  insane message is a fault, never hidden by a good one 1 ms later).
+* new time base: a changed reset_counter is a candidate like a time jump (`TimeBaseTracker`): it becomes
+  the new time base only after `safety.time_base_confirm` self-consistent messages in a row; until then,
+  and for a reset_counter that flaps, the messages are rejected (`time`) and counted.
+
 Clocks: in lockstep the receipt time is the freshness base as received; on the wall clock it is
 backlog-corrected (`_backlog_corrected`), so messages that waited in a queue on our side are never fresh.
 """
@@ -10,6 +19,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 
 from daemon.safety import FaultReport, TimeBaseTracker
 from runtime.events import event
@@ -36,7 +46,9 @@ class Ema:
 
 
 class OdometryInput:
-    def __init__(self, limits: OdometryLimits, timeout_s: float, max_jump_usec: int, lockstep: bool):
+    def __init__(self, limits: OdometryLimits, timeout_s: float, max_jump_usec: int, lockstep: bool,
+                 insane_trip_count: int = 1, insane_window_s: float = 1.0,
+                 time_base_confirm: int = TimeBaseTracker.CONFIRM):
         self.limits = limits
         self.timeout = float(timeout_s)
         self.max_jump_usec = int(max_jump_usec)
@@ -56,7 +68,14 @@ class OdometryInput:
         self.time_base_changes = 0
         self.last_age = math.inf
         self.rate = Ema()
-        self._timebase = TimeBaseTracker(self.max_jump_usec)
+        self._timebase = TimeBaseTracker(self.max_jump_usec, time_base_confirm)
+        self.insane_trip_count = int(insane_trip_count)
+        self.insane_window_s = float(insane_window_s)
+        self._insane_rx: deque = deque()        # receipt times of the insane ODOMETRY in the window
+        self._insane_trip: str | None = None    # the window rule fired: reason, until the next fault()
+        self.insane_trips = 0                   # ticks faulted by the window rule although the last was sane
+        self.reset_counter_rejected = 0         # messages with a changed, not (yet) confirmed reset_counter
+        self.last_rejected: str | None = None   # rejection key of the last message (None: accepted)
         self._time_base_fault = False
         self._reset_request = False
         self._state = None
@@ -64,8 +83,10 @@ class OdometryInput:
 
     @classmethod
     def from_config(cls, cfg) -> "OdometryInput":
-        return cls(OdometryLimits.from_config(cfg.safety, cfg.links.odometry_system), cfg.safety.freshness_timeout_s,
-                   int(cfg.safety.max_time_jump_s * 1e6), cfg.lockstep)
+        s = cfg.safety
+        return cls(OdometryLimits.from_config(s, cfg.links.odometry_system), s.freshness_timeout_s,
+                   int(s.max_time_jump_s * 1e6), cfg.lockstep, s.insane_trip_count, s.insane_window_s,
+                   s.time_base_confirm)
 
     # ---- input ----------------------------------------------------------------------------------------
     def read_backlog(self, rx: float, n_odometry: int) -> bool:
@@ -82,17 +103,29 @@ class OdometryInput:
         if not self.lockstep and self._last_rx_wall > -math.inf:
             jump += int(max(0.0, rx - self._last_rx_wall) * 1e6)
         reason = check_odometry(m, self.last_time_usec, self.last_reset, self.limits, jump)
-        new_base = self.last_reset is not None and reason is None and m.reset_counter != self.last_reset
-        if reason is not None:
+        self.last_rejected = None
+        new_base = False
+        if reason is None and self.last_reset is not None and m.reset_counter != self.last_reset:
+            # a changed reset_counter: a candidate for a new time base, confirmed like a time jump
+            if self._timebase.rejected(m.time_usec, m.reset_counter):
+                new_base = True
+            else:
+                self.rejected[REJ_TIME] = self.rejected.get(REJ_TIME, 0) + 1
+                self.reset_counter_rejected += 1
+                self.last_rejected = REJ_TIME
+                return False, False
+        elif reason is not None:
             key = reason_key(reason)
             if key == REJ_TIME and self._timebase.rejected(m.time_usec, m.reset_counter):
-                new_base = True               # CONFIRM self-consistent messages on another time base
+                new_base = True               # `time_base_confirm` self-consistent messages on another time base
             else:
                 self.rejected[key] = self.rejected.get(key, 0) + 1
+                self.last_rejected = key
                 if key in INSANE:
                     if self.insane is None:
                         event(log, "odometry_rejected", logging.WARNING, reason=reason, time_usec=m.time_usec)
                     self.insane = reason
+                    self._insane_window(reason, rx)
                     return False, True
                 return False, False
         self._timebase.clear()
@@ -115,6 +148,17 @@ class OdometryInput:
         self.last_reset = m.reset_counter
         self.rx += 1
         return True, False
+
+    def _insane_window(self, reason: str, rx: float) -> None:
+        """Count an insane ODOMETRY received at `rx`: `insane_trip_count` within `insane_window_s` latch a
+        fault for the next tick (cleared by that tick, not by a sane message that follows)."""
+        w = self._insane_rx
+        w.append(rx)
+        while w and rx - w[0] > self.insane_window_s:
+            w.popleft()
+        if len(w) >= self.insane_trip_count:
+            w.clear()
+            self._insane_trip = reason
 
     def _backlog_corrected(self, src_s: float, rx: float, new_base: bool, backlog: bool) -> float:
         """Wall clock: the time the message would have been received without queueing, for freshness.
@@ -161,8 +205,13 @@ class OdometryInput:
         if self._time_base_fault:
             self._time_base_fault = False
             return TIME_BASE_CHANGED
+        trip, self._insane_trip = self._insane_trip, None
         if self.insane is not None:
             return FaultReport(Fault.ODOM_INSANE, f"odometry rejected: {reason_key(self.insane)}")
+        if trip is not None:                  # insane ones in the window, a sane one after them
+            self.insane_trips += 1
+            return FaultReport(Fault.ODOM_INSANE, f"odometry rejected: {reason_key(trip)} "
+                                                  f"({self.insane_trip_count} in {self.insane_window_s:g} s)")
         if self.last is None:
             return MISSING
         age = now - self.last_rx
@@ -186,4 +235,5 @@ class OdometryInput:
 
     def counters(self) -> dict:
         return {"odom_rx": self.rx, "rejected": dict(self.rejected), "time_base_changes": self.time_base_changes,
-                "backlog_corrections": self.backlog_corrections, "offset_rebases": self.offset_rebases}
+                "backlog_corrections": self.backlog_corrections, "offset_rebases": self.offset_rebases,
+                "insane_trips": self.insane_trips, "reset_counter_rejected": self.reset_counter_rejected}

@@ -35,11 +35,14 @@ class TimeBaseTracker:
     self-consistent (same reset_counter, time_usec strictly increasing by at most `max_step_usec` each)
     confirm a new time base: `rejected` returns True for the last of them. A single wild time_usec is
     therefore rejected and forgotten, while a source that really restarted its clock is followed after
-    CONFIRM messages (the loop then treats it like a reset_counter change: fail-safe, law reset)."""
-    CONFIRM = 5
+    `confirm` messages (the loop then trips the fail-safe and resets the law). A message with a changed
+    reset_counter is a candidate in the same way (daemon.odometry_input), so one datagram with a new
+    reset_counter, or a reset_counter flapping between two values, is rejected, not a new time base."""
+    CONFIRM = 5                          # default of safety.time_base_confirm
 
-    def __init__(self, max_step_usec: int):
+    def __init__(self, max_step_usec: int, confirm: int = CONFIRM):
         self.max_step_usec = int(max_step_usec)
+        self.confirm = int(confirm)
         self._cand: tuple | None = None     # (time_usec, reset_counter, count)
 
     def rejected(self, time_usec: int, reset_counter: int) -> bool:
@@ -48,7 +51,7 @@ class TimeBaseTracker:
             n = c[2] + 1
         else:
             n = 1
-        if n >= self.CONFIRM:
+        if n >= self.confirm:
             self._cand = None
             return True
         self._cand = (time_usec, reset_counter, n)

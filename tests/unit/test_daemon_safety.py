@@ -277,11 +277,15 @@ def test_new_time_base_followed_after_confirm_with_failsafe_and_recovery(offset_
 
 
 def test_reset_counter_change_is_a_new_time_base():
+    from daemon.safety import TimeBaseTracker
     dm, clock, cap = make_daemon()
     try:
         _active(dm, clock)
-        clock.t += 0.001
-        assert feed(dm, clock, 0, reset_counter=1)[0]
+        got = []
+        for k in range(TimeBaseTracker.CONFIRM):          # confirmed like a time jump (issue 15, item 11)
+            clock.t += 0.001
+            got.append(feed(dm, clock, k, reset_counter=1)[0])
+        assert got == [False] * (TimeBaseTracker.CONFIRM - 1) + [True]
         assert dm.odom.time_base_changes == 1 and dm.safety.mode == Mode.FAILSAFE
     finally:
         dm.close()

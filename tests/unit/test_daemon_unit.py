@@ -498,8 +498,9 @@ def test_daemon_duplicate_time_is_ignored_not_a_fault():
             clock.t += 0.001
             feed(dm, clock, k)
         n = len(cap.sent)
-        acc, ins = feed(dm, clock, 1)         # replayed older time_usec
-        assert not acc and not ins and len(cap.sent) == n
+        acc, ins = feed(dm, clock, 1)         # replayed older time_usec: answered neutral once (issue 15, 12)
+        assert not acc and not ins and len(cap.sent) == n + 1
+        assert cap.sent[-1][1] == 10_000 and not cap.sent[-1][2]
         assert dm.odom.rejected["time"] == 1 and dm.safety.mode == Mode.ACTIVE
     finally:
         dm.close()
