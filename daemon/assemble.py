@@ -1,7 +1,8 @@
 """Opens what a `Daemon` runs on from its configuration: the MAVLink links and the thruster outputs.
 
 Errors are `ConfigError`s naming the key (``links.vehicle: cannot open: ...``); whatever was opened before
-the error is closed again. `Daemon.from_config(cfg)` uses these; tests pass their own links and outputs.
+the error is closed again. A link that cannot be opened (no such device yet, connection refused, address
+not available) raises `LinkUnavailable`, a `ConfigError` that `daemon.main` retries instead of exiting 2. `Daemon.from_config(cfg)` uses these; tests pass their own links and outputs.
 """
 from __future__ import annotations
 
@@ -13,12 +14,20 @@ from daemon.outputs import build_outputs
 from wire.mavlink import Link, LinkError
 
 
+class LinkUnavailable(ConfigError):
+    """A configured link could not be opened now (the URL itself is valid: the device may come later)."""
+
+    def __init__(self, key: str, reason: str):
+        self.key, self.reason = key, reason
+        super().__init__(f"links.{key}: cannot open: {reason}")
+
+
 def open_link(cfg: DaemonConfig, key: str) -> Link:
     L = cfg.links
     try:
         return Link(getattr(L, key), key, L.source_system, L.source_component, L.client_timeout_s, L.baud)
     except LinkError as e:
-        raise ConfigError(f"links.{key}: cannot open: {e}") from None
+        raise LinkUnavailable(key, str(e)) from None
 
 
 def open_links(cfg: DaemonConfig) -> LinkSet:

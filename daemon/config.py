@@ -37,6 +37,7 @@ class LinksConfig:
     source_component: int = 191                 # MAV_COMP_ID_ONBOARD_COMPUTER
     odometry_system: int = 0                    # accept ODOMETRY only from this system id; 0 = any
     client_timeout_s: float = 10.0              # udpin peers silent for longer are dropped
+    open_retry_s: float = 30.0                  # a link that cannot be opened at start: retried this long, then exit 3
 
     def validate(self):
         for key in ("vehicle", "gcs"):
@@ -59,6 +60,8 @@ class LinksConfig:
             raise ValueError("baud: must be > 0")
         if not self.client_timeout_s >= 0:
             raise ValueError("client_timeout_s: must be >= 0")
+        if not (math.isfinite(self.open_retry_s) and 0 <= self.open_retry_s <= 86400):
+            raise ValueError("open_retry_s: must be in [0, 86400] s")
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,18 @@
 """`rtd --config FILE.toml [--stats FILE.json]`: the region-tracking control daemon.
 
-Exit status: 0 after a clean stop (SIGTERM/SIGINT: neutral thrust sent first), 2 for a configuration
-error (message names the key, no traceback), 1 if the loop gave up after repeated internal errors.
+Exit status (`Exit`; docs/daemon.md, *Faults and exits*):
+
+* 0 after a clean stop (SIGTERM/SIGINT/SIGHUP: neutral thrust sent first), also when stopped while
+  still waiting for a link;
+* 1 if the loop gave up after repeated internal errors (or an unexpected error at start);
+* 2 for a configuration error (message names the key, no traceback; also a second rtd for a vehicle link
+  or CAN bus another one drives, naming its pid): systemd does not restart into the same error;
+* 3 when a link could not be opened within ``links.open_retry_s`` (retried every second meanwhile, each
+  failure reported as event ``link_unavailable`` and as STATUSTEXT on the links that did open): a device
+  that is late at boot; systemd restarts rtd.
+
+Exit is bounded whatever stderr does: the event writer never holds what interpreter shutdown waits on,
+and when it cannot flush within EXIT_FLUSH_S (stderr blocked) rtd leaves with ``os._exit``.
 
 At exit the end-of-run statistics (`Daemon.counters()` + maxrss_mb; keys in docs/daemon.md) are written
 as JSON to ``--stats FILE`` and, when ``log.path`` is set, to ``rtd-stats.json`` next to the log.
@@ -10,15 +21,29 @@ from __future__ import annotations
 
 import argparse
 import json
+import logging
 import math
 import os
 import signal
 import sys
+import time
+from enum import IntEnum
 from pathlib import Path
 
-STATS_NAME = "rtd-stats.json"
-
 from vehicle.params import ConfigError
+
+STATS_NAME = "rtd-stats.json"
+EXIT_FLUSH_S = 1.0          # at most this long to flush the event lines at exit
+RETRY_INTERVAL_S = 1.0      # a link that cannot be opened is tried again this often
+
+log = logging.getLogger("rtd")
+
+
+class Exit(IntEnum):
+    OK = 0
+    INTERNAL = 1
+    CONFIG = 2
+    UNAVAILABLE = 3
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -54,39 +79,135 @@ def main(argv=None) -> int:
         cfg = load_config(args.config)
     except ConfigError as e:
         sys.stderr.write(f"rtd: configuration error: {e}\n")
-        return 2
+        return Exit.CONFIG
+    if args.check:
+        sys.stderr.write(f"rtd: configuration ok: {args.config}\n")
+        return Exit.OK
     from runtime import events
     events.configure(cfg.log.format, cfg.log.level)
+    rc = Exit.INTERNAL
     try:
-        return _run(args, cfg)
+        rc = _run(args, cfg)
+    except Exception as e:          # never a traceback on a possibly blocked stderr: one event, exit 1
+        from runtime.events import event
+        event(log, "fatal", logging.ERROR, error=f"{type(e).__name__}: {e}")
     finally:
-        events.shutdown()        # flush the event queue (bounded wait: a blocked stderr cannot hold us)
+        flushed = events.shutdown(EXIT_FLUSH_S)
+    if not flushed:                 # the writer is stuck on a blocked stderr: leave without waiting for it
+        os._exit(int(rc))
+    return int(rc)
+
+
+class _Stop:
+    """Signal handler target until the Daemon exists (then the Daemon's own `stop`)."""
+
+    def __init__(self):
+        self.requested = False
+        self.target = None
+
+    def __call__(self, *_):
+        self.requested = True
+        if self.target is not None:
+            self.target()
+
+
+def _install_signals(stop: _Stop) -> None:
+    for name in ("SIGTERM", "SIGINT", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None:
+            try:
+                signal.signal(sig, stop)
+            except ValueError:      # not the main thread (tests calling main in a thread)
+                pass
 
 
 def _run(args, cfg) -> int:
-    if args.check:
-        sys.stderr.write(f"rtd: configuration ok: {args.config}\n")
-        return 0
-    from daemon.loop import Daemon
+    from daemon.instance import InstanceLocks, instance_keys
+    from runtime.events import event, line
+    stop = _Stop()
+    _install_signals(stop)
     try:
-        d = Daemon.from_config(cfg)
+        locks = InstanceLocks().acquire(instance_keys(cfg))
     except ConfigError as e:
-        sys.stderr.write(f"rtd: configuration error: {e}\n")
-        return 2
-    signal.signal(signal.SIGTERM, d.stop)
-    signal.signal(signal.SIGINT, d.stop)
+        line(f"rtd: configuration error: {e}")
+        return Exit.CONFIG
     try:
-        signal.signal(signal.SIGHUP, d.stop)
-    except (AttributeError, ValueError):
-        pass
-    rc = d.run()
-    targets = ([Path(args.stats)] if args.stats else []) + ([Path(cfg.log.path).parent / STATS_NAME] if cfg.log.path else [])
-    for t in dict.fromkeys(p.resolve() for p in targets):
+        d = _open_with_retry(cfg, stop)
+        if isinstance(d, int):
+            return d
+        stop.target = d.stop
+        if stop.requested:
+            d.stop()
+        rc = d.run()
+        targets = ([Path(args.stats)] if args.stats else []) + ([Path(cfg.log.path).parent / STATS_NAME] if cfg.log.path else [])
+        for t in dict.fromkeys(p.resolve() for p in targets):
+            try:
+                write_stats(t, d.final_stats or d.counters())
+            except OSError as e:                # exit status unchanged
+                event(log, "stats_not_written", logging.ERROR, path=str(t), error=e.strerror or str(e))
+                line(f"rtd: cannot write statistics {t}: {e.strerror or e}")
+        return rc
+    finally:
+        locks.release()
+
+
+def _open_with_retry(cfg, stop: _Stop):
+    """The Daemon on the links and outputs of `cfg`, or an exit status: CONFIG for a configuration error,
+    OK when stopped while waiting, UNAVAILABLE when a link did not open within links.open_retry_s."""
+    from daemon.assemble import LinkUnavailable, open_link
+    from daemon.loop import Daemon
+    from daemon.safety import SEV_WARNING
+    from runtime.events import event, line
+    from wire.mavlink import statustexts
+    give_up = time.monotonic() + cfg.links.open_retry_s
+    attempts = 0
+    last_reason = None
+    while True:
         try:
-            write_stats(t, d.final_stats or d.counters())
-        except OSError as e:
-            sys.stderr.write(f"rtd: cannot write statistics {t}: {e.strerror or e}\n")   # exit status unchanged
-    return rc
+            d = Daemon.from_config(cfg)
+        except LinkUnavailable as e:
+            attempts += 1
+            left = give_up - time.monotonic()
+            if e.reason != last_reason:
+                event(log, "link_unavailable", logging.WARNING, key=f"links.{e.key}", reason=e.reason,
+                      attempts=attempts, retry_for_s=round(max(0.0, left), 1))
+                last_reason = e.reason
+            if left <= 0:
+                event(log, "giving_up", logging.ERROR, reason=f"links.{e.key} did not open", error=e.reason,
+                      attempts=attempts, exit=int(Exit.UNAVAILABLE))
+                line(f"rtd: {e} (tried {attempts} times in {cfg.links.open_retry_s:g} s)")
+                return Exit.UNAVAILABLE
+            # tell the links that do open (no thrust command goes anywhere meanwhile), then wait
+            others = [k for k in ("vehicle", "gcs") if k != e.key and getattr(cfg.links, k)]
+            opened = []
+            for k in others:
+                try:
+                    opened.append(open_link(cfg, k))
+                except ConfigError:
+                    pass
+            text = f"rtd: links.{e.key} cannot open, retrying: {e.reason}"
+            end = time.monotonic() + min(RETRY_INTERVAL_S, max(0.0, left))
+            try:
+                while not stop.requested and time.monotonic() < end:
+                    for lk in opened:
+                        lk.read()                   # udpin: learn the peers to tell
+                    time.sleep(min(0.1, max(0.0, end - time.monotonic())))
+                for lk in opened:                   # once per attempt
+                    for m in statustexts(SEV_WARNING, text, attempts % 65535 + 1):
+                        lk.send(m)
+            finally:
+                for lk in opened:
+                    lk.close()
+            if stop.requested:
+                event(log, "stopped", reason="signal while waiting for a link", attempts=attempts)
+                return Exit.OK
+            continue
+        except ConfigError as e:
+            line(f"rtd: configuration error: {e}")
+            return Exit.CONFIG
+        if attempts:
+            event(log, "link_available", attempts=attempts)
+        return d
 
 
 if __name__ == "__main__":

@@ -4,6 +4,13 @@
 QueueListener`, a thread): the control loop only enqueues (no formatting I/O, never blocks). When the
 queue is full (stderr blocked or too slow) the record is dropped and counted (`dropped()`).
 
+Exit is bounded whatever stderr does: the writer thread is a daemon thread that writes with `os.write` on
+its own duplicate of the stream's descriptor and holds no lock while it writes (`FdWriter` has no handler
+lock: nothing else ever calls it), so neither interpreter shutdown (`logging.shutdown` takes every
+handler's lock) nor sys.stderr's buffer lock can wait on a write blocked on a full pipe. `shutdown(timeout)`
+flushes within `timeout` and says whether it did; a caller that gets False leaves with `os._exit`.
+`line(text)` sends a plain line (no key=value) the same way, for messages after `configure`.
+
     event(log, "failsafe", reason="odometry stale", age_s=0.21)
     -> ts=2024-05-01T12:00:00.123Z level=warning logger=rtd event=failsafe reason="odometry stale" age_s=0.21
 """
@@ -13,6 +20,7 @@ import json
 import logging
 import logging.handlers
 import math
+import os
 import queue
 import sys
 import threading
@@ -102,9 +110,49 @@ class DroppingQueueHandler(logging.handlers.QueueHandler):
             self.dropped += 1
 
 
-class _Stream(logging.StreamHandler):
-    def handleError(self, record):      # noqa: N802  (a broken stderr: nothing useful to do)
+class FdWriter(logging.Handler):
+    """The listener thread's handler: one formatted line per record, written with `os.write` on a private
+    duplicate of `stream`'s descriptor (a stream without one, e.g. io.StringIO in tests: `stream.write`).
+
+    No handler lock (`lock` is None): only the listener thread calls it, and a lock held across a write
+    blocked on a full pipe is what interpreter shutdown would wait on forever."""
+
+    def __init__(self, stream):
+        super().__init__()
+        self.stream = stream
+        try:
+            self.fd: int | None = os.dup(stream.fileno())
+        except (AttributeError, OSError, ValueError):
+            self.fd = None
+
+    def createLock(self):               # noqa: N802  (logging's name)
+        self.lock = None
+
+    def emit(self, record):
+        try:
+            text = record.msg if getattr(record, "raw_line", False) else self.format(record)
+            data = (text + "\n").encode("utf-8", "backslashreplace")
+            if self.fd is None:
+                self.stream.write(data.decode("utf-8"))
+                self.stream.flush()
+                return
+            while data:
+                n = os.write(self.fd, data)
+                data = data[n:]
+        except Exception:               # a broken stderr: nothing useful to do
+            pass
+
+    def flush(self):
         pass
+
+    def close(self):
+        fd, self.fd = self.fd, None
+        if fd is not None:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        super().close()
 
 
 _listener: logging.handlers.QueueListener | None = None
@@ -115,7 +163,7 @@ def configure(fmt: str = "kv", level: str = "info", stream=None, queue_size: int
     """Root logging for the daemon process: a bounded queue in front of one stream handler (a thread)."""
     global _listener, _qhandler
     shutdown()
-    h = _Stream(stream or sys.stderr)
+    h = FdWriter(stream or sys.stderr)
     h.setFormatter(JsonFormatter() if fmt == "json" else KeyValueFormatter())
     q: queue.Queue = queue.Queue(maxsize=queue_size)
     _qhandler = DroppingQueueHandler(q)
@@ -133,22 +181,39 @@ def dropped() -> int:
     return _qhandler.dropped if _qhandler is not None else 0
 
 
-def shutdown(timeout: float = 2.0) -> None:
-    """Flush pending lines (waiting at most `timeout` s: a blocked stderr cannot hold the exit)."""
+def line(text: str) -> None:
+    """One plain line on the event stream (after `configure`; before it: straight to stderr). Never blocks."""
+    if _qhandler is None or _listener is None:
+        sys.stderr.write(text + "\n")
+        return
+    rec = logging.LogRecord("rtd", logging.ERROR, "", 0, text, None, None)
+    rec.raw_line = True
+    _qhandler.enqueue(rec)
+
+
+def shutdown(timeout: float = 2.0) -> bool:
+    """Flush pending lines, waiting at most `timeout` s in all: a blocked stderr cannot hold the exit.
+    True when everything was written (or nothing was configured); False when the writer is still stuck
+    (the caller should then leave with `os._exit`: see the module docstring)."""
     global _listener
     lst, _listener = _listener, None
     root = logging.getLogger()
     if _qhandler is not None and _qhandler in root.handlers:
         root.removeHandler(_qhandler)
     if lst is None or lst._thread is None:
-        return
+        return True
+    end = time.monotonic() + timeout
     try:
         lst.queue.put(lst._sentinel, timeout=timeout)
     except queue.Full:
-        return
-    lst._thread.join(timeout)
-    if not lst._thread.is_alive():
-        lst._thread = None
+        return False
+    lst._thread.join(max(0.0, end - time.monotonic()))
+    if lst._thread.is_alive():
+        return False
+    lst._thread = None
+    for h in lst.handlers:
+        h.close()
+    return True
 
 
 def parse_kv_line(line: str) -> dict:

@@ -5,14 +5,24 @@ and either collects its stderr lines or writes them to a file, bounds every wait
 the child as a group (SIGTERM, then SIGKILL to the process group): never by name.
 `child_env(root)` is the environment of a child: `root` first on the path, unbuffered output, no rtctl
 default URL inherited.
+
+No orphans (issue 15, item 14): a tool that starts children calls `install_stop_handlers()` once in its
+main thread. Then SIGTERM / SIGINT / SIGHUP raise SystemExit in it (so its `finally` blocks stop their
+children, as on its own exit), and at exit (atexit) `stop_all()` stops every child still running: SIGTERM
+to its process group, SIGKILL after a grace. A parent killed outright (SIGKILL) cannot clean up: each child
+is started with the Linux parent-death signal (PR_SET_PDEATHSIG = SIGTERM), so the kernel stops it when the
+thread that started it ends. Start children from a thread that lives as long as they should.
 """
 from __future__ import annotations
 
+import atexit
+import ctypes
 import os
 import queue
 import re
 import signal
 import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -23,6 +33,68 @@ MAX_QUEUED_LINES = 100_000
 MAX_ERR_LINES = 200_000
 
 RTCTL_ENV = "RTCTL_CONNECT"
+STOP_GRACE_S = 5.0            # stop_all: SIGTERM, then SIGKILL after this long
+
+_PR_SET_PDEATHSIG = 1
+try:                          # looked up now: after fork only this call runs (no imports, no allocation)
+    _prctl = ctypes.CDLL(None, use_errno=True).prctl if sys.platform.startswith("linux") else None
+except (OSError, AttributeError):
+    _prctl = None
+
+_live: set = set()            # ChildProcess objects not yet stopped
+_live_lock = threading.Lock()
+_handlers_installed = False
+
+
+def _die_with_parent() -> None:       # preexec_fn: in the child, between fork and exec
+    if _prctl is not None:
+        _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+
+
+def stop_all(grace_s: float = STOP_GRACE_S) -> int:
+    """Stop every child still running (SIGTERM to each group, one shared grace, then SIGKILL). Returns
+    how many were running."""
+    with _live_lock:
+        kids = [c for c in _live if c.poll() is None]
+        _live.clear()
+    for c in kids:
+        c._signal_group(signal.SIGTERM)
+    end = time.monotonic() + grace_s
+    for c in kids:
+        try:
+            c.p.wait(max(0.0, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            pass
+    for c in kids:
+        if c.poll() is None:
+            c.kill()
+        c._close_err()
+    return len(kids)
+
+
+def _on_stop_signal(signum, frame):
+    # first signal: unwind the main thread (its finally blocks stop the children); later ones are ignored
+    # while that bounded cleanup runs
+    for name in ("SIGTERM", "SIGINT", "SIGHUP"):
+        try:
+            signal.signal(getattr(signal, name), signal.SIG_IGN)
+        except (AttributeError, ValueError):
+            pass
+    raise SystemExit(128 + signum)
+
+
+def install_stop_handlers() -> None:
+    """In a tool that starts children (main thread): SIGTERM/SIGINT/SIGHUP end it through SystemExit, and
+    every child still running at exit is stopped (`stop_all`)."""
+    global _handlers_installed
+    if _handlers_installed:
+        return
+    for name in ("SIGTERM", "SIGINT", "SIGHUP"):
+        sig = getattr(signal, name, None)
+        if sig is not None:
+            signal.signal(sig, _on_stop_signal)
+    atexit.register(stop_all)
+    _handlers_installed = True
 
 
 def child_env(root: Path | str) -> dict:
@@ -47,7 +119,10 @@ class ChildProcess:
         self.p = subprocess.Popen(self.argv, stdout=subprocess.PIPE,
                                   stderr=self._err_file if self._err_file is not None else subprocess.PIPE,
                                   stdin=subprocess.DEVNULL, env=env, cwd=None if cwd is None else str(cwd),
-                                  start_new_session=True)
+                                  start_new_session=True,
+                                  preexec_fn=_die_with_parent if _prctl is not None else None)
+        with _live_lock:
+            _live.add(self)
         self.out: queue.Queue = queue.Queue(maxsize=MAX_QUEUED_LINES)
         self.err: list[str] = []
         self._cond = threading.Condition()
@@ -151,5 +226,8 @@ class ChildProcess:
         self._close_err()
 
     def _close_err(self):
+        if self.p.poll() is not None:
+            with _live_lock:
+                _live.discard(self)
         if self._err_file is not None and not self._err_file.closed and self.p.poll() is not None:
             self._err_file.close()

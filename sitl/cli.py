@@ -6,6 +6,7 @@
     rt-sitl serve ...      (the plant as its own process, MAVLink/CAN)
     rt-sitl demo --out DIR (rtd + rt-sitl serve as separate processes)
     rt-sitl bench
+    rt-sitl soak --duration S [--out DIR]   (lockstep rtd + SITL: RSS, tick p50/p99 per minute, drift)
 """
 from __future__ import annotations
 
@@ -16,6 +17,8 @@ import sys
 from pathlib import Path
 
 from vehicle.params import ConfigError
+
+STARTS_CHILDREN = ("demo", "bench", "soak")     # subcommands that run rtd / rt-sitl serve as child processes
 
 
 def _add_run(sub):
@@ -60,13 +63,17 @@ def main(argv=None) -> int:
     p = sub.add_parser("plot", help="figures (paper Figs. 3-5) of a run directory")
     p.add_argument("dir", type=Path)
     p.set_defaults(func=cmd_plot)
-    for name, module in (("compare", "compare"), ("serve", "serve"), ("demo", "demo"), ("bench", "bench")):
+    for name, module in (("compare", "compare"), ("serve", "serve"), ("demo", "demo"), ("bench", "bench"),
+                         ("soak", "soak")):
         try:
             mod = __import__(f"sitl.{module}", fromlist=["add_parser"])
         except ImportError:
             continue
         mod.add_parser(sub)
     args = ap.parse_args(argv)
+    if args.cmd in STARTS_CHILDREN:
+        from runtime.procs import install_stop_handlers
+        install_stop_handlers()      # a signal or our own exit stops every child (no orphaned rtd / serve)
     try:
         return int(args.func(args) or 0)
     except ConfigError as e:

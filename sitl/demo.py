@@ -248,10 +248,10 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             sitl.p.wait(30)
         except subprocess.TimeoutExpired:
             pass                             # its record is in; the finally kills it
-    finally:
+    finally:                                 # also on SIGTERM/SIGINT/SIGHUP (runtime.procs.install_stop_handlers)
         for p in (rtd, sitl):
             if p is not None:
-                p.kill()
+                p.terminate(5.0)             # rtd: SIGTERM first (neutral thrust), SIGKILL after 5 s
     demo_wall = time.perf_counter() - wall0
     if rtd_rc != 0:
         raise RuntimeError(f"rtd exited with status {rtd_rc} (see {out / 'rtd.log'})")
