@@ -196,6 +196,8 @@ class DaemonConfig:
                                    self.controller_tables, "controller", period=self.period_s)
         except ImportError as e:
             raise ConfigError(f"controller.type: law {self.controller_type!r} is not available ({e})") from None
+        except (ValueError, TypeError, ArithmeticError) as e:    # a check the tables' validation left to the law
+            raise ConfigError(f"controller.{self.controller_type}: {e}") from None
 
 
 def _table(d: dict, key: str) -> dict:
@@ -272,6 +274,9 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         can=_table(d, "can"),
         source=source,
     )
+    for k in ("rho_01", "rho_inf1", "rho_02", "rho_inf2"):     # Boundaries.validate lets a negative rho_inf1 by
+        if not getattr(cfg.boundaries, k) > 0:
+            raise ConfigError(f"boundaries.{k}: must be > 0")
     if cfg.safety.freshness_timeout_s < cfg.period_s:
         raise ConfigError("safety.freshness_timeout_s: must be at least one control period (1/loop.rate_hz)")
     if output == "mavlink" and cfg.can:
