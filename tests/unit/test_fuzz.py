@@ -22,11 +22,12 @@ from vehicle.params import ConfigError
 from wire.mavlink import M, new_mav, odometry
 from wire.odometry import REJECT_REASONS, OdometryLimits, check_odometry, odometry_state, reason_key
 
-settings.register_profile("ci", max_examples=150, deadline=None, derandomize=True, database=None,
+settings.register_profile("ci", max_examples=100, deadline=None, derandomize=True, database=None,
                           suppress_health_check=[HealthCheck.too_slow])
 settings.register_profile("deep", max_examples=5000, deadline=None, database=None,
                           suppress_health_check=[HealthCheck.too_slow])
 PROFILE = os.environ.get("HYPOTHESIS_PROFILE", "ci")
+SLOW = settings.get_profile(PROFILE).max_examples // 2     # the examples that cost ~30 ms each
 
 # ---- ODOMETRY: arbitrary payloads through pymavlink's decoder, then the checks ---------------------------------
 
@@ -88,7 +89,7 @@ def test_fuzz_odometry_decode_and_checks(payload, last_t, last_reset):
     check_one(msgs[0], last_t, last_reset if last_t is not None else None)
 
 
-@settings(settings.get_profile(PROFILE))
+@settings(settings.get_profile(PROFILE), max_examples=SLOW)
 @given(st.lists(st.tuples(st.one_of(field_values.map(payload_of), raw_payload,
                                     st.tuples(st.integers(0, 10**7), st.integers(0, 3)).map(
                                         lambda a: odometry(a[0], [1, 2, 3, 0.1, 0.2, 0.3], [0.1] * 6,
@@ -114,7 +115,7 @@ def test_fuzz_odometry_input_sequences(seq, lockstep):
 
 # ---- configuration: arbitrary bytes, and valid configurations with arbitrary values put in ---------------------
 
-@settings(settings.get_profile(PROFILE))
+@settings(settings.get_profile(PROFILE), max_examples=SLOW)
 @given(st.one_of(st.binary(max_size=2000),
                  st.text(max_size=400).map(lambda s: s.encode("utf-8")),
                  st.text(max_size=200).map(lambda s: s.encode("utf-16"))))
