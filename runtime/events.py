@@ -9,7 +9,8 @@ its own duplicate of the stream's descriptor and holds no lock while it writes (
 lock: nothing else ever calls it), so neither interpreter shutdown (`logging.shutdown` takes every
 handler's lock) nor sys.stderr's buffer lock can wait on a write blocked on a full pipe. `shutdown(timeout)`
 flushes within `timeout` and says whether it did; a caller that gets False leaves with `os._exit`.
-`line(text)` sends a plain line (no key=value) the same way, for messages after `configure`.
+`line(text)` sends a plain line (no key=value; with the JSON format an event "message") the same way, for
+messages after `configure`.
 
     event(log, "failsafe", reason="odometry stale", age_s=0.21)
     -> ts=2024-05-01T12:00:00.123Z level=warning logger=rtd event=failsafe reason="odometry stale" age_s=0.21
@@ -130,7 +131,13 @@ class FdWriter(logging.Handler):
 
     def emit(self, record):
         try:
-            text = record.msg if getattr(record, "raw_line", False) else self.format(record)
+            if getattr(record, "raw_line", False):   # `line()`: as it is, or as a JSON event in JSON mode
+                text = record.msg
+                if isinstance(self.formatter, JsonFormatter):
+                    text = json.dumps({"ts": _ts(record), "level": "error", "logger": record.name,
+                                       "event": "message", "text": text})
+            else:
+                text = self.format(record)
             data = (text + "\n").encode("utf-8", "backslashreplace")
             if self.fd is None:
                 self.stream.write(data.decode("utf-8"))

@@ -218,3 +218,37 @@ def test_each_message_of_a_read_gets_its_own_receipt_time():
         assert seen == pytest.approx([t0 + 0.001, t0 + 0.002, t0 + 0.003, t0 + 0.004])
     finally:
         dm.close()
+
+
+# ---- 4 (in process): the event writer takes no lock, plain lines keep the stream's format -----------------------
+
+@pytest.mark.parametrize("fmt", ["kv", "json"])
+def test_event_writer_has_no_lock_and_plain_lines(fmt):
+    import io
+    import json
+    import logging
+
+    from runtime import events
+    root = logging.getLogger()
+    saved = (list(root.handlers), root.level)
+    buf = io.StringIO()
+    try:
+        events.configure(fmt, "info", stream=buf)
+        writer = events._listener.handlers[0]
+        assert writer.lock is None                    # nothing interpreter shutdown could wait on
+        events.event(logging.getLogger("rtd"), "started", clock="wall")
+        events.line("rtd: configuration error: x: y")
+        assert events.shutdown(2.0)
+        out = buf.getvalue().splitlines()
+        assert len(out) == 2
+        if fmt == "json":
+            assert json.loads(out[1])["text"] == "rtd: configuration error: x: y"
+        else:
+            assert out[1] == "rtd: configuration error: x: y" and "event=started" in out[0]
+    finally:
+        events.shutdown(0.5)
+        for h in list(root.handlers):
+            root.removeHandler(h)
+        for h in saved[0]:
+            root.addHandler(h)
+        root.setLevel(saved[1])
