@@ -24,6 +24,7 @@ import json
 import logging
 import math
 import os
+import re
 import signal
 import sys
 import time
@@ -44,6 +45,11 @@ class Exit(IntEnum):
     INTERNAL = 1
     CONFIG = 2
     UNAVAILABLE = 3
+
+
+def one_line(text: str) -> str:
+    """`text` as one printable line: control characters (a newline in a quoted TOML key, ...) escaped."""
+    return re.sub(r"[\x00-\x1f\x7f]", lambda m: f"\\x{ord(m.group()):02x}", str(text))
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -78,7 +84,7 @@ def main(argv=None) -> int:
     try:
         cfg = load_config(args.config)
     except ConfigError as e:
-        sys.stderr.write(f"rtd: configuration error: {e}\n")
+        sys.stderr.write(f"rtd: configuration error: {one_line(e)}\n")
         return Exit.CONFIG
     if args.check:
         sys.stderr.write(f"rtd: configuration ok: {args.config}\n")
@@ -129,7 +135,7 @@ def _run(args, cfg) -> int:
     try:
         locks = InstanceLocks().acquire(instance_keys(cfg))
     except ConfigError as e:
-        line(f"rtd: configuration error: {e}")
+        line(f"rtd: configuration error: {one_line(e)}")
         return Exit.CONFIG
     try:
         d = _open_with_retry(cfg, stop)
@@ -203,7 +209,7 @@ def _open_with_retry(cfg, stop: _Stop):
                 return Exit.OK
             continue
         except ConfigError as e:
-            line(f"rtd: configuration error: {e}")
+            line(f"rtd: configuration error: {one_line(e)}")
             return Exit.CONFIG
         if attempts:
             event(log, "link_available", attempts=attempts)

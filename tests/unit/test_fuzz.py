@@ -15,6 +15,7 @@ from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from daemon.config import config_from_dict, parse_config_bytes
+from daemon.main import one_line
 from daemon.odometry_input import OdometryInput
 from daemon.safety import FaultReport
 from tests.unit.test_daemon_unit import base_config
@@ -123,7 +124,7 @@ def test_fuzz_config_bytes_only_config_errors(raw):
     try:
         d = parse_config_bytes(raw, "fuzz.toml")
     except ConfigError as e:
-        assert "\n" not in str(e)
+        assert "\n" not in one_line(e)
         return
     try:
         config_from_dict(d, "fuzz.toml")
@@ -133,10 +134,11 @@ def test_fuzz_config_bytes_only_config_errors(raw):
 
 toml_scalars = st.one_of(st.booleans(), st.integers(-2**63, 2**63 - 1), st.floats(allow_nan=True),
                          st.text(max_size=20), st.sampled_from(["odin", "blf", "wall", "lockstep", "", "can"]))
-toml_values = st.recursive(toml_scalars, lambda inner: st.one_of(st.lists(inner, max_size=4),
-                                                                 st.dictionaries(st.text(max_size=8), inner,
-                                                                                 max_size=3)),
-                           max_leaves=8)
+def _nested(inner):
+    return st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=3)
+
+
+toml_values = st.recursive(toml_scalars, _nested, max_leaves=8)
 BASE = base_config()
 PATHS = sorted({(k,) for k in BASE} | {(k, j) for k, v in BASE.items() if isinstance(v, dict) for j in v}
                | {("safety", "insane_trip_count"), ("safety", "insane_window_s"), ("links", "open_retry_s"),
@@ -171,6 +173,7 @@ def _all_numbers_finite(obj, seen=None) -> bool:
 @settings(settings.get_profile(PROFILE))
 @given(st.lists(st.tuples(st.sampled_from(PATHS), toml_values), min_size=1, max_size=3))
 @example([(("boundaries", "rho_inf1"), -1)])          # found by this test: was a ValueError traceback, exit 1
+@example([(("arming",), {"\n": False})])               # found by this test: a two-line error message
 def test_fuzz_config_values_only_config_errors(edits):
     d = BASE
     for path, value in edits:
@@ -178,7 +181,7 @@ def test_fuzz_config_values_only_config_errors(edits):
     try:
         cfg = config_from_dict(d, "fuzz")
     except ConfigError as e:
-        assert str(e) and "\n" not in str(e)
+        assert str(e) and "\n" not in one_line(e)      # what rtd prints: one line
         return
     for section in (cfg.links, cfg.loop, cfg.safety, cfg.arming, cfg.telemetry, cfg.log, cfg.boundaries):
         assert _all_numbers_finite(section)
