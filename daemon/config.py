@@ -314,7 +314,7 @@ def parse_config_bytes(raw: bytes, name: str) -> dict:
     if len(raw) > MAX_CONFIG_BYTES:
         raise ConfigError(f"config {name}: {len(raw)} bytes, more than {MAX_CONFIG_BYTES} (not a configuration)")
     if raw.startswith((b"\xff\xfe", b"\xfe\xff")) or b"\x00" in raw:
-        raise ConfigError(f"config {name}: looks like UTF-16 (BOM or NUL bytes); save it as UTF-8")
+        raise ConfigError(f"config {name}: looks like UTF-16 or binary (BOM or NUL bytes); save it as UTF-8 text")
     if raw.startswith(b"\xef\xbb\xbf"):
         raw = raw[3:]                                     # a UTF-8 BOM: harmless, drop it
     try:
