@@ -134,8 +134,8 @@ def test_late_tcp_autopilot_is_retried_reported_then_used(procs, tmp_path):
         while "cannot open" not in text and time.monotonic() < end:     # STATUSTEXT on the link that is up
             if select.select([watch], [], [], 0.2)[0]:
                 for m in watch.read():
-                    if m.get_type() == "STATUSTEXT":
-                        text = m.text if isinstance(m.text, str) else m.text.decode(errors="replace")
+                    if m.get_type() == "STATUSTEXT":          # chunks of 50 characters, in order
+                        text += (m.text if isinstance(m.text, str) else m.text.decode(errors="replace")).rstrip("\0")
         assert "links.vehicle cannot open" in text
         assert rtd.poll() is None                     # still waiting, not exited
         srv = socket.socket(socket.AF_INET, socket.SOCK_STREAM)    # the autopilot comes up

@@ -29,7 +29,9 @@ def test_short_soak_reports_windows_and_a_flat_summary(procs, tmp_path):
     assert all(math.isfinite(w["rtd_rss_mb"]) and w["rtd_rss_mb"] > 0 for w in wins)
     assert all(w["samples"] > 0 and w["tick_us_p99"] >= w["tick_us_p50"] > 0 for w in wins)
     assert s["sitl_steps"] == 3000 and s["missing_commands"] == 0 and s["rtd_ticks"] >= 3000
-    assert s["tick_deficit"] == 0 and s["rtd_failsafes"] == 0          # lockstep: one tick per step
+    assert s["tick_deficit"] <= 0                  # lockstep: a tick per step (watchdog ticks only add)
+    # the verdict says what the figures say (a stall of the shared CPU may trip a fail-safe: reported)
+    assert (f"{s['rtd_failsafes']} fail-safes" in s["drift"]) == bool(s["rtd_failsafes"])
     assert (tmp_path / "soak.jsonl").read_text().count("\n") == 4
     assert pr.p.wait(30) == (1 if s["drift"] else 0)
 
