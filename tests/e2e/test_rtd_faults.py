@@ -180,7 +180,7 @@ def test_systemd_unit_restarts_exit_3_not_exit_2():
     assert keys.get("RuntimeDirectory") == "rtd"              # the run directory of the instance locks
 
 
-def test_can_adapter_missing_at_start_is_retried_with_neutral(procs, tmp_path):
+def test_can_adapter_missing_at_start_is_retried_and_its_bus_locked(procs, tmp_path):
     port = free_port(socket.SOCK_STREAM)                      # no slcan adapter there
     d = cfg(f"udpout:127.0.0.1:{free_port()}")
     d["output"] = "can"
@@ -191,6 +191,12 @@ def test_can_adapter_missing_at_start_is_retried_with_neutral(procs, tmp_path):
     assert line and parse_kv_line(line)["link_ok"] == "false", rtd.err_lines[-10:]
     time.sleep(1.0)                                            # several reopen attempts
     assert rtd.poll() is None, rtd.err_lines[-10:]             # retried, not exited
+    # item 9 for CAN: a second rtd on another vehicle link but the same CAN bus is refused
+    d2 = dict(d, links={"vehicle": f"udpout:127.0.0.1:{free_port()}", "gcs": ""})
+    second = procs([PY, "-m", "daemon.main", "--config", str(write(tmp_path, d2, "rtd2.toml"))])
+    assert second.p.wait(20.0) == 2
+    msg = second.err_match(r"already driven by")
+    assert msg and "can.channel" in msg and f"pid {rtd.pid}" in msg, second.err_lines[-5:]
     assert rtd.terminate(10.0) == 0
 
 
