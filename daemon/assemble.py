@@ -1,7 +1,8 @@
 """Opens what a `Daemon` runs on from its configuration: the MAVLink links and the thruster outputs.
 
 Errors are `ConfigError`s naming the key (``links.vehicle: cannot open: ...``); whatever was opened before
-the error is closed again. `Daemon.from_config(cfg)` uses these; tests pass their own links and outputs.
+the error is closed again. A link that cannot be opened (no such device yet, connection refused, address
+not available) raises `LinkUnavailable`, a `ConfigError` that `daemon.main` retries instead of exiting 2. `Daemon.from_config(cfg)` uses these; tests pass their own links and outputs.
 """
 from __future__ import annotations
 
@@ -16,6 +17,14 @@ from wire.signing import SigningState, SigningStore
 
 #: signing link ids of rtd's own frames (the spec's per-channel id)
 SIGNING_LINK_IDS = {"vehicle": 2, "gcs": 1}
+
+
+class LinkUnavailable(ConfigError):
+    """A configured link could not be opened now (the URL itself is valid: the device may come later)."""
+
+    def __init__(self, key: str, reason: str):
+        self.key, self.reason = key, reason
+        super().__init__(f"links.{key}: cannot open: {reason}")
 
 
 def open_link(cfg: DaemonConfig, key: str, store: SigningStore | None = None) -> Link:
@@ -35,7 +44,7 @@ def open_link(cfg: DaemonConfig, key: str, store: SigningStore | None = None) ->
         return open_url(getattr(L, key), key, L.source_system, L.source_component, L.client_timeout_s, L.baud,
                         **opts)
     except LinkError as e:
-        raise ConfigError(f"links.{key}: cannot open: {e}") from None
+        raise LinkUnavailable(key, str(e)) from None
 
 
 def open_links(cfg: DaemonConfig) -> LinkSet:

@@ -75,6 +75,7 @@ class LinksConfig:
     client_timeout_s: float = 10.0              # udpin peers silent for longer are dropped
     max_gcs_clients: int = 8                    # udpin GCS link: peers served at once (oldest idle dropped)
     vehicle_peer: str = ""                      # udpin vehicle link: the only peer "HOST:PORT"; "" = first peer
+    open_retry_s: float = 30.0                  # a link that cannot be opened at start: retried this long, then exit 3
 
     def validate(self):
         for key in ("vehicle", "gcs"):
@@ -105,6 +106,8 @@ class LinksConfig:
                 raise ValueError(f"vehicle_peer: expected HOST:PORT, got {self.vehicle_peer!r}")
             if parse_url(self.vehicle, self.baud).kind != "udpin":
                 raise ValueError("vehicle_peer: only for a udpin: vehicle link")
+        if not (math.isfinite(self.open_retry_s) and 0 <= self.open_retry_s <= 86400):
+            raise ValueError("open_retry_s: must be in [0, 86400] s")
 
 
 @dataclass(frozen=True)
@@ -135,6 +138,9 @@ class SafetyConfig:
     divergence_window_s: float = 2.0            # divergence guard window
     divergence_growth_m: float = 1.0            # distance growth over the window (with saturation) -> policy
     divergence_saturation: float = 0.9          # fraction of the window's ticks saturated
+    insane_trip_count: int = 1                  # this many insane ODOMETRY within insane_window_s trip the
+    insane_window_s: float = 1.0                #   fail-safe, even when a sane one follows before the tick
+    time_base_confirm: int = 5                  # self-consistent messages that confirm a new time base
 
     def validate(self):
         if self.breach_policy not in BREACH_POLICIES:
@@ -163,6 +169,12 @@ class SafetyConfig:
         for k in ("frame_ids", "child_frame_ids"):
             if any(not 0 <= f <= 255 for f in getattr(self, k)):
                 raise ValueError(f"{k}: MAV_FRAME values are 0..255")
+        if not 1 <= self.insane_trip_count <= 1000:
+            raise ValueError("insane_trip_count: must be in 1..1000")
+        if not (math.isfinite(self.insane_window_s) and 0 < self.insane_window_s <= 60.0):
+            raise ValueError("insane_window_s: must be in (0, 60] s")
+        if not 2 <= self.time_base_confirm <= 100:
+            raise ValueError("time_base_confirm: must be in 2..100")
 
 
 @dataclass(frozen=True)
@@ -363,6 +375,8 @@ class DaemonConfig:
                                    self.controller_tables, "controller", period=self.period_s)
         except ImportError as e:
             raise ConfigError(f"controller.type: law {self.controller_type!r} is not available ({e})") from None
+        except (ValueError, TypeError, ArithmeticError) as e:    # a check the tables' validation left to the law
+            raise ConfigError(f"controller.{self.controller_type}: {e}") from None
 
 
 def _table(d: dict, key: str) -> dict:
@@ -458,6 +472,9 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         state = Path(cfg.signing.state_path)
         if not (state.parent.is_dir() and os.access(state.parent, os.W_OK)):
             raise ConfigError(f"signing.state_file: directory of {state} is not writable")
+    for k in ("rho_01", "rho_inf1", "rho_02", "rho_inf2"):     # Boundaries.validate lets a negative rho_inf1 by
+        if not getattr(cfg.boundaries, k) > 0:
+            raise ConfigError(f"boundaries.{k}: must be > 0")
     if cfg.safety.freshness_timeout_s < cfg.period_s:
         raise ConfigError("safety.freshness_timeout_s: must be at least one control period (1/loop.rate_hz)")
     if "can" not in kinds and cfg.can:
@@ -516,19 +533,40 @@ def state_path_for(d: dict, config_path: Path | None) -> Path | None:
     return None if config_path is None else config_path.with_name(config_path.stem + STATE_SUFFIX)
 
 
-def load_config(path: str | Path, overlay: bool = True) -> DaemonConfig:
-    """The configuration of file `path`, with the parameter overlay (`daemon.params`, ``params.state_file``)
-    applied when `overlay` and the state file exists. An overlay that no longer validates with the file is a
-    ConfigError naming ``params.state_file`` and the key."""
-    p = Path(path)
+MAX_CONFIG_BYTES = 1 << 20      # a configuration is a few kB; anything beyond 1 MiB is not one
+MAX_DEPTH = 16                  # tables / arrays nested deeper than this are no rtd configuration
+
+
     try:
-        text = p.read_text()
-    except OSError as e:
-        raise ConfigError(f"config {p}: {e.strerror or e}") from None
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as e:
+        line = raw[: e.start].count(b"\n") + 1
+        raise ConfigError(f"config {name}: not UTF-8 (byte 0x{raw[e.start]:02x} on line {line}); "
+                          "TOML files are UTF-8") from None
     try:
         d = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"config {p}: not valid TOML: {e}") from None
+        raise ConfigError(f"config {name}: not valid TOML: {e}") from None
+    except RecursionError:
+        raise ConfigError(f"config {name}: nested deeper than {MAX_DEPTH} levels") from None
+    _depth(d, MAX_DEPTH, name)
+    return d
+
+
+def load_config(path: str | Path, overlay: bool = True) -> DaemonConfig:
+    """The validated configuration in file `path`, with the parameter overlay (`daemon.params`,
+    ``params.state_file``) applied when `overlay` and the state file exists. Every error is a one-line
+    ConfigError (rtd: exit 2); an overlay that no longer validates with the file names
+    ``params.state_file`` and the key."""
+    p = Path(path)
+    try:
+        with open(p, "rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+    except OSError as e:
+        raise ConfigError(f"config {p}: {e.strerror or e}") from None
+    except ValueError as e:                               # e.g. a NUL byte in the path
+        raise ConfigError(f"config {p}: {e}") from None
+    d = parse_config_bytes(raw, str(p))
     sp = state_path_for(d, p)
     if not overlay or sp is None or not sp.exists():
         cfg = config_from_dict(d, str(p), p.parent)

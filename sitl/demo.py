@@ -354,6 +354,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
                                 str(stats_path)], env=env, stderr_path=out / "rtd.log")
             if gcs_port or attempt or _gcs_opened(rtd, out / "rtd.log", 20.0):
                 break
+            rtd.kill()
             # the default port was taken between our check and rtd's bind (another demo): a free one
             gport, port_note = _free_udp_port(), f"port {RTCTL_DEFAULT_GCS_PORT} was taken, a free one instead"
             cfg["links"]["gcs"] = f"udpin:127.0.0.1:{gport}"
@@ -381,10 +382,10 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             sitl.p.wait(30)
         except subprocess.TimeoutExpired:
             pass                             # its record is in; the finally kills it
-    finally:
+    finally:                                 # also on SIGTERM/SIGINT/SIGHUP (runtime.procs.install_stop_handlers)
         for p in (rtd, sitl):
             if p is not None:
-                p.kill()
+                p.terminate(5.0)             # rtd: SIGTERM first (neutral thrust), SIGKILL after 5 s
     demo_wall = time.perf_counter() - wall0
     if rtd_rc != 0:
         raise RuntimeError(f"rtd exited with status {rtd_rc} (see {out / 'rtd.log'})")
@@ -557,6 +558,8 @@ def _gcs_opened(rtd: ChildProcess, log: Path, timeout: float) -> bool:
             text = ""
         if "event=link_open name=gcs" in text:
             return True
+        if "event=link_unavailable key=links.gcs" in text:     # rtd retries a link it cannot open
+            return False
         if rtd.p.poll() is not None:
             return "links.gcs: cannot open" not in text
         time.sleep(0.05)
