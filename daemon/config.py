@@ -537,6 +537,29 @@ MAX_CONFIG_BYTES = 1 << 20      # a configuration is a few kB; anything beyond 1
 MAX_DEPTH = 16                  # tables / arrays nested deeper than this are no rtd configuration
 
 
+def _depth(v, limit: int, name: str) -> None:
+    """ConfigError when `v` nests tables/arrays deeper than `limit` (iterative: no recursion limit)."""
+    stack = [(v, 0, "")]
+    while stack:
+        x, d, w = stack.pop()
+        if d > limit:
+            raise ConfigError(f"config {name}: {w} nested deeper than {limit} levels")
+        items = x.items() if isinstance(x, dict) else enumerate(x)
+        for k, y in items:
+            if isinstance(y, (dict, list)):
+                stack.append((y, d + 1, f"{w}.{k}".lstrip(".") if isinstance(x, dict) else f"{w}[{k}]"))
+
+
+def parse_config_bytes(raw: bytes, name: str) -> dict:
+    """The TOML document in `raw` (from file `name`) as a dict. ConfigError (one line, naming the file)
+    for anything that is not a UTF-8 TOML document of sane size and nesting: UTF-16 (a BOM or NUL
+    bytes), other non-UTF-8 bytes, more than MAX_CONFIG_BYTES, nesting beyond MAX_DEPTH, invalid TOML."""
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise ConfigError(f"config {name}: {len(raw)} bytes, more than {MAX_CONFIG_BYTES} (not a configuration)")
+    if raw.startswith((b"\xff\xfe", b"\xfe\xff")) or b"\x00" in raw:
+        raise ConfigError(f"config {name}: looks like UTF-16 or binary (BOM or NUL bytes); save it as UTF-8 text")
+    if raw.startswith(b"\xef\xbb\xbf"):
+        raw = raw[3:]                                     # a UTF-8 BOM: harmless, drop it
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as e:

@@ -145,7 +145,14 @@ def main(argv=None) -> int:
         sys.stderr.write(f"rtd: configuration error: {one_line(e)}\n")
         return Exit.CONFIG
     if args.check:
+        from daemon.params import overlay_lines
         sys.stderr.write(f"rtd: configuration ok: {args.config}\n")
+        for line in overlay_lines(cfg):            # the parameter overlay (params.state_file), if any
+            sys.stderr.write(f"rtd: {line}\n")
+        for line in check_report(cfg):
+            sys.stderr.write(f"rtd:   {line}\n")
+        for w in check_warnings(cfg):
+            sys.stderr.write(f"rtd: warning: {w}\n")
         return Exit.OK
     from runtime import events
     events.configure(cfg.log.format, cfg.log.level)
@@ -211,16 +218,6 @@ def _autopilot_tool(args, cfg) -> int:
 
 
 def _run(args, cfg) -> int:
-    if args.check:
-        from daemon.params import overlay_lines
-        sys.stderr.write(f"rtd: configuration ok: {args.config}\n")
-        for line in overlay_lines(cfg):            # the parameter overlay (params.state_file), if any
-            sys.stderr.write(f"rtd: {line}\n")
-        for line in check_report(cfg):
-            sys.stderr.write(f"rtd:   {line}\n")
-        for w in check_warnings(cfg):
-            sys.stderr.write(f"rtd: warning: {w}\n")
-        return 0
     if args.setup_autopilot or args.restore_autopilot:
         return _autopilot_tool(args, cfg)
     from daemon.instance import InstanceLocks, instance_keys

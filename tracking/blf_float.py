@@ -15,7 +15,7 @@ tuples and preallocated float buffers; no dicts, no objects) and are decorated w
 `tracking.jit.maybe_njit`: plain Python unless RT_JIT=1 and numba is installed (SITL campaigns).
 Buffers are Python lists in plain mode (fast element access) and numpy float arrays when compiled.
 
-Notation as tracking/blf.py (ERRATA): s = ||z_a1||^2, a = eps_1a, b = eps_1b, m = (a+b)/2,
+Notation as tracking/blf.py (with the corrections in docs/paper-notes.md): s = ||z_a1||^2, a = eps_1a, b = eps_1b, m = (a+b)/2,
 D = (a-s)(s-b), W = dV1/ds; yaw: z_2 = psi - psi_d, e = eps_2a, W2 = dV2/d(z_2^2).
 """
 from __future__ import annotations

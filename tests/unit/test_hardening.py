@@ -209,8 +209,8 @@ def test_each_message_of_a_read_gets_its_own_receipt_time():
 
         def slow_read(*a, **kw):                             # the read itself takes 4 ms of the clock
             clock.t += 0.004
-            return list(msgs)
-        dm.links.vehicle.read = slow_read
+            return [(None, m) for m in msgs]
+        dm.links.vehicle.read_peers = slow_read
         seen = []
         judge = dm.odom.on_message
         dm.odom.on_message = lambda m, rx, backlog=False: (seen.append(rx), judge(m, rx, backlog))[1]
