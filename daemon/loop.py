@@ -381,6 +381,8 @@ class Daemon:
         now = self.clock()
         self.feed.service(now)
         self.params.service()
+        for o in self.outputs.can:      # what rtd's NodeStatus / ArmingStatus say (daemon.outputs.node_state)
+            o.report_state(self.safety.mode, self.safety.fault_code, self.safety.armed)
         self.outputs.service(now)
         if self.outputs.can:
             self.outputs.check_can(self.links.statustext)

@@ -11,8 +11,9 @@ The MAVLink output sends HIL_ACTUATOR_CONTROLS on the vehicle link. The CAN outp
 RawCommand: `make_can_output(settings, n_thrusters)` calls ``wire.dronecan.make_output(settings, n_thrusters)``
 (the ``CanSettings`` parsed once by daemon.config, or a raw ``[can]`` table, which it validates: ConfigError
 naming ``can.<key>``) and adapts the returned `DroneCanOutput` (`send_commands(u)`, `tick()`, `poll()`,
-`status_report()` -> a list of `EscStatus`, `close()`); `CanOutput` adds link-change reporting, ESC status
-for telemetry and timing.
+`status_report()` -> a list of `EscStatus`, `set_node_state()`, `set_arming()`, `close()`); `CanOutput` adds
+link-change reporting, ESC status for telemetry, timing, and what rtd's NodeStatus / ArmingStatus say
+(`report_state`, mapping `node_state`; docs/can.md "NodeStatus and ArmingStatus").
 """
 from __future__ import annotations
 
@@ -24,8 +25,34 @@ import numpy as np
 
 from vehicle.params import ConfigError
 
+from daemon.safety import Mode
+from wire.dronecan.codec import (HEALTH_CRITICAL, HEALTH_ERROR, HEALTH_OK, HEALTH_WARNING, MODE_MAINTENANCE,
+                                 MODE_OPERATIONAL)
 from wire.dronecan.esc import EscState, EscStatus
 from wire.mavlink import Link, actuator_controls
+from wire.telemetry import Fault
+
+#: faults that are a malfunction of rtd itself (NodeStatus health CRITICAL in fail-safe); others are ERROR
+SOFTWARE_FAULTS = frozenset((Fault.LAW, Fault.INTERNAL))
+
+
+def node_state(mode: Mode, fault: Fault, esc_warning: bool = False) -> tuple[int, int, int]:
+    """(health, mode, vendor_status) of rtd's uavcan.protocol.NodeStatus for its safety state (docs/can.md).
+
+    * ACTIVE (armed, the law's commands go out): OPERATIONAL, health OK, or WARNING while an ESC that reported is
+      stale or reports errors (``esc_warning``);
+    * FAILSAFE (armed, neutral sent): OPERATIONAL, health ERROR (CRITICAL for a law exception / internal error);
+    * DISARMED (neutral sent by design): MAINTENANCE, health OK, or WARNING with a fault present (an arm would be
+      refused, or the fail-safe disarmed);
+    * vendor-specific status code: ``safety mode << 8 | fault code`` (`daemon.safety.Mode`, `wire.telemetry.Fault`:
+      why the output is neutral), as in rtd's telemetry ``mode`` / ``fault``."""
+    mode, fault = Mode(mode), Fault(fault)
+    vendor = (int(mode) << 8) | int(fault)
+    if mode is Mode.ACTIVE:
+        return (HEALTH_WARNING if esc_warning else HEALTH_OK), MODE_OPERATIONAL, vendor
+    if mode is Mode.FAILSAFE:
+        return (HEALTH_CRITICAL if fault in SOFTWARE_FAULTS else HEALTH_ERROR), MODE_OPERATIONAL, vendor
+    return (HEALTH_OK if fault is Fault.NONE else HEALTH_WARNING), MODE_MAINTENANCE, vendor
 
 
 class MavlinkOutput:
@@ -87,6 +114,8 @@ class CanOutput:
         self._reported_link = True          # a link that is down at start is reported as a change
         self._err_until = [-math.inf] * self.n
         self.esc_fault_mask = 0
+        self.esc_warn_mask = 0              # bit i: thruster i's ESC reported, now STALE or ERROR
+        self.node_state: tuple | None = None
 
     @property
     def link_ok(self) -> bool:
@@ -123,6 +152,18 @@ class CanOutput:
         self._service_us[self._n_service & 4095] = (time.perf_counter() - t0) * 1e6
         self._n_service += 1
 
+    def report_state(self, mode: Mode, fault: Fault, armed: bool) -> None:
+        """Tell the bus rtd's state (the loop, once per iteration before `service`): NodeStatus per `node_state`,
+        ArmingStatus per ``armed``; the device sends a change at its next tick."""
+        st = node_state(mode, fault, self.esc_warn_mask != 0)
+        try:
+            if st != self.node_state:
+                self.dev.set_node_state(*st)
+                self.node_state = st
+            self.dev.set_arming(armed)
+        except Exception:
+            self.service_errors += 1
+
     def link_change(self):
         """(link_ok, reason) when the link state changed since the last call, else None."""
         ok = self.link_ok
@@ -140,7 +181,7 @@ class CanOutput:
         except Exception:
             self.service_errors += 1
             return []
-        mask = 0
+        mask = warn = 0
         out = []
         for r in rep:
             i = int(r.thruster)
@@ -153,8 +194,11 @@ class CanOutput:
             r = dataclasses.replace(r, state=state, error_held=held)
             if r.state is not EscState.OK:
                 mask |= 1 << i
+                if r.state is not EscState.MISSING:
+                    warn |= 1 << i
             out.append(r)
         self.esc_fault_mask = mask
+        self.esc_warn_mask = warn
         return out
 
     @property

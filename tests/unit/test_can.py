@@ -21,8 +21,13 @@ import numpy as np
 import pytest
 
 from wire.dronecan import (
+    ARMING_STATUS_DTID,
     CMD_SCALE,
     ESC_STATUS_DTID,
+    HEALTH_ERROR,
+    HEALTH_OK,
+    MODE_INITIALIZATION,
+    MODE_OPERATIONAL,
     NODE_STATUS_DTID,
     RAW_COMMAND_DTID,
     DroneCanOutput,
@@ -159,9 +164,34 @@ def test_node_status_at_1hz():
     assert [t.transfer_id for t in transfers] == [0, 1, 2, 3, 4]
     assert [t.payload.uptime_sec for t in transfers] == [0, 1, 2, 5, 6]
     for t in transfers:
-        assert t.payload.mode == t.payload.MODE_OPERATIONAL
+        assert t.payload.mode == t.payload.MODE_INITIALIZATION     # nobody told it its state yet
         assert t.payload.health == t.payload.HEALTH_OK
         assert t.source_node_id == 42
+
+
+def test_node_status_and_arming_status_say_what_the_owner_set_and_changes_go_out_at_once():
+    bus = ListBus()
+    out = DroneCanOutput(bus=bus, node_id=42, priority=8, n_thrusters=4)
+    assert out.tick(10.0) and not out.tick(10.2)
+    out.set_node_state(HEALTH_ERROR, MODE_OPERATIONAL, 0x0202)      # e.g. fail-safe, odometry stale
+    out.set_arming(True)
+    assert out.tick(10.3)                                          # a change: at once, not at 11.0
+    assert not out.tick(11.0) and out.tick(11.3)                   # then the 1 s cadence from the change
+    out.set_arming(False)
+    assert out.tick(11.4)
+    with pytest.raises(ValueError):
+        out.set_node_state(4, MODE_OPERATIONAL)
+    with pytest.raises(ValueError):
+        out.set_node_state(HEALTH_OK, 5)
+    transfers = dronecan_decode(bus.sent)
+    got = [(t.data_type_id, t.payload.health, t.payload.mode, t.payload.vendor_specific_status_code)
+           if t.data_type_id == NODE_STATUS_DTID else (t.data_type_id, t.payload.status) for t in transfers]
+    assert got == [(NODE_STATUS_DTID, HEALTH_OK, MODE_INITIALIZATION, 0),
+                   (NODE_STATUS_DTID, HEALTH_ERROR, MODE_OPERATIONAL, 0x0202), (ARMING_STATUS_DTID, 255),
+                   (NODE_STATUS_DTID, HEALTH_ERROR, MODE_OPERATIONAL, 0x0202), (ARMING_STATUS_DTID, 255),
+                   (NODE_STATUS_DTID, HEALTH_ERROR, MODE_OPERATIONAL, 0x0202), (ARMING_STATUS_DTID, 0)]
+    arming = [t for t in transfers if t.data_type_id == ARMING_STATUS_DTID]
+    assert [t.transfer_id for t in arming] == [0, 1, 2] and all(t.source_node_id == 42 for t in arming)
 
 
 # ---------------------------------------------------------------- receiver / emulated ESCs
@@ -355,11 +385,12 @@ def test_round_trip_commands_over_slcan(link):
         np.testing.assert_allclose(got, np.array(expected_cmd(u)) / CMD_SCALE)
         assert escs.last_source_node_id == OUR_NODE
         assert escs.last_transfer_id == k
-    # NodeStatus reaches the ESC side too
+    # NodeStatus reaches the ESC side too, saying what it was told
+    out.set_node_state(HEALTH_ERROR, MODE_OPERATIONAL, 0x0202)
     assert out.tick(50.0)
     assert wait_until(lambda: OUR_NODE in escs.node_status, 2.0,
                       step=lambda: escs.service(server.recv, None, 50.0))
-    assert escs.node_status[OUR_NODE][3] == 0  # MODE_OPERATIONAL
+    assert escs.node_status[OUR_NODE][2:] == (HEALTH_ERROR, MODE_OPERATIONAL)
     # lockstep wait is bounded when nothing comes
     t0 = time.monotonic()
     assert not escs.wait_for_command(server.recv, seq, timeout_s=0.05)

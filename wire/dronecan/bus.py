@@ -1,24 +1,38 @@
 """Bus access: a python-can bus opened from ``[can]`` settings, kept open, and every backend quirk.
 
 `CanBus` is what the ESC device (`wire.dronecan.esc`) talks to: ``send(frames)`` (one transfer), ``received(max_frames,
-max_s)`` (the pending frames, within a budget), ``close()``; ``link_ok`` / ``link_reason`` follow what the bus says
-(an exception from python-can takes the link down; the next successful operation brings it back up). A bus it
-opened itself is reopened after a failure, at most every ``reopen_interval_s``, in a helper thread so that a slow
-open never stalls the control loop. It never raises on bus trouble.
+max_s)`` (the pending frames, within a budget), ``close()``; ``link_ok`` / ``link_reason`` follow what the bus says.
+The link goes down on what shows the bus or the port is gone: an I/O error from python-can or pyserial (closed
+port, EOF, reset connection), a serial line that accepted no byte for ``write_stall_s`` while data were waiting. It
+does *not* go down on what only shows a busy computer or a noisy line (docs/can.md, "Link loss"):
+
+* a malformed adapter line (python-can raises ``ValueError`` / ``IndexError`` while parsing it, or fails to decode
+  it as text) is a parse error: counted in ``parse_errors``, skipped, the link kept (`is_parse_error`);
+* a write is never judged by a deadline: on a serial line (slcan) the bytes go to the port without blocking
+  (`write_some`), what the port does not take now is kept and written first on the next call (``tx_backlog``), and
+  a transfer that finds the previous one still not written is dropped (counted in ``tx_dropped``; commands are
+  sent every tick, a late one is worth nothing). pyserial 3.5 raises ``SerialTimeoutException`` when the writing
+  thread was delayed past the write timeout although every byte went out; such a timeout (from a port without a
+  socket or file descriptor, written through pyserial) is counted in ``write_timeouts``, not taken as link loss.
+
+A bus it opened itself is reopened after a failure, at most every ``reopen_interval_s``, in a helper thread so that a
+slow open never stalls the control loop. It never raises on bus trouble.
 
 Written against python-can 4.6.1 and pyserial 3.5, the versions installed in the venv (pyproject.toml asks for
 python-can >= 4.3, pyserial >= 3.5; tests/unit/test_dronecan_bus.py runs each workaround against the installed
 python-can, so an upgrade that changes what it works around shows there). The slcan backend
-(``can.interfaces.slcan.slcanBus``) needs four workarounds (`ReadAheadPort`, `slcan_write`, `rx_pending`,
-`shutdown_bus`); each says what in those versions it works around. They only apply to serial-line buses (the
-ones with a ``serialPortOrig`` attribute); socketcan, virtual and every other backend go through plain
-``bus.send`` / ``bus.recv``.
+(``can.interfaces.slcan.slcanBus``) needs these workarounds (`ReadAheadPort`, `slcan_write` / `write_some`,
+`rx_pending`, `shutdown_bus`, `discard_bad_line`); each says what in those versions it works around. They only apply
+to serial-line buses (the ones with a ``serialPortOrig`` attribute); socketcan, virtual and every other backend go
+through plain ``bus.send`` / ``bus.recv``.
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import math
+import os
 import socket
 import threading
 import time
@@ -137,18 +151,84 @@ def slcan_lines(frames: list) -> bytes:
     return b"".join(parts)
 
 
-def slcan_write(port, frames: list, timeout: Optional[float]) -> None:
-    """All frames of one transfer to a python-can slcan bus's port in one write.
+def slcan_write(port, frames: list, timeout: Optional[float]) -> int:
+    """All frames of one transfer to a python-can slcan bus's port in one write; the number of bytes taken.
 
     python-can 4.6.1 ``slcanBus.send`` formats one frame and ``_write`` does ``write`` + ``flush`` per frame: an
     8-thruster RawCommand (3 frames) is three system calls and the frames may reach the adapter in separate
-    segments. This writes the same lines (`slcan_lines`) with one ``write`` + ``flush``, after setting the
-    port's ``write_timeout`` as ``send`` does (only when it changed: pyserial reconfigures the port on each set).
+    segments, each write judged by a deadline. This writes the same lines (`slcan_lines`) with one `write_some`.
     """
-    if timeout != port.write_timeout:
-        port.write_timeout = timeout
-    port.write(slcan_lines(frames))
-    port.flush()
+    return write_some(port, slcan_lines(frames), timeout)
+
+
+def _nonblocking_fd(port) -> Optional[int]:
+    fd = getattr(port, "fd", None)
+    if not isinstance(fd, int) or fd < 0:
+        return None
+    try:
+        import fcntl  # noqa: PLC0415  (POSIX only)
+
+        return fd if fcntl.fcntl(fd, fcntl.F_GETFL) & os.O_NONBLOCK else None
+    except (ImportError, OSError):
+        return None
+
+
+def write_some(port, data: bytes, timeout: Optional[float]) -> int:
+    """Write ``data`` to a serial-line bus's port without waiting; the number of bytes the port took.
+
+    pyserial 3.5's ``write`` with a write timeout raises ``SerialTimeoutException`` whenever the timeout has
+    expired after its ``send`` / ``os.write`` returned, i.e. when the writing thread was descheduled for longer
+    than the timeout, even though every byte went out (under CPU load that is the normal case); with
+    ``write_timeout = 0`` it spins on a full buffer. So this writes to the socket (``socket://``: pyserial keeps it
+    non-blocking as ``_socket``) or to the file descriptor (a tty: pyserial opens it ``O_NONBLOCK``) itself: a full
+    buffer takes 0 bytes, an I/O error raises ``serial.SerialException``. A port with neither (pyserial's
+    ``loop://``, another platform, a test double) is written with `slcan_write`'s ``write`` + ``flush`` and the
+    given timeout, and its ``SerialTimeoutException`` propagates for the caller to count."""
+    p = port.port if isinstance(port, ReadAheadPort) else port
+    sock = getattr(p, "_socket", None)
+    fd = None if sock is not None else _nonblocking_fd(p)
+    if sock is None and fd is None:
+        if timeout != port.write_timeout:
+            port.write_timeout = timeout
+        port.write(data)
+        port.flush()
+        return len(data)
+    try:
+        return sock.send(data) if sock is not None else os.write(fd, data)
+    except (BlockingIOError, InterruptedError):
+        return 0
+    except OSError as exc:
+        import serial  # noqa: PLC0415
+
+        if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
+            return 0
+        raise serial.SerialException(f"write failed: {exc}") from None
+
+
+def is_parse_error(exc: BaseException) -> bool:
+    """True if python-can raised ``exc`` for one malformed input line rather than for a failing port.
+
+    python-can 4.6.1 ``slcanBus._recv_internal`` parses a frame line with ``int(.., 16)``, indexing and
+    ``bytearray.fromhex`` outside any error handling (``ValueError`` / ``IndexError``; ``KeyError`` and
+    ``TypeError`` are kept for other drivers' parsers), and ``_read`` decodes the line inside ``error_check``, so a
+    non-ASCII line comes as ``CanOperationError`` caused by ``UnicodeDecodeError``. pyserial's errors
+    (``SerialException`` is an ``OSError``) and python-can's own I/O errors are not parse errors."""
+    if isinstance(exc, OSError):
+        return False
+    if isinstance(exc, (ValueError, IndexError, KeyError, TypeError)):
+        return True
+    return isinstance(exc.__cause__, UnicodeDecodeError)
+
+
+def discard_bad_line(bus) -> None:
+    """Drop what python-can buffered of a line it could not decode.
+
+    python-can 4.6.1 ``slcanBus._read`` decodes ``_buffer`` before clearing it: a line that is not ASCII raises
+    and stays in the buffer, and every later line is appended to it and fails the same way. Clearing the buffer
+    after such an error loses that one line only."""
+    buf = getattr(bus, "_buffer", None)
+    if isinstance(buf, bytearray):
+        buf.clear()
 
 
 def rx_pending(bus) -> bool:
@@ -216,7 +296,11 @@ class CanBus:
     background_reopen:
         Reopen attempts run in a helper thread (a USB adapter or ``sleep_after_open`` can take a while).
     send_timeout_s:
-        Timeout handed to ``bus.send`` (the port's write timeout on slcan).
+        Timeout handed to ``bus.send`` (non-serial buses; on slcan only ports written through pyserial, see
+        `write_some`).
+    write_stall_s:
+        A serial line whose port took no byte for this long while a transfer was waiting is a dead link (a reader
+        that stopped). Judged on a write attempt, so a control loop that was itself delayed does not trip it.
     clock:
         Monotonic clock for the reopen pacing.
     """
@@ -229,6 +313,7 @@ class CanBus:
         reopen_interval_s: float = 1.0,
         background_reopen: bool = True,
         send_timeout_s: Optional[float] = 0.01,
+        write_stall_s: float = 2.0,
         clock: Callable[[], float] = time.monotonic,
     ):
         if bus is None and bus_kwargs is None:
@@ -237,11 +322,19 @@ class CanBus:
         self.reopen_interval_s = float(reopen_interval_s)
         self.background_reopen = bool(background_reopen)
         self.send_timeout_s = send_timeout_s
+        self.write_stall_s = float(write_stall_s)
         self.max_poll_iterations = 100000
         self._clock = clock
         self.bus_errors = 0
         self.reopen_attempts = 0
         self.reopens = 0
+        self.parse_errors = 0        # malformed input lines skipped (the link kept)
+        self.last_parse_error = ""
+        self.write_timeouts = 0      # pyserial write timeouts (bytes delivered or not: not a link loss)
+        self.tx_dropped = 0          # transfers dropped because the previous one was still not written
+        self.rx_idle = False         # the last `received` ended because nothing was pending
+        self._tx_pending = b""       # unwritten rest of a transfer on a serial line
+        self._tx_progress_t = -math.inf   # clock() when the port last took a byte (or had nothing waiting)
         self.link_ok = False
         self.link_reason = "not opened"
         self._owns_bus = bus is None
@@ -286,6 +379,7 @@ class CanBus:
 
     def _drop_bus(self, background: bool = False) -> None:
         bus, self._bus = self._bus, None
+        self._tx_pending = b""
         if bus is None:
             return
         if background:
@@ -355,15 +449,54 @@ class CanBus:
         return self._bus is not None
 
     # ------------------------------------------------------------ I/O
+    @property
+    def tx_backlog(self) -> int:
+        """Bytes of a transfer not yet taken by a serial line's port."""
+        return len(self._tx_pending)
+
+    def _flush_tx(self, port) -> bool:
+        """Write the pending rest of a transfer; True when nothing is left. Raises on an I/O error."""
+        if not self._tx_pending:
+            return True
+        n = write_some(port, self._tx_pending, self.send_timeout_s)
+        if n > 0:
+            self._tx_pending = self._tx_pending[n:]
+            self._tx_progress_t = self._clock()
+        return not self._tx_pending
+
+    def _serial_send(self, port, frames: list) -> bool:
+        """One transfer to a serial-line (slcan) port, without blocking (see the module doc)."""
+        try:
+            if not self._flush_tx(port):
+                self.tx_dropped += 1
+                if self._clock() - self._tx_progress_t > self.write_stall_s:
+                    self._on_bus_error(TimeoutError(f"port took no byte for {self.write_stall_s:g} s"),
+                                       "write stalled")
+                return False
+            data = slcan_lines(frames)
+            n = write_some(port, data, self.send_timeout_s)
+            self._tx_pending = data[n:]
+            self._tx_progress_t = self._clock()     # a rest waits from now on
+        except Exception as exc:
+            if type(exc).__name__ == "SerialTimeoutException":   # pyserial: maybe delivered, see write_some
+                self.write_timeouts += 1
+                self._tx_pending = b""
+                return True
+            raise
+        return True
+
     def send(self, frames: list) -> bool:
-        """Hand all ``frames`` (one transfer) to the bus; False (counted, link down) if they could not be."""
+        """Hand all ``frames`` (one transfer) to the bus; False if they could not be (counted: a bus error takes
+        the link down, a transfer dropped behind an unwritten one does not)."""
         if not self.ready():
             return False
         bus = self._bus
         try:
             port = serial_port(bus)
-            if port is not None and len(frames) > 1 and type(bus).__name__ == "slcanBus":
-                slcan_write(port, frames, self.send_timeout_s)
+            if port is not None and type(bus).__name__ == "slcanBus" and all(
+                    not (m.is_remote_frame or m.is_fd) for m in frames):
+                if not self._serial_send(port, frames):
+                    return False
             else:
                 for m in frames:
                     bus.send(m, timeout=self.send_timeout_s)
@@ -377,27 +510,45 @@ class CanBus:
     def received(self, max_frames: int, max_s: float) -> Iterator:
         """The frames pending on the bus, without blocking: at most ``max_frames``, until ``max_s`` of wall time
         have passed (the time the caller spends between two frames counts); what is left is read next time.
+        Also writes the unwritten rest of a transfer on a serial line. ``rx_idle`` tells afterwards whether the
+        input was read up (nothing pending) rather than cut by the budget.
 
-        A read error takes the link down and ends the iteration."""
+        A malformed line is counted (``parse_errors``) and skipped; a read error takes the link down and ends the
+        iteration."""
+        self.rx_idle = False
         if not self.ready():
             return
         bus = self._bus
-        serial_line = serial_port(bus) is not None     # see `rx_pending`: only recv while input is pending
+        port = serial_port(bus)
+        serial_line = port is not None     # see `rx_pending`: only recv while input is pending
+        if serial_line and self._tx_pending:
+            try:
+                self._flush_tx(port)
+            except Exception as exc:
+                self._on_bus_error(exc, "send")
+                return
         deadline = time.perf_counter() + max_s
         n = 0
         for _ in range(self.max_poll_iterations):
             if n >= max_frames or time.perf_counter() > deadline:
                 break
             if serial_line and not rx_pending(bus):
+                self.rx_idle = True
                 break
             try:
                 msg = bus.recv(timeout=0)
-            except Exception as exc:  # can.CanError, OSError, serial errors
+            except Exception as exc:  # can.CanError, OSError, serial errors, parse errors
+                if is_parse_error(exc):
+                    self.parse_errors += 1
+                    self.last_parse_error = f"{type(exc).__name__}: {exc}"
+                    discard_bad_line(bus)
+                    continue
                 self._on_bus_error(exc, "recv")
                 return
             if msg is None:
                 if serial_line:
                     continue       # a partial line or a transmit ack: the rest of the input may hold frames
+                self.rx_idle = True
                 break
             n += 1
             yield msg

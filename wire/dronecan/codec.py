@@ -2,7 +2,7 @@
 
 * ``uavcan.equipment.esc.RawCommand`` (DTID 1030): normalised thruster commands, reversible scaling as
   ArduPilot's ESC_RV (``cmd = round(u * 8191)``, range [-8191, 8191]); `RawCommandEncoder` is the hot path;
-* ``uavcan.protocol.NodeStatus`` (DTID 341);
+* ``uavcan.protocol.NodeStatus`` (DTID 341) and ``uavcan.equipment.safety.ArmingStatus`` (DTID 1100);
 * `TransferReceiver`: frame classification and transfer reassembly of received frames (esc.Status, DTID 1034).
 
 All DSDL serialisation, the multi-frame split (tail byte, toggle bit, transfer id, transfer CRC seeded with
@@ -26,6 +26,7 @@ import numpy as np
 RAW_COMMAND_DTID = 1030
 ESC_STATUS_DTID = 1034
 NODE_STATUS_DTID = 341
+ARMING_STATUS_DTID = 1100
 
 #: ArduPilot ESC_RV style reversible scaling: u in [-1, 1] <-> cmd in [-8191, 8191]
 CMD_SCALE = 8191
@@ -38,8 +39,11 @@ PRIORITY_MEDIUM = 16
 PRIORITY_LOW = 24
 PRIORITY_LOWEST = 31
 
+#: uavcan.protocol.NodeStatus ``health`` (uint2) and ``mode`` (uint3) values, as in its DSDL
 HEALTH_OK, HEALTH_WARNING, HEALTH_ERROR, HEALTH_CRITICAL = 0, 1, 2, 3
-MODE_OPERATIONAL = 0
+MODE_OPERATIONAL, MODE_INITIALIZATION, MODE_MAINTENANCE, MODE_SOFTWARE_UPDATE, MODE_OFFLINE = 0, 1, 2, 3, 7
+#: uavcan.equipment.safety.ArmingStatus ``status`` (uint8)
+ARMING_DISARMED, ARMING_FULLY_ARMED = 0, 255
 
 _dronecan_mod = None
 _can_mod = None
@@ -186,6 +190,13 @@ def encode_node_status_frames(
         sub_mode=0,
         vendor_specific_status_code=int(vendor_status) & 0xFFFF,
     )
+    return encode_message_frames(msg, node_id, priority, transfer_id)
+
+
+def encode_arming_status_frames(armed: bool, node_id: int, priority: int, transfer_id: int) -> list:
+    """Frames of one ``uavcan.equipment.safety.ArmingStatus`` broadcast (single frame): FULLY_ARMED or DISARMED."""
+    dc = dronecan_module()
+    msg = dc.uavcan.equipment.safety.ArmingStatus(status=ARMING_FULLY_ARMED if armed else ARMING_DISARMED)
     return encode_message_frames(msg, node_id, priority, transfer_id)
 
 

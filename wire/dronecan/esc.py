@@ -1,4 +1,5 @@
-"""The daemon's ESC output device on DroneCAN: RawCommand out, NodeStatus at 1 Hz, esc.Status in, link state.
+"""The daemon's ESC output device on DroneCAN: RawCommand out, NodeStatus + ArmingStatus at 1 Hz, esc.Status in,
+link state.
 
 `DroneCanOutput` joins the codec (`wire.dronecan.codec`) to a bus (`wire.dronecan.bus.CanBus`); `daemon.outputs`
 wraps it for the control loop, and the SITL bench uses it as the daemon's CAN endpoint. `status_report` gives one
@@ -20,7 +21,7 @@ from .bus import CanBus
 from .codec import (
     ESC_STATUS_DTID,
     HEALTH_OK,
-    MODE_OPERATIONAL,
+    MODE_INITIALIZATION,
     PRIORITY_HIGH,
     PRIORITY_LOW,
     RawCommandEncoder,
@@ -28,6 +29,7 @@ from .codec import (
     TransferReceiver,
     check_esc_indices,
     check_node_id,
+    encode_arming_status_frames,
     encode_node_status_frames,
     sanitize_commands,
 )
@@ -106,8 +108,12 @@ class DroneCanOutput(ReceiverCounters):
         An already-open python-can bus (tests). It is never reopened; the link comes back to ``link_ok`` on the
         next successful operation.
     node_status_priority:
-        Priority of the 1 Hz NodeStatus broadcast.
-    reopen_interval_s, background_reopen, send_timeout_s:
+        Priority of the 1 Hz NodeStatus (and ArmingStatus) broadcast.
+    silence_timeout_s:
+        Once an esc.Status has been received on the bus now open, the link is down (``link_reason`` "no ESC
+        status ...") when none has come for this long and no input is pending; it is up again with the next one.
+        None (default): not judged (ESCs that send no Status). `make_output` passes ``can.status_timeout_s``.
+    reopen_interval_s, background_reopen, send_timeout_s, write_stall_s:
         See `wire.dronecan.bus.CanBus`.
     max_frames_per_poll, max_poll_s:
         Bounds of one ``poll()`` call (frames decoded, wall time spent reading pending input); what is left is
@@ -117,7 +123,13 @@ class DroneCanOutput(ReceiverCounters):
         ``now_s`` given to ``poll`` / ``tick`` / ``status_report`` must be on the same clock.
 
     Never raises on bus trouble: failures are counted (``bus_errors``), ``link_ok`` goes False with
-    ``link_reason`` and, with ``bus_kwargs``, the bus is reopened at most every ``reopen_interval_s``.
+    ``link_reason`` and, with ``bus_kwargs``, the bus is reopened at most every ``reopen_interval_s``. Malformed
+    input lines (``parse_errors``) and transfers dropped behind a slow serial line (``tx_dropped``) are counted and
+    keep the link.
+
+    NodeStatus tells what the owner says with `set_node_state` (health, mode, vendor-specific status code); until
+    then it says health OK, mode INITIALIZATION. ArmingStatus is broadcast with it once the owner has told its
+    arming state (`set_arming`). A change of either is broadcast at the next `tick`, not a second later.
     """
 
     def __init__(
@@ -130,9 +142,11 @@ class DroneCanOutput(ReceiverCounters):
         n_thrusters: Optional[int] = None,
         bus: Any = None,
         node_status_priority: int = PRIORITY_LOW,
+        silence_timeout_s: Optional[float] = None,
         reopen_interval_s: float = 1.0,
         background_reopen: bool = True,
         send_timeout_s: float = 0.01,
+        write_stall_s: float = 2.0,
         max_frames_per_poll: int = 1000,
         max_poll_s: float = 0.01,
         clock: Callable[[], float] = time.monotonic,
@@ -154,14 +168,21 @@ class DroneCanOutput(ReceiverCounters):
         elif n_thrusters is not None:
             self._set_esc_indices(range(int(n_thrusters)))
 
-        # NodeStatus contents (the daemon may change health / vendor_status)
+        # NodeStatus / ArmingStatus contents (the owner sets them: set_node_state, set_arming)
         self.health = HEALTH_OK
-        self.mode = MODE_OPERATIONAL
+        self.mode = MODE_INITIALIZATION
         self.vendor_status = 0
+        self.armed: Optional[bool] = None          # None: not told, no ArmingStatus
+        self._sent_state: Optional[tuple] = None   # (health, mode, vendor_status, armed) last broadcast
+        self.silence_timeout_s = None if silence_timeout_s is None else float(silence_timeout_s)
+        self._t_status: Optional[float] = None     # last esc.Status on the bus now open
+        self._bus_epoch = 0                         # bus.reopens when _t_status was set
+        self.silent = False
 
         self._rx = TransferReceiver(wanted_dtids=(ESC_STATUS_DTID,))
         self._tid_raw = 0
         self._tid_ns = 0
+        self._tid_arm = 0
         self._t0: Optional[float] = None
         self._ns_due: Optional[float] = None
         self.last_u: Optional[np.ndarray] = None
@@ -176,7 +197,8 @@ class DroneCanOutput(ReceiverCounters):
 
         self.settings: Optional[CanSettings] = None  # when built by make_output()
         self.bus = CanBus(bus_kwargs, bus=bus, reopen_interval_s=reopen_interval_s,
-                          background_reopen=background_reopen, send_timeout_s=send_timeout_s, clock=clock)
+                          background_reopen=background_reopen, send_timeout_s=send_timeout_s,
+                          write_stall_s=write_stall_s, clock=clock)
 
     # ------------------------------------------------------------ config
     def _set_esc_indices(self, esc_indices: Iterable[int]) -> None:
@@ -188,14 +210,29 @@ class DroneCanOutput(ReceiverCounters):
     def n_thrusters(self) -> int:
         return 0 if self.esc_indices is None else len(self.esc_indices)
 
-    # ------------------------------------------------------------ link state (the bus's)
+    # ------------------------------------------------------------ link state (the bus's, and ESC silence)
     @property
     def link_ok(self) -> bool:
-        return self.bus.link_ok
+        return self.bus.link_ok and not self.silent
 
     @property
     def link_reason(self) -> str:
-        return self.bus.link_reason
+        if not self.bus.link_ok:
+            return self.bus.link_reason
+        if self.silent:
+            return f"no ESC status for {self.silence_timeout_s:g} s"
+        return ""
+
+    def _judge_silence(self, now: float) -> None:
+        if self.bus.reopens != self._bus_epoch:       # a new connection: heard of nothing on it yet
+            self._bus_epoch = self.bus.reopens
+            self._t_status = None
+        if self.silence_timeout_s is None or self._t_status is None:
+            self.silent = False
+        elif now - self._t_status <= self.silence_timeout_s:
+            self.silent = False
+        elif self.bus.rx_idle:                        # input read up and still nothing: the ESCs are silent
+            self.silent = True
 
     @property
     def bus_errors(self) -> int:
@@ -226,6 +263,24 @@ class DroneCanOutput(ReceiverCounters):
         return True
 
     # ------------------------------------------------------------ public API
+    def set_node_state(self, health: int, mode: int, vendor_status: int = 0) -> None:
+        """What the next NodeStatus says: ``health`` (HEALTH_OK..HEALTH_CRITICAL), ``mode`` (MODE_OPERATIONAL,
+        MODE_INITIALIZATION, MODE_MAINTENANCE, MODE_SOFTWARE_UPDATE, MODE_OFFLINE), the 16-bit vendor-specific
+        status code. ValueError outside those ranges. A change goes out at the next `tick`."""
+        health, mode, vendor_status = int(health), int(mode), int(vendor_status)
+        if not 0 <= health <= 3:
+            raise ValueError(f"health must be 0..3, got {health}")
+        if mode not in (0, 1, 2, 3, 7):
+            raise ValueError(f"mode must be 0, 1, 2, 3 or 7, got {mode}")
+        if not 0 <= vendor_status <= 0xFFFF:
+            raise ValueError(f"vendor_status must be 0..65535, got {vendor_status}")
+        self.health, self.mode, self.vendor_status = health, mode, vendor_status
+
+    def set_arming(self, armed: bool) -> None:
+        """What ArmingStatus says (FULLY_ARMED / DISARMED); broadcast from then on. A change goes out at the next
+        `tick`."""
+        self.armed = bool(armed)
+
     def send_commands(self, u) -> bool:
         """Broadcast one RawCommand with the normalised thruster commands ``u``.
 
@@ -243,25 +298,32 @@ class DroneCanOutput(ReceiverCounters):
         return self._send_frames(frames)
 
     def tick(self, now_s: Optional[float] = None) -> bool:
-        """Housekeeping from the daemon loop: 1 Hz NodeStatus, link reopen, stale partial transfers.
-        Returns True if a NodeStatus was sent."""
+        """Housekeeping from the daemon loop: 1 Hz NodeStatus (+ ArmingStatus once told), sent at once when what
+        they say changed; link reopen; stale partial transfers. Returns True if a NodeStatus was sent."""
         now = self.clock() if now_s is None else float(now_s)
         if self._t0 is None:
             self._t0 = now
         self._rx.prune()
-        if self._ns_due is not None and now < self._ns_due:
+        state = (self.health, self.mode, self.vendor_status, self.armed)
+        if self._ns_due is not None and now < self._ns_due and state == self._sent_state:
             self.bus.ready()
             return False
-        # keep a 1 s cadence; re-anchor after a long gap instead of bursting
-        if self._ns_due is None or now - self._ns_due >= 1.0:
+        # keep a 1 s cadence; re-anchor after a long gap or a change instead of bursting
+        if self._ns_due is None or now - self._ns_due >= 1.0 or state != self._sent_state:
             self._ns_due = now + 1.0
         else:
             self._ns_due += 1.0
+        self._sent_state = state
         frames = encode_node_status_frames(int(now - self._t0), self.node_id, self.node_status_priority,
                                            self._tid_ns, health=self.health, mode=self.mode,
                                            vendor_status=self.vendor_status)
         self._tid_ns = (self._tid_ns + 1) % 32
-        return self._send_frames(frames)
+        ok = self._send_frames(frames)
+        if self.armed is not None:
+            self._send_frames(encode_arming_status_frames(self.armed, self.node_id, self.node_status_priority,
+                                                          self._tid_arm))
+            self._tid_arm = (self._tid_arm + 1) % 32
+        return ok
 
     def poll(self, now_s: Optional[float] = None) -> int:
         """Non-blocking: read the pending frames (within the poll bounds), decode ESC Status. Returns frames read."""
@@ -272,12 +334,15 @@ class DroneCanOutput(ReceiverCounters):
             t = self._rx.feed(msg)
             if t is not None:
                 self._handle_transfer(t, now)
+        self._judge_silence(now)
         return n
 
     def _handle_transfer(self, t, now: float) -> None:
         if t.data_type_id != ESC_STATUS_DTID:
             return
         p = t.payload
+        self._t_status = now
+        self._bus_epoch = self.bus.reopens
         esc = int(p.esc_index)
         if self.esc_indices is None or esc not in self._esc_to_thruster:
             self.status_unknown_esc += 1
@@ -334,6 +399,10 @@ class DroneCanOutput(ReceiverCounters):
             "bus_errors": self.bus_errors,
             "reopen_attempts": self.reopen_attempts,
             "reopens": self.reopens,
+            "parse_errors": self.bus.parse_errors,
+            "tx_dropped": self.bus.tx_dropped,
+            "write_timeouts": self.bus.write_timeouts,
+            "tx_backlog": self.bus.tx_backlog,
         }
 
     def close(self) -> None:
@@ -366,6 +435,7 @@ def make_output(table: Union[dict, CanSettings], n_thrusters: int) -> DroneCanOu
         node_id=settings.node_id,
         priority=settings.priority,
         esc_indices=list(settings.esc_indices),
+        silence_timeout_s=settings.status_timeout_s,
         reopen_interval_s=settings.reopen_interval_s,
         max_frames_per_poll=200,
         max_poll_s=POLL_BUDGET_S,
