@@ -7,10 +7,14 @@ connects to it through pyserial's ``socket://`` URL handler::
     bus = can.Bus(interface="slcan", channel=server.url, bitrate=1000000,
                   sleep_after_open=0)
 
-Everything the client transmits comes out of :meth:`SlcanServer.recv` as a
-``can.Message``; :meth:`SlcanServer.send` delivers a frame to the client as if
-it had been received from the CAN bus (only while the client has the channel
-open, as a real adapter would).
+It is a CAN bus with up to ``max_clients`` hosts on it, each through its own
+emulated adapter (one TCP connection each, with its own channel state), plus
+the SITL's own node (the ESC emulation): a frame one host transmits is
+received by every other host whose channel is open (not echoed to the sender,
+as a real adapter with loopback off) and comes out of :meth:`SlcanServer.recv`
+as a ``can.Message``; :meth:`SlcanServer.send` puts a frame of the SITL's node
+on the bus, received by every host with an open channel. So python-can's
+``can.logger`` / ``can.viewer`` on the same URL see rtd's frames and the ESCs'.
 
 Protocol as spoken by python-can 4.x (``can/interfaces/slcan.py``): the
 client writes ``C``, ``S<n>`` (or ``s<btr>``), an empty command (its "no data
@@ -25,9 +29,12 @@ after a standard / extended frame was transmitted, ``Vhhss\\r``,
 with a plain ``\\r``, ``tx_ack="none"`` not at all (adapter firmwares differ here); python-can
 ignores these acks either way.
 
-One client at a time; a later client waits in the listen backlog until the
-current one disconnects. Client disconnects (or :meth:`disconnect_client`,
-which simulates pulling the adapter) never stop the server.
+A host beyond ``max_clients`` is refused (connection closed, counted). Hosts'
+sockets are non-blocking: what a slow host does not read is kept for it (up to
+``client_buffer_max`` bytes, then its frames are dropped and counted, as an
+adapter whose USB host stopped reading), so one stalled host never delays the
+others. Client disconnects (or :meth:`disconnect_client`, which simulates
+pulling the adapters) never stop the server.
 
 Only meant for loopback use by the SITL and tests; timestamps of received
 messages are ``time.monotonic()``.
@@ -35,6 +42,7 @@ messages are ``time.monotonic()``.
 
 from __future__ import annotations
 
+import errno
 import queue
 import select
 import socket
@@ -137,8 +145,27 @@ def format_frame_line(msg, timestamp_ms: Optional[int] = None) -> bytes:
     return s.encode("ascii") + b"\r"
 
 
+class _Client:
+    """One host on the emulated bus: its connection and its adapter's state (reset on each connection, like a
+    freshly plugged adapter)."""
+
+    __slots__ = ("sock", "rx", "out", "is_open", "listen_only", "bitrate", "timestamps", "overrun", "addr")
+
+    def __init__(self, sock: socket.socket, addr):
+        self.sock = sock
+        self.addr = addr
+        self.rx = bytearray()
+        self.out = bytearray()
+        self.is_open = False
+        self.listen_only = False
+        self.bitrate: Optional[int] = None
+        self.timestamps = False
+        self.overrun = False
+
+
 class SlcanServer:
-    """slcan adapter emulation on ``host:port`` (TCP, port 0 = ephemeral)."""
+    """slcan adapter emulation on ``host:port`` (TCP, port 0 = ephemeral): a bus shared by up to ``max_clients``
+    hosts and the SITL's node (see the module doc)."""
 
     def __init__(
         self,
@@ -151,6 +178,8 @@ class SlcanServer:
         rx_queue_max: int = 10000,
         poll_s: float = 0.02,
         send_timeout_s: float = 1.0,
+        max_clients: int = 8,
+        client_buffer_max: int = 1 << 20,
     ):
         self.host = host
         self._req_port = int(port)
@@ -160,26 +189,24 @@ class SlcanServer:
         self.version = version
         self.serial_number = serial_number
         self.poll_s = float(poll_s)
-        self.send_timeout_s = float(send_timeout_s)
+        self.send_timeout_s = float(send_timeout_s)   # kept for callers; hosts' sockets are non-blocking
+        self.max_clients = int(max_clients)
+        self.client_buffer_max = int(client_buffer_max)
         self._rxq: "queue.Queue[can.Message]" = queue.Queue(maxsize=rx_queue_max)
-        self._lock = threading.Lock()  # guards _client and writes to it
+        self._lock = threading.RLock()  # guards _clients and writes to them
         self._lsock: Optional[socket.socket] = None
-        self._client: Optional[socket.socket] = None
+        self._clients: list[_Client] = []
         self._thread: Optional[threading.Thread] = None
         self._stop = threading.Event()
         self._connected_evt = threading.Event()
         self.port: Optional[int] = None
-        # adapter state (reset on each new connection, like a freshly plugged adapter)
-        self.is_open = False
-        self.listen_only = False
-        self.bitrate: Optional[int] = None
-        self.timestamps = False
-        self._overrun = False
         # counters
         self.connections = 0
         self.disconnects = 0
+        self.refused = 0
         self.frames_from_client = 0
-        self.frames_to_client = 0
+        self.frames_to_client = 0       # frames of the SITL's node received by at least one host
+        self.frames_between_clients = 0  # deliveries of one host's frame to another host
         self.dropped_to_client = 0
         self.rx_overflow = 0
         self.bad_lines = 0
@@ -192,7 +219,7 @@ class SlcanServer:
         ls = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
         ls.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         ls.bind((self.host, self._req_port))
-        ls.listen(1)
+        ls.listen(self.max_clients)
         self._lsock = ls
         self.port = ls.getsockname()[1]
         self._stop.clear()
@@ -206,23 +233,57 @@ class SlcanServer:
         return f"socket://{self.host}:{self.port}"
 
     @property
+    def clients(self) -> int:
+        """Hosts connected now."""
+        return len(self._clients)
+
+    @property
     def connected(self) -> bool:
-        return self._client is not None
+        return bool(self._clients)
+
+    def _first(self) -> Optional[_Client]:
+        cl = self._clients
+        return cl[0] if cl else None
+
+    # the adapter state of the first host connected (the daemon's, in the SITL)
+    @property
+    def is_open(self) -> bool:
+        c = self._first()
+        return c is not None and c.is_open
+
+    @property
+    def listen_only(self) -> bool:
+        c = self._first()
+        return c is not None and c.listen_only
+
+    @property
+    def bitrate(self) -> Optional[int]:
+        c = self._first()
+        return None if c is None else c.bitrate
+
+    @property
+    def timestamps(self) -> bool:
+        c = self._first()
+        return c is not None and c.timestamps
+
+    def open_clients(self) -> int:
+        """Hosts whose channel is open (they receive the bus's frames)."""
+        return sum(1 for c in list(self._clients) if c.is_open)
 
     def wait_connected(self, timeout: float) -> bool:
         return self._connected_evt.wait(timeout)
 
-    def wait_open(self, timeout: float) -> bool:
-        """Wait until a client has connected and opened the channel (``O``/``L``)."""
+    def wait_open(self, timeout: float, clients: int = 1) -> bool:
+        """Wait until ``clients`` hosts have connected and opened their channel (``O``/``L``)."""
         deadline = time.monotonic() + timeout
         while time.monotonic() < deadline:
-            if self._client is not None and self.is_open:
+            if self.open_clients() >= clients:
                 return True
             time.sleep(0.005)
-        return self._client is not None and self.is_open
+        return self.open_clients() >= clients
 
     def stop(self) -> None:
-        """Close the client and the listening socket; join the thread."""
+        """Close the clients and the listening socket; join the thread."""
         self._stop.set()
         self.disconnect_client()
         ls, self._lsock = self._lsock, None
@@ -244,17 +305,16 @@ class SlcanServer:
         self.stop()
 
     def disconnect_client(self) -> bool:
-        """Drop the current client connection (simulated adapter unplug)."""
+        """Drop every host connection (simulated adapter unplug). False if none was connected."""
         with self._lock:
-            c = self._client
-        if c is None:
-            return False
-        self._drop(c)
-        return True
+            cl = list(self._clients)
+        for c in cl:
+            self._drop(c)
+        return bool(cl)
 
     # ----------------------------------------------------------- SITL API
     def recv(self, timeout: Optional[float] = None) -> Optional[can.Message]:
-        """Next frame transmitted by the client, or None after ``timeout`` s (thread-safe)."""
+        """Next frame transmitted by a host, or None after ``timeout`` s (thread-safe)."""
         try:
             if timeout is not None and timeout <= 0:
                 return self._rxq.get_nowait()
@@ -273,114 +333,161 @@ class SlcanServer:
         return out
 
     def send(self, msg) -> bool:
-        """Deliver ``msg`` to the client as a received bus frame (thread-safe).
-
-        Returns False (and counts ``dropped_to_client``) when no client is
-        connected or its channel is closed.
-        """
-        if self._client is None or not self.is_open:
-            self.dropped_to_client += 1
-            return False
-        ts = int(time.monotonic() * 1000) if self.timestamps else None
-        try:
-            line = format_frame_line(msg, ts)
-        except (ValueError, AttributeError, TypeError):
-            self.dropped_to_client += 1
-            return False
-        if self._write(line):
+        """Put ``msg`` on the bus from the SITL's node: received by every host with an open channel
+        (thread-safe). Returns False (and counts ``dropped_to_client``) when no host received it."""
+        n = self._broadcast(msg, None)
+        if n:
             self.frames_to_client += 1
             return True
         self.dropped_to_client += 1
         return False
 
-    # ----------------------------------------------------------- internals
-    def _write(self, data: bytes, client: Optional[socket.socket] = None) -> bool:
+    def send_raw(self, data: bytes) -> int:
+        """Write ``data`` as it is to every connected host, as a faulty adapter would (tests of the hosts'
+        parsers: malformed lines, non-ASCII bytes). Returns the number of hosts written to."""
         with self._lock:
-            c = self._client if client is None else client
-            if c is None or c is not self._client:
-                return False
-            try:
-                c.sendall(data)
-                return True
-            except OSError:
-                pass
-        self._drop(c)
-        return False
+            cl = list(self._clients)
+        return sum(1 for c in cl if self._write(c, bytes(data)))
 
-    def _drop(self, c: socket.socket) -> None:
+    # ----------------------------------------------------------- internals
+    def _broadcast(self, msg, sender: Optional[_Client]) -> int:
+        """Deliver ``msg`` to every open host but ``sender``; the number of hosts it reached."""
+        n = 0
+        lines: dict = {}
         with self._lock:
-            if self._client is not c:
+            cl = [c for c in self._clients if c is not sender and c.is_open]
+        for c in cl:
+            key = c.timestamps
+            if key not in lines:
+                try:
+                    lines[key] = format_frame_line(msg, int(time.monotonic() * 1000) if key else None)
+                except (ValueError, AttributeError, TypeError):
+                    return 0
+            if self._write(c, lines[key]):
+                n += 1
+        return n
+
+    def _write(self, c: _Client, data: bytes) -> bool:
+        """Queue ``data`` for host ``c`` and write what its socket takes now; False if it was dropped."""
+        with self._lock:
+            if c not in self._clients:
+                return False
+            if len(c.out) + len(data) > self.client_buffer_max:
+                self.dropped_to_client += 1
+                return False
+            c.out.extend(data)
+            ok = self._flush(c)
+        if not ok:
+            self._drop(c)
+        return ok
+
+    def _flush(self, c: _Client) -> bool:
+        """Write what host ``c``'s socket takes now (under the lock); False on a dead connection."""
+        while c.out:
+            try:
+                n = c.sock.send(c.out)
+            except (BlockingIOError, InterruptedError):
+                return True
+            except OSError as exc:
+                if exc.errno in (errno.EAGAIN, errno.EWOULDBLOCK):
+                    return True
+                return False
+            if n <= 0:
+                return True
+            del c.out[:n]
+        return True
+
+    def _drop(self, c: _Client) -> None:
+        with self._lock:
+            if c not in self._clients:
                 return
-            self._client = None
-            self._connected_evt.clear()
-            self.is_open = False
+            self._clients.remove(c)
+            if not self._clients:
+                self._connected_evt.clear()
             self.disconnects += 1
         try:
-            c.shutdown(socket.SHUT_RDWR)
+            c.sock.shutdown(socket.SHUT_RDWR)
         except OSError:
             pass
         try:
-            c.close()
+            c.sock.close()
         except OSError:
             pass
 
-    def _run(self) -> None:
-        buf = bytearray()
-        while not self._stop.is_set():
-            client = self._client
-            if client is None:
-                ls = self._lsock
-                if ls is None:
-                    return
-                try:
-                    r, _, _ = select.select([ls], [], [], self.poll_s)
-                    if not r:
-                        continue
-                    c, _addr = ls.accept()
-                except (OSError, ValueError):
-                    if self._stop.is_set():
-                        return
-                    time.sleep(self.poll_s)
-                    continue
-                c.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
-                c.settimeout(self.send_timeout_s)
-                with self._lock:
-                    self.is_open = False
-                    self.listen_only = False
-                    self.bitrate = None
-                    self.timestamps = False
-                    self._overrun = False
-                    self._client = c
-                    self.connections += 1
-                    self._connected_evt.set()
-                buf.clear()
-                continue
-            try:
-                r, _, _ = select.select([client], [], [], self.poll_s)
-                if not r:
-                    continue
-                data = client.recv(4096)
-            except (OSError, ValueError):
-                data = b""
-            if not data:
-                self._drop(client)
-                continue
-            buf.extend(data)
-            while True:
-                i = buf.find(b"\r")
-                if i < 0:
-                    break
-                line = bytes(buf[:i]).strip(b"\n")
-                del buf[: i + 1]
-                reply = self._handle(line)
-                if reply and not self._write(reply, client):
-                    break
-            if len(buf) > _MAX_LINE:
-                self.bad_lines += 1
-                buf.clear()
-                self._write(_BELL, client)
+    def _accept(self, ls: socket.socket) -> None:
+        try:
+            sock, addr = ls.accept()
+        except (OSError, ValueError):
+            return
+        with self._lock:
+            if len(self._clients) >= self.max_clients:
+                self.refused += 1
+                sock.close()
+                return
+            sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            sock.setblocking(False)
+            self._clients.append(_Client(sock, addr))
+            self.connections += 1
+            self._connected_evt.set()
 
-    def _handle(self, raw: bytes) -> bytes:
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            ls = self._lsock
+            if ls is None:
+                return
+            with self._lock:
+                cl = list(self._clients)
+                wr = [c.sock for c in cl if c.out]
+            by_sock = {c.sock: c for c in cl}
+            try:
+                r, w, _ = select.select([ls] + list(by_sock), wr, [], self.poll_s)
+            except (OSError, ValueError):
+                if self._stop.is_set():
+                    return
+                time.sleep(self.poll_s)          # a socket closed under us: next round has the new set
+                continue
+            for sock in w:
+                c = by_sock.get(sock)
+                if c is not None:
+                    with self._lock:
+                        ok = self._flush(c)
+                    if not ok:
+                        self._drop(c)
+            for sock in r:
+                if sock is ls:
+                    self._accept(ls)
+                    continue
+                c = by_sock.get(sock)
+                if c is not None:
+                    self._read(c)
+
+    def _read(self, c: _Client) -> None:
+        try:
+            data = c.sock.recv(4096)
+        except (BlockingIOError, InterruptedError):
+            return
+        except (OSError, ValueError):
+            data = b""
+        if not data:
+            self._drop(c)
+            return
+        buf = c.rx
+        buf.extend(data)
+        while True:
+            i = buf.find(b"\r")
+            if i < 0:
+                break
+            line = bytes(buf[:i]).strip(b"\n")
+            del buf[: i + 1]
+            reply = self._handle(c, line)
+            if reply and not self._write(c, reply):
+                return
+        if len(buf) > _MAX_LINE:
+            self.bad_lines += 1
+            buf.clear()
+            self._write(c, _BELL)
+
+    def _handle(self, cl: _Client, raw: bytes) -> bytes:
         self.commands += 1
         try:
             line = raw.decode("ascii")
@@ -391,7 +498,7 @@ class SlcanServer:
             return _OK  # python-can sends an empty command as "no data bitrate"
         c = line[0]
         if c in "tTrRdDbB":
-            if not self.is_open or self.listen_only:
+            if not cl.is_open or cl.listen_only:
                 return _BELL
             try:
                 msg = parse_frame_line(line)
@@ -403,32 +510,33 @@ class SlcanServer:
                 self._rxq.put_nowait(msg)
             except queue.Full:
                 self.rx_overflow += 1
-                self._overrun = True
+                cl.overrun = True
+            self.frames_between_clients += self._broadcast(msg, cl)
             if self.tx_ack == "lawicel":
                 return b"Z\r" if msg.is_extended_id else b"z\r"
             return _OK if self.tx_ack == "cr" else b""
         if c == "O" and len(line) == 1:
-            self.is_open, self.listen_only = True, False
+            cl.is_open, cl.listen_only = True, False
             return _OK
         if c == "L" and len(line) == 1:
-            self.is_open, self.listen_only = True, True
+            cl.is_open, cl.listen_only = True, True
             return _OK
         if c == "C" and len(line) == 1:
-            self.is_open = False
+            cl.is_open = False
             return _OK
         if c == "S" and len(line) == 2 and line[1] in _BITRATE_CODES:
-            if self.is_open:
+            if cl.is_open:
                 return _BELL
-            self.bitrate = _BITRATE_CODES[line[1]]
+            cl.bitrate = _BITRATE_CODES[line[1]]
             return _OK
         if c == "s" and len(line) == 5:
-            if self.is_open:
+            if cl.is_open:
                 return _BELL
             try:
                 int(line[1:], 16)
             except ValueError:
                 return _BELL
-            self.bitrate = None
+            cl.bitrate = None
             return _OK
         if c == "Y" and line[1:] in ("2", "5"):
             return _OK
@@ -437,11 +545,11 @@ class SlcanServer:
         if c == "N" and len(line) == 1:
             return f"N{self.serial_number}\r".encode()
         if c == "F" and len(line) == 1:
-            flags = 0x08 if self._overrun else 0x00  # bit 3: data overrun
-            self._overrun = False
+            flags = 0x08 if cl.overrun else 0x00  # bit 3: data overrun
+            cl.overrun = False
             return f"F{flags:02X}\r".encode()
         if c == "Z" and line[1:] in ("0", "1"):
-            self.timestamps = line[1] == "1"
+            cl.timestamps = line[1] == "1"
             return _OK
         if c in "Mm" and len(line) == 9:
             return _OK

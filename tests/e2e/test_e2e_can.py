@@ -24,7 +24,8 @@ import numpy as np
 import pytest
 
 from wire import telemetry
-from wire.dronecan import NODE_STATUS_DTID, RAW_COMMAND_DTID, encode_message_frames, encode_raw_command_frames
+from wire.dronecan import (ARMING_STATUS_DTID, NODE_STATUS_DTID, RAW_COMMAND_DTID, encode_message_frames,
+                           encode_raw_command_frames)
 from daemon.config import config_from_dict
 from runtime.events import parse_kv_line
 from wire.mavlink import M, Link, heartbeat, new_mav, odometry
@@ -113,13 +114,18 @@ def test_can_demo_holds_funnel_matches_mavlink_and_every_frame_decodes(tmp_path)
     transfers = dronecan_transfers(frames)
     raw = [t for t, _ in transfers if t.data_type_id == RAW_COMMAND_DTID]
     ns = [t for t, _ in transfers if t.data_type_id == NODE_STATUS_DTID]
-    assert len(raw) + len(ns) == len(transfers)
+    arming = [t for t, _ in transfers if t.data_type_id == ARMING_STATUS_DTID]
+    assert len(raw) + len(ns) + len(arming) == len(transfers)
     assert all(n == 3 for t, n in transfers if t.data_type_id == RAW_COMMAND_DTID)   # 8 thrusters: multi-frame
     # one per tick, then (those that arrived before the SITL saved its capture) the 3 neutral ones at SIGTERM
     assert s["ticks"] <= len(raw) <= s["ticks"] + 3
     assert [t.transfer_id for t in raw] == [k % 32 for k in range(len(raw))]
     assert all(t.transfer_priority == 8 and t.source_node_id == OUR_NODE for t in raw)
-    assert ns and all(t.payload.health == 0 for t in ns)
+    # NodeStatus / ArmingStatus say what rtd did: armed and active (auto-arm) for the whole run, no fail-safe
+    active = [t for t in ns if t.payload.vendor_specific_status_code == 0x0100]       # Mode.ACTIVE << 8 | NONE
+    assert len(active) >= len(ns) - 3 and all(t.payload.health == 0 and t.payload.mode == 0 for t in active)
+    assert all(t.payload.health <= 1 for t in ns)                # never ERROR / CRITICAL: no fail-safe
+    assert len(arming) >= len(ns) - 1 and arming[-1].payload.status == 255
     # ... and they are the commands of rtd's per-tick log (one row per law tick), then neutral
     dlog = load_log(tmp_path / "can" / "daemon-log.npz")
     u = np.column_stack([dlog[f"u{i + 1}"] for i in range(8)])
