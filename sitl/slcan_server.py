@@ -180,6 +180,7 @@ class SlcanServer:
         send_timeout_s: float = 1.0,
         max_clients: int = 8,
         client_buffer_max: int = 1 << 20,
+        sndbuf: Optional[int] = None,
     ):
         self.host = host
         self._req_port = int(port)
@@ -192,6 +193,7 @@ class SlcanServer:
         self.send_timeout_s = float(send_timeout_s)   # kept for callers; hosts' sockets are non-blocking
         self.max_clients = int(max_clients)
         self.client_buffer_max = int(client_buffer_max)
+        self.sndbuf = sndbuf            # SO_SNDBUF of each host's socket (None: the system's, autotuned)
         self._rxq: "queue.Queue[can.Message]" = queue.Queue(maxsize=rx_queue_max)
         self._lock = threading.RLock()  # guards _clients and writes to them
         self._lsock: Optional[socket.socket] = None
@@ -425,6 +427,8 @@ class SlcanServer:
                 sock.close()
                 return
             sock.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+            if self.sndbuf:
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, int(self.sndbuf))
             sock.setblocking(False)
             self._clients.append(_Client(sock, addr))
             self.connections += 1
