@@ -6,6 +6,9 @@
 * rtd with output = "both": ESC status in the GCS telemetry (ESC_STATUS / ESC_INFO), a silent ESC and an
   ESC reporting errors flagged, the adapter going away: reported, fail-safe (failsafe_on_link_loss),
   neutral on MAVLink, recovery when it comes back; rtctl shows the reason from the `fault` code;
+* python-can's own ``can.logger`` on the emulated adapter beside rtd (the bus carries every host's frames): it logs
+  rtd's RawCommand, NodeStatus and ArmingStatus and the ESCs' esc.Status; NodeStatus says OK / OPERATIONAL while
+  active and ERROR with the fail-safe's reason in its vendor status code once odometry stops;
 * configuration errors name the can.<key>; SocketCAN vcan only where `ip link add ... type vcan` works.
 
 Every process runs in its own session and is killed (by pid) on teardown; every wait has a deadline."""
@@ -438,6 +441,95 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
             gcs.close()
         veh.close()
         srv["s"].stop()
+
+
+# ---- 3b. python-can's own logger on the same emulated bus: rtd's frames, NodeStatus through a fail-safe ------
+
+def _log_transfers(path: Path):
+    """(transfer, arrival timestamp) of every DroneCAN transfer in a python-can log file, per source node."""
+    import can
+    msgs = [m for m in can.LogReader(str(path)) if m.is_extended_id and not m.is_error_frame]
+    tm = dronecan.transport.TransferManager()
+    out = []
+    for m in msgs:
+        frames = tm.receive_frame(dronecan.transport.Frame(m.arbitration_id, bytes(m.data)))
+        if frames:
+            t = dronecan.transport.Transfer()
+            t.from_frames(frames)
+            out.append((t, m.timestamp))
+    return msgs, out
+
+
+def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_node_status(procs, tmp_path):
+    server = SlcanServer(port=0).start()
+    escs = EmulatedEscs(8, node_id=60, accept_from={OUR_NODE}, status_rate_hz=10.0)
+    veh = FakeVehicle()
+    cfg = {
+        "vehicle": "odin", "output": "can",
+        "links": {"vehicle": f"udpout:127.0.0.1:{veh.port}"},
+        "loop": {"rate_hz": 50.0, "clock": "wall"},
+        "safety": {"freshness_timeout_s": 0.3, "recovery_s": 0.1},
+        "arming": {"auto_arm": True, "arm_healthy_s": 0.0},
+        "log": {"format": "kv"},
+        "controller": {"type": "blf"},
+        "reference": {"type": "paper_dubins", "frame": "paper", "z_d": -2.0},
+        "can": {"interface": "slcan", "channel": server.url, "sleep_after_open": 0.0, "bitrate": 1000000,
+                "node_id": OUR_NODE, "status_timeout_s": 1.0},
+    }
+    (tmp_path / "rtd.toml").write_text(toml_dumps(cfg))
+    log_path = tmp_path / "bus.log"
+    try:
+        rtd = procs([PY, "-m", "daemon.main", "--config", str(tmp_path / "rtd.toml")])
+        assert server.wait_open(20.0), "rtd did not open the adapter:\n" + "\n".join(rtd.err[-20:])
+        logger = procs([PY, "-m", "can.logger", "-i", "slcan", "-c", server.url, "-b", "1000000",
+                        "--bus-kwargs", "sleep_after_open=0", "-f", str(log_path)])
+        assert server.wait_open(20.0, clients=2), "can.logger did not open its channel:\n" + "\n".join(logger.err)
+        veh.wait_peer()
+        mav = veh.mav
+        peer = next(iter(veh.link.clients))
+
+        def run(seconds, odometry_on):
+            end = time.monotonic() + seconds
+            nxt = time.monotonic()
+            while time.monotonic() < end:
+                escs.service(server.recv, server.send, time.monotonic())
+                if odometry_on and time.monotonic() >= nxt:
+                    veh.link._sock.sendto(odometry(int(time.monotonic() * 1e6), ETA0, NU0).pack(mav), peer)
+                    mav.seq = (mav.seq + 1) % 256
+                    nxt += 0.02
+                if select.select([veh.link], [], [], 0.002)[0]:
+                    veh.link.read()
+
+        run(2.5, True)                                   # A. healthy: armed (auto), active
+        t_stop = time.time()
+        run(2.5, False)                                  # B. odometry stops: fail-safe, neutral
+        logger.p.send_signal(signal.SIGINT)              # python-can's logger stops and closes its file on ^C
+        assert logger.p.wait(10) is not None
+        rtd.p.send_signal(signal.SIGTERM)
+        assert rtd.p.wait(10) == 0
+    finally:
+        veh.close()
+        server.stop()
+    msgs, transfers = _log_transfers(log_path)
+    ours = [(t, ts) for t, ts in transfers if t.source_node_id == OUR_NODE]
+    raw = [t for t, _ in ours if t.data_type_id == RAW_COMMAND_DTID]
+    ns = [(t.payload, ts) for t, ts in ours if t.data_type_id == NODE_STATUS_DTID]
+    arming = [t.payload.status for t, _ in ours if t.data_type_id == ARMING_STATUS_DTID]
+    esc_status = [t for t, _ in transfers if t.source_node_id == 60 and t.data_type_id == 1034]
+    print(f"can.logger: {len(msgs)} frames, {len(raw)} RawCommand, {len(ns)} NodeStatus, {len(arming)} "
+          f"ArmingStatus from rtd, {len(esc_status)} esc.Status from the SITL's ESCs")
+    assert len(raw) > 100 and any(any(t.payload.cmd) for t in raw)        # the law's commands, then neutral
+    assert len(esc_status) > 10                                           # the ESC emulation's frames too
+    assert arming and all(a == 255 for a in arming)                       # armed all along (no failsafe_disarms)
+    healthy = [p for p, ts in ns if ts < t_stop]
+    tripped = [p for p, ts in ns if ts > t_stop + 1.0]
+    assert healthy and all((p.health, p.mode) == (0, 0) for p in healthy[1:]), [(p.health, p.mode) for p in healthy]
+    assert any(p.vendor_specific_status_code == 0x0100 for p in healthy)  # ACTIVE, no fault
+    assert tripped and all(p.health == 2 and p.mode == 0 for p in tripped)   # ERROR while neutral
+    assert {p.vendor_specific_status_code >> 8 for p in tripped} == {2}      # FAILSAFE ...
+    assert {p.vendor_specific_status_code & 0xFF for p in tripped} <= {int(telemetry.Fault.ODOM_STALE),
+                                                                        int(telemetry.Fault.ODOM_MISSING)}
+    assert not any(any(t.payload.cmd) for t in raw[-20:])                 # ... and neutral commands
 
 
 # ---- 4. configuration ------------------------------------------------------------------------------------
