@@ -71,15 +71,26 @@ _BELL = b"\a"
 _MAX_LINE = 256
 
 
+_HEX = frozenset("0123456789abcdefABCDEF")
+
+
+def _is_hex(s: str) -> bool:
+    return all(ch in _HEX for ch in s)
+
+
 def _hex(s: str, n: int) -> int:
     part = s[:n]
-    if len(part) != n:
-        raise ValueError("short field")
+    if len(part) != n or not _is_hex(part):   # int(.., 16) alone takes a sign, blanks and underscores
+        raise ValueError("short or non-hex field")
     return int(part, 16)
 
 
 def parse_frame_line(line: str) -> can.Message:
-    """Parse one slcan frame command (without the trailing ``\\r``). Raises ValueError."""
+    """Parse one slcan frame command (without the trailing ``\\r``). Raises ValueError for anything that is not
+    exactly a frame line: id and data in hex digits only, the dlc a digit (classic) or a hex digit (FD), the data
+    as long as the dlc says."""
+    if not line or line[0] not in "tTrRdDbB":
+        raise ValueError("not a frame line")
     kind = line[0]
     extended = kind in "TRDB"
     id_len = 8 if extended else 3
@@ -95,10 +106,11 @@ def parse_frame_line(line: str) -> can.Message:
     pos += 1
     is_fd = kind in "dDbB"
     if is_fd:
-        dlc = int(dlc_ch, 16)
-        length = CAN_FD_DLC[dlc]
+        if not _is_hex(dlc_ch):
+            raise ValueError("bad dlc")
+        length = CAN_FD_DLC[int(dlc_ch, 16)]
     else:
-        if not dlc_ch.isdigit() or int(dlc_ch) > 8:
+        if dlc_ch not in "012345678":
             raise ValueError("bad dlc")
         length = int(dlc_ch)
     if kind in "rR":
@@ -112,7 +124,7 @@ def parse_frame_line(line: str) -> can.Message:
             timestamp=time.monotonic(),
         )
     hexdata = line[pos:]
-    if len(hexdata) != 2 * length:
+    if len(hexdata) != 2 * length or not _is_hex(hexdata):
         raise ValueError("data length does not match dlc")
     data = bytes.fromhex(hexdata)
     return can.Message(
