@@ -155,10 +155,13 @@ class CanOutput:
     def report_state(self, mode: Mode, fault: Fault, armed: bool) -> None:
         """Tell the bus rtd's state (the loop, once per iteration before `service`): NodeStatus per `node_state`,
         ArmingStatus per ``armed``; the device sends a change at its next tick."""
+        set_node_state = getattr(self.dev, "set_node_state", None)
+        if set_node_state is None:          # a device without a node status of its own
+            return
         st = node_state(mode, fault, self.esc_warn_mask != 0)
         try:
             if st != self.node_state:
-                self.dev.set_node_state(*st)
+                set_node_state(*st)
                 self.node_state = st
             self.dev.set_arming(armed)
         except Exception:

@@ -479,11 +479,11 @@ def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_no
     (tmp_path / "rtd.toml").write_text(toml_dumps(cfg))
     log_path = tmp_path / "bus.log"
     try:
-        rtd = procs([PY, "-m", "daemon.main", "--config", str(tmp_path / "rtd.toml")])
-        assert server.wait_open(20.0), "rtd did not open the adapter:\n" + "\n".join(rtd.err[-20:])
         logger = procs([PY, "-m", "can.logger", "-i", "slcan", "-c", server.url, "-b", "1000000",
-                        "--bus-kwargs", "sleep_after_open=0", "-f", str(log_path)])
-        assert server.wait_open(20.0, clients=2), "can.logger did not open its channel:\n" + "\n".join(logger.err)
+                        "--bus-kwargs", "sleep_after_open=0", "-f", str(log_path)])   # starts beside rtd
+        rtd = procs([PY, "-m", "daemon.main", "--config", str(tmp_path / "rtd.toml")])
+        assert server.wait_open(20.0, clients=2), ("rtd or can.logger did not open its channel:\n"
+                                                   + "\n".join(rtd.err[-20:] + logger.err[-20:]))
         veh.wait_peer()
         mav = veh.mav
         peer = next(iter(veh.link.clients))
@@ -500,9 +500,10 @@ def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_no
                 if select.select([veh.link], [], [], 0.002)[0]:
                     veh.link.read()
 
-        run(2.5, True)                                   # A. healthy: armed (auto), active
+        t_start = time.time()
+        run(2.2, True)                                   # A. healthy: armed (auto), active
         t_stop = time.time()
-        run(2.5, False)                                  # B. odometry stops: fail-safe, neutral
+        run(2.3, False)                                  # B. odometry stops: fail-safe, neutral
         logger.p.send_signal(signal.SIGINT)              # python-can's logger stops and closes its file on ^C
         assert logger.p.wait(10) is not None
         rtd.p.send_signal(signal.SIGTERM)
@@ -514,16 +515,20 @@ def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_no
     ours = [(t, ts) for t, ts in transfers if t.source_node_id == OUR_NODE]
     raw = [t for t, _ in ours if t.data_type_id == RAW_COMMAND_DTID]
     ns = [(t.payload, ts) for t, ts in ours if t.data_type_id == NODE_STATUS_DTID]
-    arming = [t.payload.status for t, _ in ours if t.data_type_id == ARMING_STATUS_DTID]
+    arming = [(t.payload.status, ts) for t, ts in ours if t.data_type_id == ARMING_STATUS_DTID]
     esc_status = [t for t, _ in transfers if t.source_node_id == 60 and t.data_type_id == 1034]
     print(f"can.logger: {len(msgs)} frames, {len(raw)} RawCommand, {len(ns)} NodeStatus, {len(arming)} "
           f"ArmingStatus from rtd, {len(esc_status)} esc.Status from the SITL's ESCs")
     assert len(raw) > 100 and any(any(t.payload.cmd) for t in raw)        # the law's commands, then neutral
     assert len(esc_status) > 10                                           # the ESC emulation's frames too
-    assert arming and all(a == 255 for a in arming)                       # armed all along (no failsafe_disarms)
-    healthy = [p for p, ts in ns if ts < t_stop]
+    armed = [a for a, ts in arming if ts > t_start + 0.3]
+    assert armed and all(a == 255 for a in armed)                # armed from the first odometry on, fail-safe too
+    assert all(a == 0 for a, ts in arming if ts < t_start)       # disarmed before
+    before = [p for p, ts in ns if ts < t_start]          # rtd up, no odometry yet: disarmed, a fault present
+    healthy = [p for p, ts in ns if t_start + 0.3 < ts < t_stop]
     tripped = [p for p, ts in ns if ts > t_stop + 1.0]
-    assert healthy and all((p.health, p.mode) == (0, 0) for p in healthy[1:]), [(p.health, p.mode) for p in healthy]
+    assert all((p.health, p.mode) == (1, 2) for p in before), [(p.health, p.mode) for p in before]
+    assert healthy and all((p.health, p.mode) == (0, 0) for p in healthy), [(p.health, p.mode) for p in healthy]
     assert any(p.vendor_specific_status_code == 0x0100 for p in healthy)  # ACTIVE, no fault
     assert tripped and all(p.health == 2 and p.mode == 0 for p in tripped)   # ERROR while neutral
     assert {p.vendor_specific_status_code >> 8 for p in tripped} == {2}      # FAILSAFE ...
