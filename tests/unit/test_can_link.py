@@ -279,7 +279,8 @@ def test_a_reader_that_takes_nothing_for_write_stall_s_is_link_loss():
 def test_silent_escs_take_the_link_down_a_late_poll_with_status_waiting_does_not():
     a = can.Bus(interface="virtual", channel="w2can-silence", receive_own_messages=False)
     b = can.Bus(interface="virtual", channel="w2can-silence", receive_own_messages=False)
-    dev = DroneCanOutput(bus=a, node_id=OUR_NODE, n_thrusters=2, silence_timeout_s=0.5)
+    dev = DroneCanOutput(bus=a, node_id=OUR_NODE, n_thrusters=2, silence_timeout_s=0.5,
+                         max_poll_s=2.0)                    # each poll reads all: a loaded CI must not cut it
     escs = EmulatedEscs(2, node_id=60, status_rate_hz=20.0)
     try:
         dev.poll(100.0)
