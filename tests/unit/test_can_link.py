@@ -109,7 +109,7 @@ def test_six_malformed_adapter_lines_are_counted_and_skipped_link_kept_no_neutra
         assert c["parse_errors"] == 6 and c["bus_errors"] == 0 and c["reopens"] == 0
         assert all(link_seen) and co.link_change() is None and outs.link_fault() is None
         assert server.connections == 1 and server.disconnects == 0        # never reopened the adapter
-        assert "ValueError" in dev.bus.last_parse_error or "Error" in dev.bus.last_parse_error
+        assert dev.bus.last_parse_error.startswith("ValueError")         # the last one: FD dlc not hex
     finally:
         dev.close()
 
@@ -299,7 +299,6 @@ def test_silent_escs_take_the_link_down_a_late_poll_with_status_waiting_does_not
         dev.poll(103.2)                                     # then nothing for 0.6 s, input read up
         assert not dev.link_ok and dev.link_reason == "no ESC status for 0.5 s"
         co = CanOutput(dev)
-        co._reported_link = True
         assert co.link_change() == (False, "no ESC status for 0.5 s")
         for m in escs.status_frames(103.3):
             b.send(m)
