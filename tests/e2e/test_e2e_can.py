@@ -315,7 +315,10 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         "reference": {"type": "paper_dubins", "frame": "paper", "z_d": -2.0},
         "can": {"interface": "slcan", "channel": server.url, "sleep_after_open": 0.0, "bitrate": 1000000,
                 "node_id": OUR_NODE, "failsafe_on_link_loss": True, "status_timeout_s": 0.3,
-                "error_hold_s": 1.0, "reopen_interval_s": 0.2},
+                "error_hold_s": 1.0, "reopen_interval_s": 0.2,
+                # the test plays the ESCs between its own steps, irregularly on a loaded machine: ESC silence is
+                # judged on a longer time than one ESC's staleness (test_can_link covers the silence rule)
+                "silence_timeout_s": 3.0},
     }
     (tmp_path / "rtd.toml").write_text(toml_dumps(cfg))
     rtd = procs([PY, "-m", "daemon.main", "--config", str(tmp_path / "rtd.toml")])

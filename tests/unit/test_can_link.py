@@ -310,6 +310,17 @@ def test_silent_escs_take_the_link_down_a_late_poll_with_status_waiting_does_not
         b.shutdown()
 
 
+def test_silence_timeout_key_defaults_to_status_timeout_zero_disables_errors_name_the_key():
+    from vehicle.params import ConfigError
+    from wire.dronecan import parse_can_table
+    base = {"interface": "virtual", "channel": "x"}
+    assert parse_can_table(dict(base, status_timeout_s=0.7), 2).silence_timeout == 0.7
+    assert parse_can_table(dict(base, silence_timeout_s=2.0), 2).silence_timeout == 2.0
+    assert parse_can_table(dict(base, silence_timeout_s=0), 2).silence_timeout is None
+    with pytest.raises(ConfigError, match="can.silence_timeout_s"):
+        parse_can_table(dict(base, silence_timeout_s=-1.0), 2)
+
+
 # ---------------------------------------------------------------- item 3: NodeStatus tells the truth
 
 

@@ -112,7 +112,8 @@ class DroneCanOutput(ReceiverCounters):
     silence_timeout_s:
         Once an esc.Status has been received on the bus now open, the link is down (``link_reason`` "no ESC
         status ...") when none has come for this long and no input is pending; it is up again with the next one.
-        None (default): not judged (ESCs that send no Status). `make_output` passes ``can.status_timeout_s``.
+        None (default): not judged (ESCs that send no Status). `make_output` passes ``can.silence_timeout_s``
+        (default: ``can.status_timeout_s``; 0: not judged).
     reopen_interval_s, background_reopen, send_timeout_s, write_stall_s:
         See `wire.dronecan.bus.CanBus`.
     max_frames_per_poll, max_poll_s:
@@ -435,7 +436,7 @@ def make_output(table: Union[dict, CanSettings], n_thrusters: int) -> DroneCanOu
         node_id=settings.node_id,
         priority=settings.priority,
         esc_indices=list(settings.esc_indices),
-        silence_timeout_s=settings.status_timeout_s,
+        silence_timeout_s=settings.silence_timeout,
         reopen_interval_s=settings.reopen_interval_s,
         max_frames_per_poll=200,
         max_poll_s=POLL_BUDGET_S,

@@ -31,10 +31,16 @@ class CanSettings:
     error_hold_s: float = 2.0
     failsafe_on_link_loss: bool = False
     reopen_interval_s: float = 1.0
+    silence_timeout_s: float = 0.5      # all ESCs silent this long (once heard) = link lost; 0 = not judged
+
+    @property
+    def silence_timeout(self):
+        """The device's ``silence_timeout_s`` argument: None when not judged."""
+        return self.silence_timeout_s if self.silence_timeout_s > 0 else None
 
 
 CAN_KEYS = BUS_KEYS + ("bus_options", "node_id", "priority", "esc_indices", "status_timeout_s", "error_hold_s",
-                       "failsafe_on_link_loss", "reopen_interval_s")
+                       "failsafe_on_link_loss", "reopen_interval_s", "silence_timeout_s")
 
 
 def _config_error(msg: str):
@@ -118,14 +124,16 @@ def parse_can_table(table: dict, n_thrusters: int) -> CanSettings:
     fs = table.get("failsafe_on_link_loss", False)
     if not isinstance(fs, bool):
         raise _config_error(f"can.failsafe_on_link_loss: expected true or false, got {fs!r}")
+    status_timeout_s = _float_key(table, "status_timeout_s", 0.5, 0.0, strict=True)
     return CanSettings(
         bus_kwargs=bus_kwargs,
         node_id=node_id,
         priority=priority,
         esc_indices=tuple(esc),
-        status_timeout_s=_float_key(table, "status_timeout_s", 0.5, 0.0, strict=True),
+        status_timeout_s=status_timeout_s,
         error_hold_s=_float_key(table, "error_hold_s", 2.0, 0.0),
         failsafe_on_link_loss=fs,
         reopen_interval_s=_float_key(table, "reopen_interval_s", 1.0, 0.0, strict=True),
+        silence_timeout_s=_float_key(table, "silence_timeout_s", status_timeout_s, 0.0),
     )
 
