@@ -574,6 +574,8 @@ class Daemon:
         self.feed.service(now)
         self.params.service()
         self._mission_call(self.mission.service, now)
+        for o in self.outputs.can:      # what rtd's NodeStatus / ArmingStatus say (daemon.outputs.node_state)
+            o.report_state(self.safety.mode, self.safety.fault_code, self.safety.armed)
         self.outputs.service(now)
         if self.outputs.can:
             self.outputs.check_can(self.links.statustext)

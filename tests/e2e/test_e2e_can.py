@@ -6,6 +6,9 @@
 * rtd with output = "both": ESC status in the GCS telemetry (ESC_STATUS / ESC_INFO), a silent ESC and an
   ESC reporting errors flagged, the adapter going away: reported, fail-safe (failsafe_on_link_loss),
   neutral on MAVLink, recovery when it comes back; rtctl shows the reason from the `fault` code;
+* python-can's own ``can.logger`` on the emulated adapter beside rtd (the bus carries every host's frames): it logs
+  rtd's RawCommand, NodeStatus and ArmingStatus and the ESCs' esc.Status; NodeStatus says OK / OPERATIONAL while
+  active and ERROR with the fail-safe's reason in its vendor status code once odometry stops;
 * configuration errors name the can.<key>; SocketCAN vcan only where `ip link add ... type vcan` works.
 
 Every process runs in its own session and is killed (by pid) on teardown; every wait has a deadline."""
@@ -24,7 +27,8 @@ import numpy as np
 import pytest
 
 from wire import telemetry
-from wire.dronecan import NODE_STATUS_DTID, RAW_COMMAND_DTID, encode_message_frames, encode_raw_command_frames
+from wire.dronecan import (ARMING_STATUS_DTID, NODE_STATUS_DTID, RAW_COMMAND_DTID, encode_message_frames,
+                           encode_raw_command_frames)
 from daemon.config import config_from_dict
 from runtime.events import parse_kv_line
 from wire.mavlink import M, Link, heartbeat, new_mav, odometry
@@ -113,13 +117,18 @@ def test_can_demo_holds_funnel_matches_mavlink_and_every_frame_decodes(tmp_path)
     transfers = dronecan_transfers(frames)
     raw = [t for t, _ in transfers if t.data_type_id == RAW_COMMAND_DTID]
     ns = [t for t, _ in transfers if t.data_type_id == NODE_STATUS_DTID]
-    assert len(raw) + len(ns) == len(transfers)
+    arming = [t for t, _ in transfers if t.data_type_id == ARMING_STATUS_DTID]
+    assert len(raw) + len(ns) + len(arming) == len(transfers)
     assert all(n == 3 for t, n in transfers if t.data_type_id == RAW_COMMAND_DTID)   # 8 thrusters: multi-frame
     # one per tick, then (those that arrived before the SITL saved its capture) the 3 neutral ones at SIGTERM
     assert s["ticks"] <= len(raw) <= s["ticks"] + 3
     assert [t.transfer_id for t in raw] == [k % 32 for k in range(len(raw))]
     assert all(t.transfer_priority == 8 and t.source_node_id == OUR_NODE for t in raw)
-    assert ns and all(t.payload.health == 0 for t in ns)
+    # NodeStatus / ArmingStatus say what rtd did: armed and active (auto-arm) for the whole run, no fail-safe
+    active = [t for t in ns if t.payload.vendor_specific_status_code == 0x0100]       # Mode.ACTIVE << 8 | NONE
+    assert len(active) >= len(ns) - 3 and all(t.payload.health == 0 and t.payload.mode == 0 for t in active)
+    assert all(t.payload.health <= 1 for t in ns)                # never ERROR / CRITICAL: no fail-safe
+    assert len(arming) >= len(ns) - 1 and arming[-1].payload.status == 255
     # ... and they are the commands of rtd's per-tick log (one row per law tick), then neutral
     dlog = load_log(tmp_path / "can" / "daemon-log.npz")
     u = np.column_stack([dlog[f"u{i + 1}"] for i in range(8)])
@@ -306,7 +315,10 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         "reference": {"type": "paper_dubins", "frame": "paper", "z_d": -2.0},
         "can": {"interface": "slcan", "channel": server.url, "sleep_after_open": 0.0, "bitrate": 1000000,
                 "node_id": OUR_NODE, "failsafe_on_link_loss": True, "status_timeout_s": 0.3,
-                "error_hold_s": 1.0, "reopen_interval_s": 0.2},
+                "error_hold_s": 1.0, "reopen_interval_s": 0.2,
+                # the test plays the ESCs between its own steps, irregularly on a loaded machine: ESC silence is
+                # judged on a longer time than one ESC's staleness (test_can_link covers the silence rule)
+                "silence_timeout_s": 3.0},
     }
     (tmp_path / "rtd.toml").write_text(toml_dumps(cfg))
     rtd = procs([PY, "-m", "daemon.main", "--config", str(tmp_path / "rtd.toml")])
@@ -432,6 +444,100 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
             gcs.close()
         veh.close()
         srv["s"].stop()
+
+
+# ---- 3b. python-can's own logger on the same emulated bus: rtd's frames, NodeStatus through a fail-safe ------
+
+def _log_transfers(path: Path):
+    """(transfer, arrival timestamp) of every DroneCAN transfer in a python-can log file, per source node."""
+    import can
+    msgs = [m for m in can.LogReader(str(path)) if m.is_extended_id and not m.is_error_frame]
+    tm = dronecan.transport.TransferManager()
+    out = []
+    for m in msgs:
+        frames = tm.receive_frame(dronecan.transport.Frame(m.arbitration_id, bytes(m.data)))
+        if frames:
+            t = dronecan.transport.Transfer()
+            t.from_frames(frames)
+            out.append((t, m.timestamp))
+    return msgs, out
+
+
+def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_node_status(procs, tmp_path):
+    server = SlcanServer(port=0).start()
+    escs = EmulatedEscs(8, node_id=60, accept_from={OUR_NODE}, status_rate_hz=10.0)
+    veh = FakeVehicle()
+    cfg = {
+        "vehicle": "odin", "output": "can",
+        "links": {"vehicle": f"udpout:127.0.0.1:{veh.port}"},
+        "loop": {"rate_hz": 50.0, "clock": "wall"},
+        "safety": {"freshness_timeout_s": 0.3, "recovery_s": 0.1},
+        "arming": {"auto_arm": True, "arm_healthy_s": 0.0},
+        "log": {"format": "kv"},
+        "controller": {"type": "blf"},
+        "reference": {"type": "paper_dubins", "frame": "paper", "z_d": -2.0},
+        "can": {"interface": "slcan", "channel": server.url, "sleep_after_open": 0.0, "bitrate": 1000000,
+                "node_id": OUR_NODE, "status_timeout_s": 1.0},
+    }
+    (tmp_path / "rtd.toml").write_text(toml_dumps(cfg))
+    log_path = tmp_path / "bus.log"
+    try:
+        logger = procs([PY, "-m", "can.logger", "-i", "slcan", "-c", server.url, "-b", "1000000",
+                        "--bus-kwargs", "sleep_after_open=0", "-f", str(log_path)])   # starts beside rtd
+        rtd = procs([PY, "-m", "daemon.main", "--config", str(tmp_path / "rtd.toml")])
+        assert server.wait_open(20.0, clients=2), ("rtd or can.logger did not open its channel:\n"
+                                                   + "\n".join(rtd.err[-20:] + logger.err[-20:]))
+        veh.wait_peer()
+        mav = veh.mav
+        peer = next(iter(veh.link.clients))
+
+        def run(seconds, odometry_on):
+            end = time.monotonic() + seconds
+            nxt = time.monotonic()
+            while time.monotonic() < end:
+                escs.service(server.recv, server.send, time.monotonic())
+                if odometry_on and time.monotonic() >= nxt:
+                    veh.link._sock.sendto(odometry(int(time.monotonic() * 1e6), ETA0, NU0).pack(mav), peer)
+                    mav.seq = (mav.seq + 1) % 256
+                    nxt += 0.02
+                if select.select([veh.link], [], [], 0.002)[0]:
+                    veh.link.read()
+
+        t_start = time.time()
+        run(2.2, True)                                   # A. healthy: armed (auto), active
+        t_stop = time.time()
+        run(2.3, False)                                  # B. odometry stops: fail-safe, neutral
+        logger.p.send_signal(signal.SIGINT)              # python-can's logger stops and closes its file on ^C
+        assert logger.p.wait(10) is not None
+        rtd.p.send_signal(signal.SIGTERM)
+        assert rtd.p.wait(10) == 0
+    finally:
+        veh.close()
+        server.stop()
+    msgs, transfers = _log_transfers(log_path)
+    ours = [(t, ts) for t, ts in transfers if t.source_node_id == OUR_NODE]
+    raw = [t for t, _ in ours if t.data_type_id == RAW_COMMAND_DTID]
+    ns = [(t.payload, ts) for t, ts in ours if t.data_type_id == NODE_STATUS_DTID]
+    arming = [(t.payload.status, ts) for t, ts in ours if t.data_type_id == ARMING_STATUS_DTID]
+    esc_status = [t for t, _ in transfers if t.source_node_id == 60 and t.data_type_id == 1034]
+    print(f"can.logger: {len(msgs)} frames, {len(raw)} RawCommand, {len(ns)} NodeStatus, {len(arming)} "
+          f"ArmingStatus from rtd, {len(esc_status)} esc.Status from the SITL's ESCs")
+    assert len(raw) > 100 and any(any(t.payload.cmd) for t in raw)        # the law's commands, then neutral
+    assert len(esc_status) > 10                                           # the ESC emulation's frames too
+    armed = [a for a, ts in arming if ts > t_start + 0.3]
+    assert armed and all(a == 255 for a in armed)                # armed from the first odometry on, fail-safe too
+    assert all(a == 0 for a, ts in arming if ts < t_start)       # disarmed before
+    before = [p for p, ts in ns if ts < t_start]          # rtd up, no odometry yet: disarmed, a fault present
+    healthy = [p for p, ts in ns if t_start + 0.3 < ts < t_stop]
+    tripped = [p for p, ts in ns if ts > t_stop + 1.0]
+    assert all((p.health, p.mode) == (1, 2) for p in before), [(p.health, p.mode) for p in before]
+    assert healthy and all((p.health, p.mode) == (0, 0) for p in healthy), [(p.health, p.mode) for p in healthy]
+    assert any(p.vendor_specific_status_code == 0x0100 for p in healthy)  # ACTIVE, no fault
+    assert tripped and all(p.health == 2 and p.mode == 0 for p in tripped)   # ERROR while neutral
+    assert {p.vendor_specific_status_code >> 8 for p in tripped} == {2}      # FAILSAFE ...
+    assert {p.vendor_specific_status_code & 0xFF for p in tripped} <= {int(telemetry.Fault.ODOM_STALE),
+                                                                        int(telemetry.Fault.ODOM_MISSING)}
+    assert not any(any(t.payload.cmd) for t in raw[-20:])                 # ... and neutral commands
 
 
 # ---- 4. configuration ------------------------------------------------------------------------------------
