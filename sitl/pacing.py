@@ -14,7 +14,10 @@ Per step k the loop asks the pacing policy three things:
             until the step's deadline, the answer is waited for at most 0.8 of a period (the rest is for the
             plant step), every step without an answer counts `missing` and holds the newest command (status
             `held` unless the ODOMETRY was dropped). A command that answers no ODOMETRY of the step is
-            `late` but, being the newest, applied (`keeps_newest` True).
+            `late` but, being the newest, applied (`keeps_newest` True). A step that overran the grid
+            (the machine was busy) does not stop the physics: `catch_up()` is the number of grid periods
+            it skipped, which the loop integrates with the held command (status `held`, no odometry sent
+            for them), so simulated time keeps up with the wall clock (rtf 1) as a real vehicle's would.
 """
 from __future__ import annotations
 
@@ -55,6 +58,9 @@ class Lockstep:
     def end_step(self, now: float) -> None:
         pass
 
+    def catch_up(self) -> int:
+        return 0
+
 
 class Realtime:
     name = "realtime"
@@ -64,9 +70,11 @@ class Realtime:
         self.period_s = float(period_s)
         self.answer_wait_s = min(float(timeout_s), REALTIME_WAIT_FRACTION * self.period_s)
         self.sched: DeadlineScheduler | None = None
+        self._behind = 0
 
     def start(self, now: float) -> None:
         self.sched = DeadlineScheduler(self.period_s, now)
+        self._behind = 0
 
     def collect_deadline(self) -> float | None:
         return self.sched.deadline
@@ -75,7 +83,14 @@ class Realtime:
         return True, (StepStatus.HELD if status == StepStatus.OK else status)
 
     def end_step(self, now: float) -> None:
+        before = self.sched.skipped
         self.sched.advance(now)
+        self._behind += self.sched.skipped - before
+
+    def catch_up(self) -> int:
+        """Grid periods skipped by overruns since the last call (the plant still has to live through them)."""
+        n, self._behind = self._behind, 0
+        return n
 
     @property
     def overruns(self) -> int:

@@ -100,6 +100,7 @@ class SitlServer:
         self.cmd_armed = False
         self.missing = 0
         self.dropped = 0
+        self.caught_up = 0        # realtime: steps integrated without odometry after an overrun (Realtime.catch_up)
         self.pacing = make_pacing(mode, self.dt, self.timeout_s)
         self.can = can                               # CanCommandPort: commands over CAN (None: MAVLink)
         self.autopilot = None                        # sitl.ardusub.ArduSubEmulation (None: rt-sitl's own surface)
@@ -268,7 +269,8 @@ class SitlServer:
         clock, src, pace = self.clock, self.source, self.pacing
         src.start()
         pace.start(clock())
-        for k in range(self.steps):
+        k = 0
+        while k < self.steps:
             if self._stop:
                 break
             src.collect(pace.collect_deadline(), self._stopped)
@@ -295,6 +297,19 @@ class SitlServer:
             self.k = k + 1
             self._heartbeat_if_due(clock())
             pace.end_step(clock())
+            k += 1
+            for _ in range(min(pace.catch_up(), self.steps - k)):   # realtime overrun: the physics go on
+                self._record(k, self.t_usec(k) * 1e-6, self.plant.eta, self.plant.nu, ST_HELD)
+                self.rec_u[k] = self.cmd
+                self.rec_armed[k] = self.cmd_armed
+                if self.autopilot is not None:
+                    self.plant.advance_thrust(self.plant.pwm_thrust(self.cmd), self.dt)
+                else:
+                    self.plant.advance(self.cmd, self.dt)
+                src.after_advance(self.plant.thrust)
+                k += 1
+                self.k = k
+                self.caught_up += 1
 
     # ---- results ------------------------------------------------------------------------------------
     def stats(self) -> dict:
@@ -306,6 +321,7 @@ class SitlServer:
             "rtf": round(sim / self.wall_s, 3) if self.wall_s > 0 else math.nan,
             "late_commands": self.late, "missing_commands": self.missing, "dropped_odometry": self.dropped,
             "bad_commands": self.bad_commands, "commands_rx": self.commands_rx, "overruns": self.overruns,
+            "caught_up_steps": self.caught_up,
             "latency_us_p50": round(float(np.percentile(lat, 50)), 1) if lat.size else math.nan,
             "latency_us_p99": round(float(np.percentile(lat, 99)), 1) if lat.size else math.nan,
             "latency_us_max": round(float(np.max(lat)), 1) if lat.size else math.nan,
