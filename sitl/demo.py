@@ -30,7 +30,10 @@ once), and rtd gets the ArduPilot odometry source and the RC-override output:
 ``system_id = 255``. Both run on the wall clock (the autopilot is real time; rtd's ArduPilot source needs
 ``loop.clock = "wall"``). An rtd without those keys exits at once; the demo then fails and says so. The
 reference time starts at the first live (non-neutral) RC override the SITL applied. ``--rtd-vehicle odin``
-gives rtd a wrong model on purpose (the plant keeps the scenario's vehicle).
+gives rtd a wrong model on purpose (the plant keeps the scenario's vehicle). ``--intruder-sysid N`` (N not
+the GCS sysid 255) adds a third MAVLink peer that sends RC_CHANNELS_OVERRIDE full ahead (1900 us on channels
+9-16) at ``INTRUDER_RATE_HZ`` from system N through the whole run: the emulated ArduSub must refuse every one
+(summary: ``intruder_overrides_sent``, ``overrides_refused_wrong_sysid``, ``refused_sysids``).
 """
 from __future__ import annotations
 
@@ -106,6 +109,43 @@ def scenario_vehicle_file(name_or_path: str) -> str:
 #: `--autopilot ardusub`: simulated seconds until the emulated EKF has an origin (real ArduSub SITL: 19-30 s)
 ARDUSUB_ORIGIN_DELAY_S = 3.0
 AUTOPILOTS = ("none", "ardusub")
+#: `--intruder-sysid`: RC_CHANNELS_OVERRIDE per second from the wrong system id
+INTRUDER_RATE_HZ = 20.0
+#: the system id rtd's overrides carry in the demo (ArduSub's MAV_GCS_SYSID default)
+GCS_SYSID = 255
+
+
+class WrongSysidOverrides:
+    """A MAVLink peer on the SITL's port that sends RC_CHANNELS_OVERRIDE full ahead from a system id the
+    autopilot does not accept overrides from (a second ground station, a stray script). Thread; bounded by
+    `stop()` (and by `max_s`)."""
+
+    def __init__(self, port: int, sysid: int, rate_hz: float = INTRUDER_RATE_HZ, max_s: float = 3600.0):
+        import threading
+
+        from wire.ardupilot import override_channels
+        from wire.mavlink import Link
+        self.link = Link(f"udpout:127.0.0.1:{port}", "intruder", sysid, 190)
+        self.vals = override_channels(list(range(9, 17)), [1900] * 8)
+        self.period = 1.0 / rate_hz
+        self.max_s = max_s
+        self.sent = 0
+        self._stop = threading.Event()
+        self._th = threading.Thread(target=self._run, daemon=True)
+        self._th.start()
+
+    def _run(self):
+        from wire.mavlink import M
+        t_end = time.monotonic() + self.max_s
+        while not self._stop.wait(self.period) and time.monotonic() < t_end:
+            if self.link.send(M.MAVLink_rc_channels_override_message(1, 1, *self.vals)):
+                self.sent += 1
+
+    def stop(self) -> int:
+        self._stop.set()
+        self._th.join(5.0)
+        self.link.close()
+        return self.sent
 
 
 def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int, gcs_port: int,
@@ -134,7 +174,7 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
         cfg["output"] = "rc_override"
         cfg["loop"]["clock"] = "wall"
         cfg["odometry"] = {"source": "ardupilot"}
-        cfg["rc_override"] = {"channels": list(range(9, 9 + n)), "system_id": 255}
+        cfg["rc_override"] = {"channels": list(range(9, 9 + n)), "system_id": GCS_SYSID}
         cfg["reference"] = armed_pose_reference(sc.reference_table, sc.eta0)
     if output in ("can", "both"):
         cfg["can"] = {"interface": "slcan", "channel": can_url, "bitrate": 1000000, "sleep_after_open": 0.0,
@@ -268,7 +308,7 @@ def _num(s, default=math.nan):
 def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, duration: float | None = None,
              controller: str = "blf", realtime: bool = False, gcs_port: int = 0, plot: bool = True,
              sensor_errors: bool = True, on_ready=None, output: str = "mavlink", autopilot: str = "none",
-             rtd_vehicle: str | None = None) -> dict:
+             rtd_vehicle: str | None = None, intruder_sysid: int | None = None) -> dict:
     """Run the two-process demo; returns the summary dict (also written to out/summary.json)."""
     sc = load_scenario(scenario).with_overrides(seed=seed, duration_s=duration)
     if autopilot not in AUTOPILOTS:
@@ -282,6 +322,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             raise ConfigError(f"autopilot: the scenario's vehicle {sc.vehicle.name!r} has no [thrusters.pwm] "
                               "curve (try --scenario bluerov2)")
         realtime = True                        # ArduSub and rtd's ArduPilot source run on the wall clock
+    if intruder_sysid is not None and (not ardusub or not 1 <= int(intruder_sysid) <= 254):
+        raise ConfigError("intruder_sysid: needs --autopilot ardusub and a system id in 1..254 (255 is the GCS)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     if output not in ("mavlink", "can", "both"):
@@ -308,6 +350,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
                       "--arm-after", "0"]
     sitl = ChildProcess(sitl_argv, env=env, stderr_path=out / "sitl.log")
     rtd = None
+    intruder = None
+    intruder_sent = None
     try:
         ready = sitl.wait_out("READY ", 30.0)
         if ready is None:
@@ -322,6 +366,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         (out / "rtd.toml").write_text("# written by rt-sitl demo\n" + toml_dumps(cfg))
         rtd = ChildProcess([py, "-m", "daemon.main", "--config", str(out / "rtd.toml"), "--stats", str(stats_path)],
                            env=env, stderr_path=out / "rtd.log")
+        if intruder_sysid is not None:
+            intruder = WrongSysidOverrides(port, int(intruder_sysid))
         if on_ready is not None:
             on_ready({"sitl_port": port, "gcs_url": f"udpout:127.0.0.1:{gport}", "rtd_pid": rtd.p.pid,
                       "sitl_pid": sitl.p.pid, "can_url": ready_info.get("can_url")})
@@ -330,6 +376,9 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         if end is None:
             raise RuntimeError(f"rt-sitl serve did not finish in {budget:.0f} s (see {out / 'sitl.log'}, "
                                f"{out / 'rtd.log'})")
+        if intruder is not None:
+            intruder_sent = intruder.stop()
+            intruder = None
         rtd_rc = rtd.terminate(15.0)        # at once: the odometry has stopped
         done = sitl.wait_out("DONE ", 60.0)
         if done is None:
@@ -340,6 +389,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         except subprocess.TimeoutExpired:
             pass                             # its record is in; the finally kills it
     finally:
+        if intruder is not None:
+            intruder.stop()
         for p in (rtd, sitl):
             if p is not None:
                 p.kill()
@@ -404,6 +455,10 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
             "overrides_rx": ap.get("overrides_rx"),
             "overrides_accepted": ap.get("overrides_accepted"),
             "overrides_refused_wrong_sysid": ap.get("overrides_refused"),
+            "refused_sysids": ap.get("refused_sysids"),
+            "intruder_sysid": intruder_sysid,
+            "intruder_overrides_sent": intruder_sent,
+            "daemon_overrides_sent": int(_num(stats.get("outputs", {}).get("rc_override", {}).get("sent"), -1)),
             "override_fields_ignored": ap.get("override_fields_ignored"),
             "override_lapses": ap.get("lapses"),
             "hil_actuator_controls_ignored": ap.get("hil_actuator_controls_ignored"),
@@ -486,6 +541,9 @@ def add_parser(sub):
     p.add_argument("--rtd-vehicle", default=None,
                    help="rtd's vehicle file (name or path) instead of the scenario's: a wrong model on purpose, "
                         "e.g. odin on the bluerov2 plant")
+    p.add_argument("--intruder-sysid", type=int, default=None,
+                   help="with --autopilot ardusub: also send full-ahead RC overrides from this (wrong) system id; "
+                        "the emulated ArduSub must refuse them all")
     p.add_argument("--no-plot", action="store_true")
     p.set_defaults(func=cmd_demo)
 
@@ -497,7 +555,8 @@ def cmd_demo(args) -> int:
     try:
         s = run_demo(args.out, args.scenario, args.seed, args.duration, args.controller, args.realtime,
                      args.gcs_port, not args.no_plot, not args.no_sensor_errors, on_ready=ready,
-                     output=args.output, autopilot=args.autopilot, rtd_vehicle=args.rtd_vehicle)
+                     output=args.output, autopilot=args.autopilot, rtd_vehicle=args.rtd_vehicle,
+                     intruder_sysid=args.intruder_sysid)
     except RuntimeError as e:
         sys.stderr.write(f"rt-sitl demo: {e}\n")
         return 1
@@ -515,6 +574,6 @@ def cmd_demo(args) -> int:
             "late_commands", "missing_commands", "dropped_odometry", "latency_us_p50", "latency_us_p99",
             "sitl_rtf", "wall_s", "demo_wall_s", "daemon_failsafes", "daemon_maxrss_mb", "can_commands_rx",
             "daemon_can_send_us_p50", "daemon_can_send_us_p99", "overrides_accepted",
-            "overrides_refused_wrong_sysid", "override_lapses")
+            "overrides_refused_wrong_sysid", "intruder_overrides_sent", "override_lapses", "saturated_fraction")
     print(json.dumps({k: s.get(k) for k in keys}, indent=2))
     return 0
