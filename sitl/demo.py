@@ -148,6 +148,21 @@ class WrongSysidOverrides:
         return self.sent
 
 
+def plausible_rate_limit(vehicle, margin: float = 1.5) -> float:
+    """An odometry rate limit (rad/s) `margin` times above the vehicle's terminal angular rate on any axis:
+    the rate where the quadratic damping (Fossen 6.61) takes the most moment the thrusters can make,
+    sum_i |B[k, i]| f_max (with the linear term ignored: an upper bound). At least rtd's default 3 rad/s.
+    BlueROV2 Heavy: pitch 37 N m / 0.47 N m s^2 -> 8.9 rad/s, so 13.3 rad/s (ODIN: 4.4 rad/s)."""
+    from allocation import allocator_for
+    th = vehicle.thrusters
+    B = np.asarray(allocator_for(th).B)
+    moment = np.abs(B[3:]) @ np.full(th.count, max(th.max_forward_n, th.max_reverse_n))
+    dq = np.asarray(vehicle.damping_quadratic, float)[3:]
+    if not np.all(dq > 0):
+        return 3.0
+    return round(max(3.0, margin * float(np.max(np.sqrt(moment / dq)))), 1)
+
+
 def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int, gcs_port: int,
                       log_path: Path, realtime: bool, output: str = "mavlink", can_url: str = "",
                       autopilot: str = "none") -> dict:
@@ -176,6 +191,9 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
         cfg["odometry"] = {"source": "ardupilot"}
         cfg["rc_override"] = {"channels": list(range(9, 9 + n)), "system_id": GCS_SYSID}
         cfg["reference"] = armed_pose_reference(sc.reference_table, sc.eta0)
+        # odometry sanity limits above what the plant can physically do (a limit below it reads a hard but
+        # real manoeuvre as a sensor fault and cycles fail-safe / recovery instead of judging the funnel)
+        cfg["safety"]["max_rate_rad_s"] = plausible_rate_limit(sc.vehicle)
     if output in ("can", "both"):
         cfg["can"] = {"interface": "slcan", "channel": can_url, "bitrate": 1000000, "sleep_after_open": 0.0,
                       "node_id": 10, "priority": 8, "status_timeout_s": 0.5}
