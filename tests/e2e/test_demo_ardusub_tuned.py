@@ -45,6 +45,7 @@ def _demo_bluerov2(tmp_path, duration):
     assert s["dbcd_outside_s"] == 0.0 and s["yaw_outside_s"] == 0.0
     assert s["daemon_failsafes"] == 0 and s["override_lapses"] == 0
     assert s["saturated_fraction"] < 0.02
+    assert s["sitl_rtf"] >= 0.95          # simulated time kept up with rtd's wall clock (realtime catch-up)
     # judged from rtd's first live override (after the emulated EKF origin) to the end
     assert s["ticks"] >= 0.9 * (duration - ARDUSUB_ORIGIN_DELAY_S) * 100
     return s
