@@ -16,8 +16,9 @@ Per step k the loop asks the pacing policy three things:
             `held` unless the ODOMETRY was dropped). A command that answers no ODOMETRY of the step is
             `late` but, being the newest, applied (`keeps_newest` True). A step that overran the grid
             (the machine was busy) does not stop the physics: `catch_up()` is the number of grid periods
-            it skipped, which the loop integrates with the held command (status `held`, no odometry sent
-            for them), so simulated time keeps up with the wall clock (rtf 1) as a real vehicle's would.
+            it skipped, which the loop integrates with the held command (status `held`, counted missing,
+            no odometry sent for them), so simulated time keeps up with the wall clock (rtf 1) as a real
+            vehicle's would.
 """
 from __future__ import annotations
 

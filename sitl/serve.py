@@ -310,6 +310,7 @@ class SitlServer:
                 k += 1
                 self.k = k
                 self.caught_up += 1
+                self.missing += 1                     # a step without its answer, as any held one
 
     # ---- results ------------------------------------------------------------------------------------
     def stats(self) -> dict:

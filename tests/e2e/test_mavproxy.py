@@ -98,7 +98,8 @@ def start_pair(procs, tmp: Path):
     cfg["links"].update(vehicle=f"udpout:127.0.0.1:{sport}", gcs="udpin:127.0.0.1:0")
     cfg["loop"]["clock"] = "wall"
     cfg["safety"]["freshness_timeout_s"] = 1.0
-    cfg["arming"].update(auto_arm=False, arm_healthy_s=0.0)
+    # check_funnel off: the arm comes mid-run on the absolute paper reference, wherever the vehicle drifted
+    cfg["arming"].update(auto_arm=False, arm_healthy_s=0.0, check_funnel=False)
     cfg["log"].update(path=str(tmp / "ticks.npz"), tlog=True)
     (tmp / "rtd.toml").write_text(toml_dumps(cfg))
     rtd = procs([PY, "-m", "daemon.main", "--config", str(tmp / "rtd.toml")])
