@@ -52,7 +52,7 @@ import numpy as np
 from runtime.events import parse_kv_line
 from runtime.procs import ChildProcess, child_env
 from tracking.record import columns, load_log
-from vehicle.params import BUILTIN_VEHICLES, ConfigError
+from vehicle.params import BUILTIN_VEHICLES, ConfigError, pwm_curve_to_table
 
 from sitl.scenario import BUILTIN, load_scenario
 from analysis.summary import summarize
@@ -241,6 +241,32 @@ class _AnchoredTruthReference:
                          r.psi + self.dpsi, r.psi_dot, r.psi_ddot, r.segment)
 
 
+def wrong_model_vehicle_file(name_or_path: str, plant_vehicle, out: Path) -> str:
+    """rtd's vehicle file for a deliberately wrong model on an RC-override vehicle: the model of
+    `name_or_path` (mass, hydrodynamics, thruster geometry and limits). When that file has no PWM curve,
+    one is added that is consistent with the wrong model: the installed ESCs' PWM interface (the plant
+    vehicle's neutral, dead band and range) with the wrong model's own thrust limits at the range ends, a
+    signed square in between; rtd believes its thrusters are the model's. Written to `out`; returns its path."""
+    from vehicle.params import PwmCurve, load_vehicle
+    if name_or_path in BUILTIN_VEHICLES:
+        text = resources.files("vehicle").joinpath(f"data/{BUILTIN_VEHICLES[name_or_path]}").read_text()
+    else:
+        text = Path(name_or_path).read_text()
+    if "[thrusters.pwm]" not in text:
+        pw = plant_vehicle.thrusters.pwm
+        if pw is None:
+            raise ConfigError("rtd_vehicle: neither rtd's vehicle file nor the plant's has a [thrusters.pwm] curve")
+        th = load_vehicle(name_or_path).thrusters
+        mine = PwmCurve(pw.neutral_us, pw.deadband_lo_us, pw.deadband_hi_us, pw.range_lo_us, pw.range_hi_us,
+                        "signed_square", th.max_forward_n, th.max_reverse_n)
+        text += ("\n# added by rt-sitl demo: the installed ESCs' PWM interface with this (wrong) model's own "
+                 "thrust limits\n[thrusters.pwm]\n")
+        text += "".join(f"{k} = {_toml_value(v)}\n" for k, v in pwm_curve_to_table(mine).items())
+    path = out / "rtd-vehicle.toml"
+    path.write_text(text)
+    return str(path.resolve())
+
+
 def merge_truth(sc, controller: str, truth: dict, dlog: dict | None, t_offset: float = 0.0,
                 anchored: bool = False, reference_from_daemon: bool = False):
     """The demo's log in the record schema: the daemon's rows (observer, wrench, thrust, commands, flags)
@@ -406,7 +432,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         cfg = daemon_config_for(sc, scenario, controller, port, gport, dlog_path, realtime, output,
                                 ready_info.get("can_url", ""), autopilot)
         if rtd_vehicle:                        # rtd's nominal model differs from the plant (e.g. odin on a BlueROV2)
-            cfg["vehicle"] = rtd_vehicle if rtd_vehicle in BUILTIN_VEHICLES else str(Path(rtd_vehicle).resolve())
+            cfg["vehicle"] = wrong_model_vehicle_file(rtd_vehicle, sc.vehicle, out) if ardusub else (
+                rtd_vehicle if rtd_vehicle in BUILTIN_VEHICLES else str(Path(rtd_vehicle).resolve()))
         if signing_key:
             cfg["signing"] = {"key_file": str(Path(signing_key).resolve()),
                               "state_file": str((out / "signing-state.json").resolve())}

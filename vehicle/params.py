@@ -133,6 +133,17 @@ def _pair(d: dict, key: str, where: str, default) -> tuple[float, float]:
     return lo, hi
 
 
+def pwm_curve_to_table(c: PwmCurve) -> dict:
+    """The `[thrusters.pwm]` table of `c` (the inverse of `pwm_curve_from_dict`)."""
+    d = {"neutral_us": c.neutral_us, "deadband_us": [c.deadband_lo_us, c.deadband_hi_us],
+         "range_us": [c.range_lo_us, c.range_hi_us], "law": c.law}
+    if c.law == "signed_square":
+        d["max_forward_n"], d["max_reverse_n"] = c.max_forward_n, c.max_reverse_n
+    else:
+        d["points"] = [[float(a), float(b)] for a, b in zip(c.table_pwm_us, c.table_thrust_n)]
+    return d
+
+
 def pwm_curve_from_dict(d: dict, where: str) -> PwmCurve:
     """Validate a `[thrusters.pwm]` table (errors name the key)."""
     if not isinstance(d, dict):

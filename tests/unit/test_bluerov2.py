@@ -197,3 +197,10 @@ def test_demo_writes_the_agreed_ardupilot_keys():
     p0 = np.asarray(sc.reference_table["points"], float) - sc.eta0[:3]
     np.testing.assert_allclose(ref["points"], p0)
     assert daemon_config_for(sc, "bluerov2", "blf", 1, 2, Path("l"), True)["output"] == "mavlink"
+
+
+def test_pwm_curve_table_round_trips():
+    from vehicle.params import load_vehicle, pwm_curve_from_dict, pwm_curve_to_table
+    for name in ("bluerov2_heavy", "bluerov2_heavy_t200"):
+        c = load_vehicle(name).thrusters.pwm
+        assert pwm_curve_from_dict(pwm_curve_to_table(c), "t") == c
