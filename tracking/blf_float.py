@@ -87,7 +87,7 @@ def funnel_eps(rho_0, rho_inf, lam, t):
 
 @maybe_njit
 def shell_terms(s, a, a_dot, b):
-    """V1 (5), W = dV1/ds (6) with C_a = (a-b)^2/2 (ERRATA), and c(s, a, a_dot) of alpha_1 (14) corrected
+    """V1 (5), W = dV1/ds (6) with C_a = (a-b)^2/2 (corrected, docs/paper-notes.md), and c(s, a, a_dot) of alpha_1 (14) corrected
     with its partials (c, dc/ds, dc/da, dc/da_dot); tracking/blf.py V1 .. alpha1_gain in one pass."""
     m = 0.5 * (a + b)
     ab = a - b

@@ -140,3 +140,18 @@ def test_importing_the_daemon_loads_no_simulator_or_plotting():
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=60,
                        env=env)
     assert r.returncode == 0, r.stdout + r.stderr
+
+
+def test_the_file_map_lists_every_file():
+    """docs/architecture.md's file map names every tracked file outside tests/ and docs/img/, and only
+    files that exist."""
+    import re
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    listed = set(re.findall(r"^\| `([^`]+)` \|", text.split("## File map", 1)[1], re.M))
+    r = subprocess.run(["git", "ls-files"], capture_output=True, text=True, cwd=ROOT, timeout=30)
+    if r.returncode != 0:
+        pytest.skip("not a git checkout")
+    tracked = {f for f in r.stdout.split() if not f.startswith(("tests/", "docs/img/"))}
+    assert not tracked - listed, f"add to the file map in docs/architecture.md: {sorted(tracked - listed)}"
+    gone = {f for f in listed - tracked if f != "tests/" and not (ROOT / f).exists()}
+    assert not gone, f"the file map lists files that do not exist: {sorted(gone)}"
