@@ -7,7 +7,8 @@ __all__ = ["effectiveness", "Allocator", "AllocationResult", "DEFAULT_PRIORITY",
            "command_to_thrust", "thrust_to_command", "allocator_for"]
 
 
-def allocator_for(thrusters, priority=DEFAULT_PRIORITY) -> Allocator:
-    """Allocator for a vehicle.params.ThrusterSet (duck-typed: positions, directions, lower, upper)."""
+def allocator_for(thrusters, priority=DEFAULT_PRIORITY, available=None) -> Allocator:
+    """Allocator for a vehicle.params.ThrusterSet (duck-typed: positions, directions, lower, upper);
+    available: per-thruster mask (None: all)."""
     B = effectiveness(thrusters.positions, thrusters.directions)
-    return Allocator(B, thrusters.lower, thrusters.upper, priority=priority)
+    return Allocator(B, thrusters.lower, thrusters.upper, priority=priority, available=available)

@@ -27,19 +27,32 @@ class AllocationResult:
 
 
 class Allocator:
+    """available: per-thruster mask (default all True). A thruster marked unavailable (failed ESC, an
+    operator command, the config) is dropped: its column takes no part in the pseudo-inverse, its force is
+    held at 0 (limits [0, 0]) and the rest re-solve the wrench on their own (`with_available`)."""
+
     def __init__(self, B: np.ndarray, lower: np.ndarray, upper: np.ndarray,
-                 weights: np.ndarray | None = None, priority=DEFAULT_PRIORITY):
+                 weights: np.ndarray | None = None, priority=DEFAULT_PRIORITY, available=None):
         self.B = np.asarray(B, dtype=float)
         n = self.B.shape[1]
-        self.lower = np.asarray(lower, dtype=float)
-        self.upper = np.asarray(upper, dtype=float)
-        if np.any(self.lower >= self.upper):
+        self.configured_lower = np.asarray(lower, dtype=float)
+        self.configured_upper = np.asarray(upper, dtype=float)
+        if np.any(self.configured_lower >= self.configured_upper):
             raise ValueError("allocation: lower limits must be below upper limits")
-        w = np.ones(n) if weights is None else np.asarray(weights, dtype=float)
-        Winv = np.diag(1.0 / w)
-        # weighted pseudo-inverse (Fossen 11.2.2): B_W^+ = W^-1 B^T (B W^-1 B^T)^-1
-        self.B_pinv = Winv @ self.B.T @ np.linalg.pinv(self.B @ Winv @ self.B.T)
-        self.null_proj = np.eye(n) - self.B_pinv @ self.B
+        self.available = np.ones(n, dtype=bool) if available is None else np.asarray(available, dtype=bool)
+        if self.available.shape != (n,):
+            raise ValueError(f"allocation: available: expected {n} flags, got {self.available.shape}")
+        on = self.available
+        self.lower = np.where(on, self.configured_lower, 0.0)
+        self.upper = np.where(on, self.configured_upper, 0.0)
+        self.weights = np.ones(n) if weights is None else np.asarray(weights, dtype=float)
+        self.priority = priority
+        # weighted pseudo-inverse (Fossen 11.2.2) of the available columns: B_W^+ = W^-1 B^T (B W^-1 B^T)^+,
+        # rows of unavailable thrusters zero
+        Bm = self.B * on
+        Winv = np.diag(np.where(on, 1.0 / self.weights, 0.0))
+        self.B_pinv = Winv @ Bm.T @ np.linalg.pinv(Bm @ Winv @ Bm.T)
+        self.null_proj = np.diag(on.astype(float)) - self.B_pinv @ Bm
         centre = 0.5 * (self.lower + self.upper)
         self.centre_offset = self.null_proj @ centre        # null-space shift towards the range centre
         self.groups = []
@@ -51,6 +64,17 @@ class Allocator:
         covered = np.sum(self.groups, axis=0)
         if np.any(covered != 1.0):
             raise ValueError("allocation: priority groups must cover each DOF exactly once")
+
+    def with_available(self, available) -> "Allocator":
+        """The same thrusters with another availability mask (re-solved on the available ones)."""
+        return Allocator(self.B, self.configured_lower, self.configured_upper, self.weights, self.priority,
+                         available)
+
+    def reachable(self, tol: float = 1e-9) -> tuple:
+        """Per DOF (DOF_NAMES order): can the available thrusters produce a wrench along it alone?
+        (e_k in the range of B restricted to the available columns: B B^+ e_k = e_k)."""
+        P = (self.B * self.available) @ self.B_pinv
+        return tuple(bool(np.abs(P[:, k] - np.eye(6)[:, k]).max() < tol) for k in range(6))
 
     def allocate(self, tau: np.ndarray) -> AllocationResult:
         tau = np.asarray(tau, dtype=float)

@@ -132,6 +132,49 @@ def yaw_gain(z: float, e: float, e_dot: float):
     return g, -0.5 * W2_z, -e_dot / (2.0 * e * e) - 0.5 * W2_e, 1.0 / (2.0 * e)
 
 
+def guarded_alpha1(z, z_dot, w, R, v_d, a_d, a, a_dot, a_ddot, b, gf):
+    """alpha_1 = R^T (eta_d1_dot + c(s_g, a, a_dot) z_a1), eq. (14), with s_g = clamp(||z_a1||^2,
+    b + gf(a-b), a - gf(a-b)) (the barrier guard), and its exact time derivative along the trajectory.
+
+    s_g_dot, the rate c is differentiated with (docs/control-law.md, Guards): the true 2 z^T z_dot inside
+    the band; on a clamp the clamp's own motion, d/dt(a - gf(a-b)) = (1-gf) a_dot at the outer one and
+    d/dt(b + gf(a-b)) = gf a_dot at the inner one (b is constant). Returns (alpha1, alpha1_dot, s_g, W,
+    guard)."""
+    s_true = float(z @ z)
+    band = a - b
+    lo, hi = b + gf * band, a - gf * band
+    if s_true > hi:
+        s, s_dot = hi, (1.0 - gf) * a_dot
+    elif s_true < lo:
+        s, s_dot = lo, gf * a_dot
+    else:
+        s, s_dot = s_true, 2.0 * float(z @ z_dot)
+    W = V1_s(s, a, b)
+    c, c_s, c_a, c_ad = alpha1_gain(s, a, a_dot, b)
+    alpha1 = R.T @ (v_d + c * z)                    # eq. (14): alpha_1 = R^T q
+    c_dot = c_s * s_dot + c_a * a_dot + c_ad * a_ddot
+    q_dot = a_d + c_dot * z + c * z_dot
+    alpha1_dot = -_cross(w, alpha1) + R.T @ q_dot   # d/dt R^T = -S(omega) R^T
+    return alpha1, alpha1_dot, s, W, s != s_true
+
+
+def guarded_yaw(z2_true, z2_dot_true, e, e_dot, e_ddot, psi_d_dot, psi_d_ddot, gf):
+    """psi_dot* = psi_d_dot + g(z_2g, eps, eps_dot) z_2g, eq. (15) yaw row, with the guarded
+    z_2g = clamp(z_2, +-sqrt(eps (1-gf))), and its time derivative: z_2g_dot is the true rate inside and
+    the clamp's motion d/dt(+-sqrt(eps (1-gf))) = z_2g eps_dot / (2 eps) on it.
+    Returns (z_2g, z_2g_dot, psi_star, psi_star_dot, W2, gy, guard)."""
+    zmax = math.sqrt(e * (1.0 - gf))
+    z2 = min(max(z2_true, -zmax), zmax)
+    clamped = z2 != z2_true
+    z2_dot = z2 * e_dot / (2.0 * e) if clamped else z2_dot_true
+    W2 = V2_z2(z2, e)
+    gy, gy_z, gy_e, gy_ed = yaw_gain(z2, e, e_dot)
+    psi_star = psi_d_dot + gy * z2                              # eq. (15), yaw row
+    gy_dot = gy_z * z2_dot + gy_e * e_dot + gy_ed * e_ddot
+    psi_star_dot = psi_d_ddot + gy_dot * z2 + gy * z2_dot
+    return z2, z2_dot, psi_star, psi_star_dot, W2, gy, clamped
+
+
 class BlfController(Controller):
     """The paper's sphere region tracking controller, with its own observer state."""
 
@@ -178,20 +221,9 @@ class BlfController(Controller):
         z = eta[:3] - ref.p
         a, a_dot, a_ddot = self._f1.eps(t)
         b = self.boundaries.eps_1b
-        s_true = float(z @ z)
-        band = a - b
-        lo, hi = b + g.guard_fraction * band, a - g.guard_fraction * band
-        s = min(max(s_true, lo), hi)
-        guard = s != s_true
-        W = V1_s(s, a, b)
-        c, c_s, c_a, c_ad = alpha1_gain(s, a, a_dot, b)
-        q_vec = ref.v + c * z                       # eq. (14): alpha_1 = R^T q
-        alpha1 = R.T @ q_vec
         z_dot = R @ v - ref.v                       # eq. (1)
-        s_dot = 2.0 * float(z @ z_dot)
-        c_dot = c_s * s_dot + c_a * a_dot + c_ad * a_ddot
-        q_dot = ref.a + c_dot * z + c * z_dot
-        alpha1_dot = -_cross(w, alpha1) + R.T @ q_dot   # d/dt R^T = -S(omega) R^T
+        alpha1, alpha1_dot, s, W, guard = guarded_alpha1(z, z_dot, w, R, ref.v, ref.a, a, a_dot, a_ddot, b,
+                                                         g.guard_fraction)
         z3 = v - alpha1
         # eq. (24), corrected: M1 does not multiply the bracket
         tau1 = n1 + mdl.M1 @ (alpha1_dot - g.beta_1 * z3 - d1 - 2.0 * W * (R.T @ z))
@@ -199,21 +231,15 @@ class BlfController(Controller):
         # ---- yaw channel -------------------------------------------------------------------
         e, e_dot, e_ddot = self._f2.eps(t)
         z2_true = wrap_angle(psi - ref.psi)
-        zmax = math.sqrt(e * (1.0 - g.guard_fraction))
-        z2 = min(max(z2_true, -zmax), zmax)
-        guard = guard or z2 != z2_true
-        W2 = V2_z2(z2, e)
-        gy, gy_z, gy_e, gy_ed = yaw_gain(z2, e, e_dot)
         cph, sph = math.cos(phi), math.sin(phi)
         cth, sth = math.cos(theta), math.sin(theta)
         p_, q_, r_ = w.tolist()
         phi_dot = p_ + (sph * q_ + cph * r_) * sth / cth      # eq. (2)
         theta_dot = cph * q_ - sph * r_
         psi_dot = (sph * q_ + cph * r_) / cth
-        z2_dot = psi_dot - ref.psi_dot
-        psi_star = ref.psi_dot + gy * z2                            # eq. (15), yaw row
-        gy_dot = gy_z * z2_dot + gy_e * e_dot + gy_ed * e_ddot
-        psi_star_dot = ref.psi_ddot + gy_dot * z2 + gy * z2_dot
+        z2, _, psi_star, psi_star_dot, W2, _, yaw_guard = guarded_yaw(
+            z2_true, psi_dot - ref.psi_dot, e, e_dot, e_ddot, ref.psi_dot, ref.psi_ddot, g.guard_fraction)
+        guard = guard or yaw_guard
         # virtual yaw-rate command: psi_dot = (s_phi q + c_phi r)/c_theta = psi_star when r = alpha_2
         F, G = cth / cph, sph / cph
         F_dot = (-sth * theta_dot * cph + cth * sph * phi_dot) / (cph * cph)

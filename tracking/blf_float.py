@@ -254,7 +254,14 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
     zdx = R00 * u + R01 * v + R02 * w - vdx                          # eq. (1): z_dot = R v - p_d_dot
     zdy = R10 * u + R11 * v + R12 * w - vdy
     zdz = R20 * u + R21 * v + R22 * w - vdz
-    s_dot = 2.0 * (zx * zdx + zy * zdy + zz * zdz)
+    # s_dot of the guarded s (docs/control-law.md, Guards): the true rate inside the band, the clamp's
+    # own motion g a_dot / (1-g) a_dot on a clamp, so alpha_1_dot is the derivative of the guarded alpha_1
+    if s_true > hi:
+        s_dot = (1.0 - gf) * a_dot
+    elif s_true < lo:
+        s_dot = gf * a_dot
+    else:
+        s_dot = 2.0 * (zx * zdx + zy * zdy + zz * zdz)
     c_dot = c_s * s_dot + c_a * a_dot + c_ad * a_ddot
     qdx = adx + c_dot * zx + c * zdx
     qdy = ady + c_dot * zy + c * zdy
@@ -281,12 +288,14 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
     z2_true = wrap_angle_f(psi - psi_d)
     zmax = math.sqrt(e * (1.0 - gf))
     z2 = min(max(z2_true, -zmax), zmax)
-    guard = guard or z2 != z2_true
+    yaw_clamped = z2 != z2_true
+    guard = guard or yaw_clamped
     V2, W2, gy, gy_z, gy_e, gy_ed = yaw_terms(z2, e, e_dot)
     phi_dot = p_ + (sph * q_ + cph * r_) * sth / cth                 # eq. (2)
     theta_dot = cph * q_ - sph * r_
     psi_dot = (sph * q_ + cph * r_) / cth
-    z2_dot = psi_dot - psi_d_dot
+    # z2_dot of the guarded z_2: the true rate inside, d/dt(+-sqrt(eps (1-g))) on a clamp
+    z2_dot = (z2 * e_dot / (2.0 * e)) if yaw_clamped else (psi_dot - psi_d_dot)
     psi_star = psi_d_dot + gy * z2                                   # eq. (15), yaw row
     gy_dot = gy_z * z2_dot + gy_e * e_dot + gy_ed * e_ddot
     psi_star_dot = psi_d_ddot + gy_dot * z2 + gy * z2_dot
@@ -469,12 +478,7 @@ class BlfFloatController(Controller):
         # (18) on v with k1..k4 and (19) on omega with p1..p4
         self._K = tuple((float(k),) * 3 + (float(pp),) * 3 for k, pp in (
             (g.k1, g.p1), (g.k2, g.p2), (g.k3, g.p3), (g.k4, g.p4)))
-        al = self.allocator
-        self._ABT = _rows(al.B.T)
-        self._ABp = _rows(al.B_pinv)
-        self._lower, self._upper = _flat(al.lower), _flat(al.upper)
-        self._centre = _flat(al.centre_offset)
-        self._masks = _rows(al.groups)
+        self._allocation_changed()
         self._wlim = _flat(self.wrench_limit)
         MBi = np.zeros((6, 6))
         MBi[:3, :3] = model.M1_inv
@@ -490,6 +494,15 @@ class BlfFloatController(Controller):
         self._S = self._buffer(state_size(n))
         self._O = self._buffer(output_size(n))
         self._last_extra = {}
+
+    def _allocation_changed(self):
+        """The allocator's matrices as tuples of floats (at construction and after a thruster mask)."""
+        al = self.allocator
+        self._ABT = _rows(al.B.T)
+        self._ABp = _rows(al.B_pinv)
+        self._lower, self._upper = _flat(al.lower), _flat(al.upper)
+        self._centre = _flat(al.centre_offset)
+        self._masks = _rows(al.groups)
 
     @staticmethod
     def _buffer(size: int):

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from allocation import allocator_for, thrust_to_command
+from allocation import DOF_NAMES, allocator_for, thrust_to_command
 from vehicle.dynamics import Model
 from vehicle.kinematics import wrap_angle
 from vehicle.params import VehicleParams
@@ -119,6 +119,21 @@ class Controller:
     def reset(self):
         self._t_prev = None
         self.last_achieved = np.zeros(6)
+
+    # the DOFs every law here commands (roll and pitch are left to the restoring moments)
+    CONTROLLED_DOFS = ("x", "y", "z", "yaw")
+
+    def set_thruster_available(self, available) -> tuple:
+        """Drop failed thrusters from the allocation (or bring them back): the allocation re-solves on the
+        available ones from the next tick. Returns the controlled DOFs the available set cannot produce
+        (empty: the law continues with its guarantees as long as the wrench fits the reduced envelope)."""
+        self.allocator = self.allocator.with_available(available)
+        self._allocation_changed()
+        reach = dict(zip(DOF_NAMES, self.allocator.reachable()))
+        return tuple(d for d in self.CONTROLLED_DOFS if not reach[d])
+
+    def _allocation_changed(self):
+        """Hook for implementations that cache the allocator's matrices."""
 
     def neutral(self) -> np.ndarray:
         return np.zeros(self.model.p.thrusters.count)
