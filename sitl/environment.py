@@ -210,3 +210,77 @@ class Disturbance:
             return [0.0] * 6
         rp, sa, om, ph = self._rp, self._sa, self._om, self._ph
         return [rp[i] + sa[i] * math.sin(om[i] * t + ph[i]) for i in range(6)]
+
+
+class SensorModel:
+    """Odometry as the controller receives it, in process (spec: sitl.scenario.SensorSpec).
+
+    Per odometry sample, in this order (the order of `rt-sitl serve`, so the same seed gives the same
+    drop-outs and noise as over MAVLink when only those two are set): a drop-out draw rng.random() when
+    dropout_probability > 0; then, if not dropped, rng.standard_normal(12) * noise when any noise is set.
+    Then the bias is added, samples in an outage window are lost, and a sample taken at t is delivered at
+    t + latency_s. Samples are taken at every control tick, or on the odometry_rate_hz grid (the first
+    control tick at or after each multiple of 1/rate).
+
+    `measure(t, eta, nu)` at each control tick returns the newest sample delivered by t as
+    (fresh, t_sample, eta_m, nu_m): fresh is True when it was delivered since the last call; before the
+    first delivery eta_m is None."""
+
+    def __init__(self, spec, rng: np.random.Generator, control_dt: float):
+        self.spec = spec
+        self.rng = rng
+        self.noise = spec.noise
+        self.any_noise = bool(np.any(self.noise))
+        self.bias = spec.bias
+        self.p_drop = float(spec.dropout_probability)
+        self.latency = float(spec.latency_s)
+        self.rate = float(spec.odometry_rate_hz)
+        self.dt = float(control_dt)
+        self._next_sample = 0.0
+        self._queue = []            # (deliver_at, t_sample, eta, nu), in order
+        self._latest = None
+        self.samples = self.dropped = self.lost_in_outage = 0
+        # nothing to apply: every tick gets the true state (the fast path of the default [sensors])
+        self.perfect = (not self.any_noise and not np.any(self.bias) and self.p_drop == 0
+                        and not spec.outages and self.latency == 0 and self.rate <= 0)
+
+    def in_outage(self, t: float) -> bool:
+        return any(a <= t < b for a, b in self.spec.outages)
+
+    def _due(self, t: float) -> bool:
+        if self.rate <= 0:
+            return True
+        if t + 1e-9 >= self._next_sample:
+            # the next grid point after t (a slow control rate may skip grid points: one sample per tick)
+            period = 1.0 / self.rate
+            self._next_sample = (math.floor((t + 1e-9) / period) + 1) * period
+            return True
+        return False
+
+    def measure(self, t: float, eta: np.ndarray, nu: np.ndarray):
+        if self.perfect:
+            self.samples += 1
+            return True, t, eta, nu
+        if self._due(t):
+            self.samples += 1
+            drop = self.p_drop > 0 and self.rng.random() < self.p_drop
+            if drop:
+                self.dropped += 1
+            else:
+                x = np.concatenate((eta, nu))
+                if self.any_noise:
+                    x = x + self.rng.standard_normal(12) * self.noise
+                x = x + self.bias
+                if self.in_outage(t):
+                    self.lost_in_outage += 1
+                else:
+                    self._queue.append((t + self.latency, t, x[:6], x[6:]))
+        fresh = False
+        while self._queue and self._queue[0][0] <= t + 1e-9:
+            _, ts, e, n = self._queue.pop(0)
+            self._latest = (ts, e, n)
+            fresh = True
+        if self._latest is None:
+            return False, None, None, None
+        ts, e, n = self._latest
+        return fresh, ts, e, n

@@ -16,6 +16,7 @@ whatever the mode.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -38,7 +39,8 @@ E_RA = 15           # random amplitudes (6), then sin amplitudes, omegas, phases
 E_SA = 21
 N_ENV = 39
 # S (state): x (12), t, next disturbance sample time, Gauss-Markov states (3), current vector (3),
-# held random part of the disturbance (6), actual thruster forces (n)
+# held random part of the disturbance (6), actual thruster forces (n), then per thruster the fault state:
+# thrust gain (n; 1 healthy, 0 dead, in (0, 1) weakened), stuck flag (n), stuck force (n)
 S_X, S_T, S_NEXT, S_GM, S_VC, S_RP, S_F = 0, 12, 13, 14, 17, 20, 26
 # W (scratch): commanded / actual wrench, disturbances and total wrenches at the RK4 stage times,
 # the four RK4 slopes, the stage state, the demanded thrust (n)
@@ -118,7 +120,8 @@ def advance_kernel(P, S, W, u, n, h, ns, na, nb, og, unif, ou):
     othr = ob + 6 * nt
     oe = othr + 4
     fmax, frev, dband, T = P[othr], P[othr + 1], P[othr + 2], P[othr + 3]
-    # demanded thrust: signed-square map, asymmetric limits, dead band (allocation.command_to_thrust)
+    # demanded thrust: signed-square map, asymmetric limits, dead band (allocation.command_to_thrust),
+    # then the thruster's fault state: its gain (dead 0, weakened < 1), or the force it is stuck at
     for j in range(nt):
         c = u[j]
         if not math.isfinite(c):
@@ -127,6 +130,9 @@ def advance_kernel(P, S, W, u, n, h, ns, na, nb, og, unif, ou):
         fj = (fmax if c >= 0.0 else frev) * c * abs(c)
         if abs(fj) < dband:
             fj = 0.0
+        fj = fj * S[S_F + nt + j]
+        if S[S_F + 2 * nt + j] > 0.5:
+            fj = S[S_F + 3 * nt + j]
         W[W_FC + j] = fj
     # the lag is linear, so the thrusters' wrench is B f(t) = B f_cmd + (B f0 - B f_cmd) e^{-t/T}
     for i in range(6):
@@ -195,6 +201,32 @@ def advance_kernel(P, S, W, u, n, h, ns, na, nb, og, unif, ou):
     return used
 
 
+FAULT_KINDS = ("dies", "sticks", "weakens")
+
+
+@dataclass(frozen=True)
+class ThrusterFault:
+    """A thruster fault from time at_s on (scenario `[[thruster_faults]]`): `dies` (no thrust from then
+    on: its force decays through the lag to 0), `sticks` (holds the force it produces at at_s whatever it
+    is commanded), `weakens` (delivers `factor` times the thrust of its command, limits included).
+    thruster: 1-based, T1..Tn of the vehicle file. A fault starts at the first plant period that begins
+    at or after at_s."""
+    thruster: int
+    at_s: float
+    kind: str
+    factor: float = 0.0
+
+    def validate(self):
+        if self.kind not in FAULT_KINDS:
+            raise ValueError(f"kind: expected one of {', '.join(FAULT_KINDS)}, got {self.kind!r}")
+        if isinstance(self.thruster, bool) or not isinstance(self.thruster, int) or self.thruster < 1:
+            raise ValueError("thruster: expected an integer >= 1 (T1 is 1)")
+        if not self.at_s >= 0:
+            raise ValueError("at_s: must be >= 0")
+        if self.kind == "weakens" and not 0 <= self.factor < 1:
+            raise ValueError("factor: a weakened thruster needs a factor in [0, 1)")
+
+
 def environment_parameters(current: Current, disturbance: Disturbance) -> np.ndarray:
     """The E_* block of P."""
     cs, ds = current.spec, disturbance.spec
@@ -215,7 +247,7 @@ def environment_parameters(current: Current, disturbance: Disturbance) -> np.nda
 
 class Plant:
     def __init__(self, params: VehicleParams, eta0, nu0, current: Current, disturbance: Disturbance,
-                 step_s: float = 0.005, thrust_scale: float = 1.0):
+                 step_s: float = 0.005, thrust_scale: float = 1.0, faults=()):
         self.params = params
         self.model = FastModel(params)
         th = params.thrusters
@@ -234,7 +266,13 @@ class Plant:
         P = np.concatenate((model_constants(params), self.B.ravel(),
                             [self.fmax, self.frev, self.dead_band, self.T],
                             environment_parameters(current, disturbance)))
-        S = np.zeros(S_F + nt)
+        for fault in faults:
+            if fault.thruster > nt:
+                raise ValueError(f"thruster_faults: thruster {fault.thruster} does not exist (the vehicle has {nt})")
+        self._faults = sorted(faults, key=lambda f: f.at_s)
+        self._next_fault = 0
+        S = np.zeros(S_F + 4 * nt)
+        S[S_F + nt:S_F + 2 * nt] = 1.0
         S[S_X:S_X + 6] = np.asarray(eta0, float)
         S[S_X + 6:S_X + 12] = np.asarray(nu0, float)
         S[S_GM:S_GM + 3] = [g.x for g in self._gms]
@@ -290,10 +328,37 @@ class Plant:
         self._disturbance.set_rand_part(self._S[S_RP:S_RP + 6])
         return self._disturbance
 
+    @property
+    def thruster_gain(self) -> np.ndarray:
+        return self._view(S_F + self.n_thr, S_F + 2 * self.n_thr)
+
+    @property
+    def thruster_stuck(self) -> np.ndarray:
+        return self._view(S_F + 2 * self.n_thr, S_F + 3 * self.n_thr) > 0.5
+
+    def _apply_faults(self) -> None:
+        """Faults due by the plant's time (a period starting at or after at_s) into the fault state."""
+        S, nt, t = self._S, self.n_thr, float(self._S[S_T])
+        while self._next_fault < len(self._faults) and self._faults[self._next_fault].at_s <= t + 1e-9:
+            fault = self._faults[self._next_fault]
+            j = fault.thruster - 1
+            if fault.kind == "dies":
+                S[S_F + nt + j] = 0.0
+            elif fault.kind == "weakens":
+                S[S_F + nt + j] = fault.factor
+            else:
+                S[S_F + 3 * nt + j] = float(S[S_F + j])
+                S[S_F + 2 * nt + j] = 1.0
+            self._next_fault += 1
+
     def demanded_thrust(self, command: np.ndarray) -> np.ndarray:
-        """Signed-square map with the asymmetric limits, then the dead band."""
+        """Signed-square map with the asymmetric limits, then the dead band, then the faults (gain, stuck)."""
         f = command_to_thrust(command, self.fmax, self.frev)
         f[np.abs(f) < self.dead_band] = 0.0
+        nt = self.n_thr
+        f = f * self.thruster_gain
+        stuck = self.thruster_stuck
+        f[stuck] = self._view(S_F + 3 * nt, S_F + 4 * nt)[stuck]
         return f
 
     # ---- dynamics ---------------------------------------------------------------------------------
@@ -301,6 +366,8 @@ class Plant:
         """Hold `command` (normalised, per thruster) for `duration` seconds."""
         if len(command) != self.n_thr:
             raise ValueError(f"command: expected {self.n_thr} values, got {len(command)}")
+        if self._next_fault < len(self._faults):
+            self._apply_faults()
         n = max(1, int(round(duration / self.h)))
         h = duration / n
         gs, dist = self._gms, self._disturbance

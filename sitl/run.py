@@ -1,37 +1,79 @@
 """In-process closed loop: the same controller object the daemon uses, against the plant, lockstep."""
 from __future__ import annotations
 
+import dataclasses
 import json
+import logging
 import sys
 import time
 from pathlib import Path
 
+import numpy as np
+
+from runtime.events import event
+from tracking.predict import StatePredictor
 
 from tracking.laws import make_controller
 from tracking.record import Log, row
 
+from sitl.environment import SensorModel
 from sitl.scenario import Scenario
 from analysis.summary import summarize
 
+log = logging.getLogger("rt-sitl.run")
+
 
 def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = False):
-    """Returns (Log, summary dict). The controller gets the nominal vehicle file; the plant the
-    seeded, perturbed one."""
-    ctrl = make_controller(controller, sc.vehicle, sc.reference(), sc.boundaries, sc.controller_tables,
-                           period=sc.dt)
+    """Returns (Log, summary dict). The controller gets the nominal vehicle file (or the scenario's
+    controller_vehicle); the plant the seeded, perturbed one.
+
+    Odometry goes through the scenario's [sensors] (sitl.environment.SensorModel: noise, bias,
+    drop-outs, outages, latency, odometry rate). A control tick without a new sample holds the last
+    command ("hold", as rtd does: it ticks on each ODOMETRY), repeats the step on the last sample
+    ("repeat") or on the sample predicted forward to the tick ("predict", tracking.predict).
+    [[thruster_faults]] act in the plant at their time and reach the allocation report_after_s later."""
+    ctrl = make_controller(controller, sc.controller_params, sc.reference(), sc.boundaries,
+                           sc.controller_tables, period=sc.dt)
     plant = sc.make_plant()
     dt = sc.dt
     n = int(round(sc.duration_s / dt))
     rec = Log(sc.vehicle.thrusters.count, capacity=n)
     bar = _Progress(n) if progress else None
+    sensors = SensorModel(sc.sensors, sc.streams()[3], dt)
+    mode = sc.sensors.between_samples
+    predictor = StatePredictor(ctrl.model, max_step_s=dt) if mode == "predict" else None
+    reports = sorted((f.reported_at, f.thruster - 1) for f in sc.thruster_faults if f.reported_at is not None)
+    available = np.ones(sc.vehicle.thrusters.count, dtype=bool)
+    unreachable: tuple = ()
+    command = np.zeros(sc.vehicle.thrusters.count)
+    out = None
+    held = 0
     wall0 = time.perf_counter()
     for k in range(n):
         t = k * dt
+        while reports and reports[0][0] <= t + 1e-9:
+            available[reports.pop(0)[1]] = False
+            lost = ctrl.set_thruster_available(available)
+            if lost and not unreachable:
+                event(log, "allocation_dofs_lost", t=round(t, 3), dofs=list(lost))
+            unreachable = lost
         eta, nu = plant.eta, plant.nu
-        out = ctrl.step(t, eta, nu)
-        rec.append(row(out, eta, nu))
-        plant.advance(out.command, dt)
-        if bar is not None and k % 200 == 0:
+        fresh, t_s, eta_m, nu_m = sensors.measure(t, eta, nu)
+        if eta_m is not None and (fresh or mode != "hold"):
+            if predictor is not None:
+                d_hat = None if out is None else np.concatenate((out.d1_hat, out.d2_hat))
+                eta_m, nu_m = predictor.predict(t_s, eta_m, nu_m, t, d_hat)
+            out = ctrl.step(t, eta_m, nu_m)
+            command = out.command
+            if predictor is not None:
+                predictor.applied(t, out.achieved)
+        else:
+            held += 1
+        if out is not None:
+            # the log holds the true state; the boundaries are judged on it (sensor errors cannot flatter)
+            rec.append(row(_judged(ctrl, out, t, eta), eta, nu))
+        plant.advance(command, dt)
+        if bar is not None and k % 200 == 0 and out is not None:
             bar.update(k, out)
     wall = time.perf_counter() - wall0
     if bar is not None:
@@ -39,8 +81,23 @@ def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = Fals
     summary = {"controller": controller, "scenario": sc.name, "seed": sc.seed}
     summary.update(summarize({c: rec.col(c) for c in rec.columns}, dt))
     summary.update({"wall_s": round(wall, 3), "control_rate_hz": sc.control_rate_hz,
-                    "plant_step_s": sc.plant_step_s, "integrator": "rk4"})
+                    "plant_step_s": sc.plant_step_s, "integrator": "rk4",
+                    "odometry_samples": sensors.samples, "odometry_dropped": sensors.dropped,
+                    "odometry_lost_in_outage": sensors.lost_in_outage, "ticks_without_sample": held,
+                    "thrusters_dropped": [i + 1 for i in np.flatnonzero(~available)],
+                    "dofs_unreachable": list(unreachable)})
     return rec, summary
+
+
+def _judged(ctrl, out, t, eta):
+    """The tick's output with the boundary report on the true state (same ref sample)."""
+    if out.t == t and np.array_equal(out.z_a1, eta[:3] - out.ref.p):
+        return out
+    rep = ctrl.report(t, eta, ctrl.reference.sample(t))
+    return dataclasses.replace(out, t=t, ref=rep.ref, z_a1=rep.z_a1, distance=rep.distance,
+                               r_inner=rep.r_inner, r_outer=rep.r_outer, yaw_error=rep.yaw_error,
+                               yaw_bound=rep.yaw_bound, boundary_breach=rep.boundary_breach,
+                               yaw_breach=rep.yaw_breach)
 
 
 def write_run(out_dir: Path, rec: Log, summary: dict) -> None:

@@ -17,12 +17,12 @@ from vehicle.kinematics import nu_from_eta_dot
 from vehicle.params import ConfigError, VehicleParams, load_vehicle, perturb
 
 from sitl.environment import Current, CurrentSpec, Disturbance, DisturbanceSpec
-from sitl.plant import Plant
+from sitl.plant import Plant, ThrusterFault
 
 BUILTIN = ("paper",)
-_TOP_KEYS = {"name", "description", "duration_s", "seed", "vehicle", "control_rate_hz", "plant_step_s",
-             "thrust_scale", "initial", "reference", "boundaries", "current", "disturbance",
-             "model_error", "controller", "sensors"}
+_TOP_KEYS = {"name", "description", "duration_s", "seed", "vehicle", "controller_vehicle", "control_rate_hz",
+             "plant_step_s", "thrust_scale", "initial", "reference", "boundaries", "current", "disturbance",
+             "model_error", "controller", "sensors", "thruster_faults"}
 
 
 @dataclass(frozen=True)
@@ -35,18 +35,69 @@ class ModelError:
             raise ValueError("max_fraction: must be in [0, 1)")
 
 
+BETWEEN_SAMPLES = ("hold", "repeat", "predict")
+
+
 @dataclass(frozen=True)
 class SensorSpec:
-    """Odometry imperfections for `rt-sitl serve` (ignored by the in-process run)."""
+    """Odometry imperfections. Applied by `rt-sitl serve` over MAVLink (white noise and drop-outs only:
+    it refuses the other keys) and by the in-process `rt-sitl run` (all of them, sitl.environment.
+    SensorModel; noise and drop-outs drawn from the same stream in the same order as over MAVLink).
+
+    White noise (standard deviations) and constant biases on position (NED, m), attitude (rad), body
+    velocity (m/s) and body rates (rad/s); random drop-outs per odometry message; outage windows
+    [[start_s, end_s], ...] with no odometry; latency_s between measuring and delivering a sample;
+    odometry_rate_hz (0: one sample per control tick) and what the loop does at a control tick without a
+    new sample: "hold" the last command (what rtd does: it ticks on each ODOMETRY), "repeat" the control
+    step on the last sample, or "predict" it forward to the tick (tracking.predict)."""
     position_noise_m: float = 0.0
     attitude_noise_rad: float = 0.0
     velocity_noise_m_s: float = 0.0
     rate_noise_rad_s: float = 0.0
     dropout_probability: float = 0.0     # per odometry message
+    position_bias_m: tuple[float, ...] = (0.0, 0.0, 0.0)
+    attitude_bias_rad: tuple[float, ...] = (0.0, 0.0, 0.0)
+    velocity_bias_m_s: tuple[float, ...] = (0.0, 0.0, 0.0)
+    rate_bias_rad_s: tuple[float, ...] = (0.0, 0.0, 0.0)
+    outages: tuple[tuple[float, ...], ...] = ()
+    latency_s: float = 0.0
+    odometry_rate_hz: float = 0.0
+    between_samples: str = "hold"
 
     def validate(self):
         if not 0 <= self.dropout_probability < 1:
             raise ValueError("dropout_probability: must be in [0, 1)")
+        for k in ("position_noise_m", "attitude_noise_rad", "velocity_noise_m_s", "rate_noise_rad_s",
+                  "latency_s", "odometry_rate_hz"):
+            if not getattr(self, k) >= 0:
+                raise ValueError(f"{k}: must be >= 0")
+        for k in ("position_bias_m", "attitude_bias_rad", "velocity_bias_m_s", "rate_bias_rad_s"):
+            if len(getattr(self, k)) != 3:
+                raise ValueError(f"{k}: needs 3 values")
+        for i, w in enumerate(self.outages):
+            if len(w) != 2 or not 0 <= w[0] < w[1]:
+                raise ValueError(f"outages: window {i} must be [start_s, end_s] with 0 <= start_s < end_s")
+        if self.between_samples not in BETWEEN_SAMPLES:
+            raise ValueError(f"between_samples: expected one of {', '.join(BETWEEN_SAMPLES)}, "
+                             f"got {self.between_samples!r}")
+
+    @property
+    def noise(self) -> np.ndarray:
+        """The 12 standard deviations [eta; nu], in the order the MAVLink path draws them."""
+        return np.array([self.position_noise_m] * 3 + [self.attitude_noise_rad] * 3
+                        + [self.velocity_noise_m_s] * 3 + [self.rate_noise_rad_s] * 3)
+
+    @property
+    def bias(self) -> np.ndarray:
+        return np.array(self.position_bias_m + self.attitude_bias_rad + self.velocity_bias_m_s
+                        + self.rate_bias_rad_s, dtype=float)
+
+    def udp_unsupported(self) -> list:
+        """The keys set away from their defaults that `rt-sitl serve` cannot apply over MAVLink."""
+        d = SensorSpec()
+        return [k for k in ("position_bias_m", "attitude_bias_rad", "velocity_bias_m_s", "rate_bias_rad_s",
+                            "outages", "latency_s", "odometry_rate_hz", "between_samples")
+                if getattr(self, k) != getattr(d, k)]
 
 
 @dataclass
@@ -69,6 +120,14 @@ class Scenario:
     controller_tables: dict = field(default_factory=dict)
     sensors: SensorSpec = field(default_factory=SensorSpec)
     source: str = ""
+    # the controller's vehicle file when it differs from the plant's on purpose (model mismatch);
+    # None: the controller gets `vehicle` (nominal) and the plant its seeded perturbation
+    controller_vehicle: VehicleParams | None = None
+    thruster_faults: tuple = ()
+
+    @property
+    def controller_params(self) -> VehicleParams:
+        return self.vehicle if self.controller_vehicle is None else self.controller_vehicle
 
     @property
     def dt(self) -> float:
@@ -101,7 +160,7 @@ class Scenario:
         _, rc, rd, _ = self.streams()
         return Plant(self.true_vehicle(), self.eta0, self.nu0, Current(self.current, rc),
                      Disturbance(self.disturbance, rd), step_s=self.plant_step_s,
-                     thrust_scale=self.thrust_scale)
+                     thrust_scale=self.thrust_scale, faults=tuple(f.fault for f in self.thruster_faults))
 
 
 def _num(d, key, where, default=None, positive=True):
@@ -125,6 +184,58 @@ def _vec6(d, key, where):
             isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
         raise ConfigError(f"{where}.{key}: expected 6 numbers")
     return np.array(v, dtype=float)
+
+
+@dataclass(frozen=True)
+class FaultSpec:
+    """One `[[thruster_faults]]` entry: the plant's fault (sitl.plant.ThrusterFault) and when the
+    controller's allocation learns of it (report_after_s after at_s, as an ESC status would tell rtd;
+    a negative value: never). A dead or stuck thruster is then dropped from the allocation; a weakened one
+    stays in it."""
+    thruster: int
+    at_s: float
+    kind: str
+    factor: float = 0.0
+    report_after_s: float = 0.2
+
+    def validate(self):
+        self.fault.validate()
+
+    @property
+    def fault(self) -> ThrusterFault:
+        return ThrusterFault(self.thruster, self.at_s, self.kind, self.factor)
+
+    @property
+    def reported_at(self) -> float | None:
+        if self.report_after_s < 0 or self.kind == "weakens":
+            return None
+        return self.at_s + self.report_after_s
+
+
+def _thruster_faults(items, n_thr: int) -> tuple:
+    if not isinstance(items, list):
+        raise ConfigError("thruster_faults: expected an array of tables [[thruster_faults]]")
+    out = []
+    for i, t in enumerate(items):
+        f = dataclass_from_table(FaultSpec, t, f"thruster_faults[{i}]")
+        if f.thruster > n_thr:
+            raise ConfigError(f"thruster_faults[{i}].thruster: {f.thruster} does not exist "
+                              f"(the vehicle has {n_thr})")
+        out.append(f)
+    return tuple(out)
+
+
+def _load_vehicle_key(name: str, key: str, source: str) -> VehicleParams:
+    """A vehicle by name, or a file relative to the scenario file."""
+    p = Path(name)
+    if not p.is_absolute() and p.suffix == ".toml" and source and Path(source).exists():
+        cand = Path(source).parent / p
+        if cand.exists():
+            name = str(cand)
+    try:
+        return load_vehicle(name)
+    except ConfigError as e:
+        raise ConfigError(f"{key}: {e}") from None
 
 
 def scenario_from_dict(d: dict, source: str = "scenario") -> Scenario:
@@ -160,6 +271,10 @@ def scenario_from_dict(d: dict, source: str = "scenario") -> Scenario:
         if k not in CONTROLLERS:
             raise ConfigError(f"controller.{k}: unknown key (known: {', '.join(CONTROLLERS)})")
     validate_tables(ctrl, "controller")
+    faults = _thruster_faults(d.get("thruster_faults", []), vehicle.thrusters.count)
+    cv = d.get("controller_vehicle")
+    if cv is not None and not isinstance(cv, str):
+        raise ConfigError("controller_vehicle: expected a vehicle name or file")
     seed = d.get("seed", 0)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ConfigError("seed: expected an integer >= 0")
@@ -181,7 +296,12 @@ def scenario_from_dict(d: dict, source: str = "scenario") -> Scenario:
         controller_tables=ctrl,
         sensors=dataclass_from_table(SensorSpec, d.get("sensors"), "sensors"),
         source=source,
+        controller_vehicle=None if cv is None else _load_vehicle_key(cv, "controller_vehicle", source),
+        thruster_faults=faults,
     )
+    if sc.controller_vehicle is not None and sc.controller_vehicle.thrusters.count != vehicle.thrusters.count:
+        raise ConfigError("controller_vehicle: must have as many thrusters as `vehicle` "
+                          f"({sc.controller_vehicle.thrusters.count} != {vehicle.thrusters.count})")
     if sc.plant_step_s > sc.dt + 1e-12:
         raise ConfigError("plant_step_s: must not exceed the control period 1/control_rate_hz")
     return sc

@@ -202,3 +202,71 @@ def test_bad_limits_rejected():
     B = effectiveness(TH.positions, TH.directions)
     with pytest.raises(ValueError):
         Allocator(B, TH.upper, TH.lower)
+
+
+# ---- a failed thruster: the availability mask -------------------------------------------------------
+# With T1 dead the horizontal set T2, T3, T4 is square in (X, Y, N) (no null space left), so every
+# horizontal wrench has exactly one solution; with T5 dead, T6-T8 are square in (Z, K, M).
+DEAD = [
+    # 40 N surge without T1: Y row s(f2 - f3 - f4) = 0 and N row R(-f2 + f3 - f4) = 0 give f4 = 0,
+    # f3 = f2; the X row -2 s f2 = 40 gives f2 = f3 = -20 sqrt 2.
+    ("surge, T1 dead", (0,), [40.0, 0, 0, 0, 0, 0],
+     [0, -28.284271247461902, -28.284271247461902, 0, 0, 0, 0, 0]),
+    # 10 N m yaw without T1: X and Y rows give f3 = 0, f4 = f2; N row -2 R f2 = 10: f2 = f4 = -5/R.
+    ("yaw, T1 dead", (0,), [0, 0, 0, 0, 0, 10.0],
+     [0, -14.029896452114038, 0, -14.029896452114038, 0, 0, 0, 0]),
+    # 80 N up without T5: K row b(f6 - f7 - f8) = 0, M row b(-f6 - f7 + f8) = 0 give f7 = 0, f6 = f8;
+    # Z row -(f6 + f7 + f8) = -80: f6 = f8 = 40.
+    ("heave, T5 dead", (4,), [0, 0, -80.0, 0, 0, 0],
+     [0, 0, 0, 0, 0, 40.0, 0, 40.0]),
+]
+
+
+@pytest.mark.parametrize("name,dead,tau,expected", DEAD, ids=[c[0] for c in DEAD])
+def test_a_dead_thruster_is_dropped_and_the_rest_re_solve(alloc, name, dead, tau, expected):
+    tau, expected = np.array(tau), np.array(expected)
+    np.testing.assert_allclose(B_TABLE @ expected, tau, atol=TOL)
+    on = np.ones(8, bool)
+    on[list(dead)] = False
+    a = alloc.with_available(on)
+    r = a.allocate(tau)
+    assert not r.saturated
+    np.testing.assert_allclose(r.thrust, expected, atol=TOL)
+    np.testing.assert_allclose(r.achieved, tau, atol=TOL)
+    assert a.reachable() == (True,) * 6
+    # the full set would have used the dead thruster
+    assert np.any(np.abs(alloc.allocate(tau).thrust[list(dead)]) > 1.0)
+
+
+def test_dead_thruster_saturated_surge():
+    # 100 N surge without T1 asks f2 = f3 = -50 sqrt 2 = -70.7 N, beyond -45: no horizontal null space
+    # is left (the centre shift is 0), the surge group scales to 45 / 70.71 = 0.63640 and delivers
+    # 63.64 N with T2, T3 at -45 N; T1 stays at 0.
+    on = np.ones(8, bool)
+    on[0] = False
+    a = allocator_for(TH, available=on)
+    r = a.allocate(np.array([100.0, 0, 0, 0, 0, 0]))
+    assert r.saturated
+    np.testing.assert_allclose(r.thrust, [0, -45.0, -45.0, 0, 0, 0, 0, 0], atol=TOL)
+    np.testing.assert_allclose(r.achieved, [63.63961030678928, 0, 0, 0, 0, 0], atol=TOL)
+    assert r.group_scale == pytest.approx((1.0, 0.6363961030678928), abs=TOL)
+
+
+def test_two_dead_horizontal_thrusters_lose_surge_and_yaw(alloc):
+    # T3 (-s, -s, R) and T4 (s, -s, -R) alone: X alone needs f3 = f4 and f3 = -f4, so 0; yaw likewise;
+    # sway -2 s f3 with f3 = f4 is still there, and the vertical set is untouched.
+    on = np.ones(8, bool)
+    on[[0, 1]] = False
+    a = alloc.with_available(on)
+    assert a.reachable() == (False, True, True, True, True, False)
+    r = a.allocate(np.array([0, 20.0, 0, 0, 0, 0]))
+    np.testing.assert_allclose(r.thrust, [0, 0, -10 * math.sqrt(2), -10 * math.sqrt(2), 0, 0, 0, 0], atol=TOL)
+    # all back: the original solution
+    back = a.with_available(np.ones(8, bool))
+    np.testing.assert_allclose(back.B_pinv, alloc.B_pinv, atol=1e-15)
+    np.testing.assert_allclose(back.centre_offset, alloc.centre_offset, atol=1e-15)
+
+
+def test_mask_of_the_wrong_length_is_refused(alloc):
+    with pytest.raises(ValueError, match="available"):
+        alloc.with_available([True] * 7)

@@ -161,6 +161,17 @@ for frame in ("body", "ned"):
         pl.advance(rng.uniform(-0.8, 0.8, 8), 0.01)
         xs.append(pl.x.tolist() + pl.thrust.tolist())
     out["compiled"], out["x"][frame] = pl.compiled, xs
+# per-thruster faults in the kernel (issue 14): T1 dies at 2 s, T2 sticks at 4 s, T5 weakens at 6 s
+from sitl.scenario import FaultSpec
+sc = dataclasses.replace(load_scenario("paper"), thruster_faults=(
+    FaultSpec(1, 2.0, "dies"), FaultSpec(2, 4.0, "sticks"), FaultSpec(5, 6.0, "weakens", 0.5)))
+pl = sc.make_plant()
+rng = np.random.default_rng(4)
+xs = []
+for k in range(1000):
+    pl.advance(rng.uniform(-0.8, 0.8, 8), 0.01)
+    xs.append(pl.x.tolist() + pl.thrust.tolist())
+out["x"]["faults"] = xs
 print(json.dumps(out))
 """
 
@@ -181,12 +192,15 @@ def test_compiled_plant_matches_plain_over_10_s():
     fast, plain = _trajectories(True), _trajectories(False)
     assert fast["compiled"] and fast["kernel"] == "CPUDispatcher"
     assert not plain["compiled"] and plain["kernel"] == "function"
-    for frame in ("body", "ned"):
+    for frame in ("body", "ned", "faults"):
         a, b = np.array(fast["x"][frame]), np.array(plain["x"][frame])
         assert a.shape == b.shape == (1000, 20)
         assert np.max(np.abs(a - b)) < 1e-9, frame
         assert np.max(np.abs(a[-1, 6:12])) > 0.05       # it moved
     assert np.max(np.abs(np.array(plain["x"]["body"]) - np.array(plain["x"]["ned"]))) > 1e-3
+    f = np.array(plain["x"]["faults"])[:, 12:]
+    assert np.all(np.abs(f[400:, 0]) < 1e-6 * np.abs(f[:200, 0]).max())   # T1 dead from 2 s (decayed)
+    assert np.ptp(f[401:, 1]) == 0.0 and np.ptp(f[:400, 1]) > 1.0          # T2 stuck from 4 s
 
 
 def test_numba_cache_dir_follows_every_source_file(tmp_path):

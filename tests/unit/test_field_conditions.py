@@ -1,0 +1,229 @@
+"""Field conditions in the in-process run (issue 14): the [sensors] model (noise and drop-outs drawn as
+over MAVLink, bias, outages, latency, odometry rate), per-thruster faults in the plant's kernel, the
+allocation dropping a reported thruster, the controller's own vehicle file, the state predictor, and
+the scenario keys' validation (errors name the key)."""
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from sitl.environment import SensorModel
+from sitl.plant import ThrusterFault
+from sitl.run import run_closed_loop
+from sitl.scenario import FaultSpec, SensorSpec, load_scenario, scenario_from_dict
+from tracking.laws import make_controller
+from tracking.predict import StatePredictor
+from vehicle.params import ConfigError
+import tomllib
+from importlib import resources
+
+PAPER = tomllib.loads(resources.files("sitl").joinpath("scenarios/paper.toml").read_text())
+
+
+def _paper(**top):
+    d = {k: (dict(v) if isinstance(v, dict) else v) for k, v in PAPER.items()}
+    d.update(top)
+    return d
+
+
+ETA = np.array([1.0, 2.0, 3.0, 0.1, -0.1, 0.5])
+NU = np.array([0.2, -0.1, 0.05, 0.01, 0.02, -0.03])
+
+
+# ---- sensors ----------------------------------------------------------------------------------------
+
+def test_noise_and_dropouts_are_drawn_as_over_mavlink():
+    """sitl/serve.py draws per step: rng.random() < p (dropped), else rng.standard_normal(12) * noise."""
+    spec = SensorSpec(position_noise_m=0.05, attitude_noise_rad=0.01, velocity_noise_m_s=0.05,
+                      rate_noise_rad_s=0.02, dropout_probability=0.3)
+    sm = SensorModel(spec, np.random.default_rng(7), 0.01)
+    rng = np.random.default_rng(7)
+    noise = np.array([0.05] * 3 + [0.01] * 3 + [0.05] * 3 + [0.02] * 3)
+    last = None
+    n_drop = 0
+    for k in range(200):
+        fresh, ts, e, n = sm.measure(k * 0.01, ETA, NU)
+        if rng.random() < 0.3:
+            n_drop += 1
+            assert not fresh
+            continue
+        want = np.concatenate((ETA, NU)) + rng.standard_normal(12) * noise
+        assert fresh and ts == k * 0.01
+        np.testing.assert_array_equal(np.concatenate((e, n)), want)
+        last = want
+    assert last is not None and 30 < n_drop < 90 and sm.dropped == n_drop
+
+
+def test_bias_outage_latency_and_rate():
+    spec = SensorSpec(position_bias_m=(0.1, 0.0, -0.2), rate_bias_rad_s=(0.0, 0.0, 0.01),
+                      outages=((1.0, 1.5),), latency_s=0.05, odometry_rate_hz=5.0)
+    sm = SensorModel(spec, np.random.default_rng(0), 0.01)
+    fresh_times, sample_times = [], []
+    for k in range(300):
+        t = k * 0.01
+        fresh, ts, e, n = sm.measure(t, ETA + t, NU)
+        if k < 5:
+            assert e is None                       # nothing delivered before the latency
+        if fresh:
+            fresh_times.append(round(t, 6))
+            sample_times.append(ts)
+            np.testing.assert_allclose(e[:3], ETA[:3] + ts + [0.1, 0.0, -0.2])
+            np.testing.assert_allclose(n[5], NU[5] + 0.01)
+    # 5 Hz samples at 0, 0.2, ... delivered 50 ms later; the ones at 1.0 and 1.2, 1.4 lost in the outage
+    want = [round(0.2 * i, 6) for i in range(15) if not 1.0 <= 0.2 * i < 1.5]
+    assert [round(s, 6) for s in sample_times] == want
+    assert fresh_times == [round(s + 0.05, 6) for s in want]
+    assert sm.lost_in_outage == 3
+
+
+def test_sensor_keys_are_validated_naming_the_key():
+    for table, key in (({"outages": [[2.0, 1.0]]}, "sensors.outages"),
+                       ({"between_samples": "guess"}, "sensors.between_samples"),
+                       ({"position_bias_m": [0.1]}, "sensors.position_bias_m"),
+                       ({"latency_s": -1.0}, "sensors.latency_s"),
+                       ({"odometry_hz": 5.0}, "sensors.odometry_hz")):
+        with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+            scenario_from_dict(_paper(sensors=table))
+
+
+def test_in_process_run_applies_the_sensors():
+    sc = load_scenario("paper").with_overrides(duration_s=3.0)
+    _, clean = run_closed_loop(sc)
+    noisy_sc = dataclasses.replace(sc, sensors=SensorSpec(position_noise_m=0.05, dropout_probability=0.2))
+    rec, noisy = run_closed_loop(noisy_sc)
+    assert clean["odometry_dropped"] == 0 and 30 < noisy["odometry_dropped"] < 100
+    assert noisy["ticks_without_sample"] == noisy["odometry_dropped"]
+    assert noisy["thrust_tv_n_per_s"] > 2 * clean["thrust_tv_n_per_s"]
+    # the log judges the true state: its distance is the plant's, not the noisy measurement's
+    d = rec.col("dist")
+    z = np.column_stack([rec.col(c) for c in ("x", "y", "z")]) - np.column_stack(
+        [rec.col(c) for c in ("ref_x", "ref_y", "ref_z")])
+    np.testing.assert_allclose(d, np.linalg.norm(z, axis=1), atol=1e-12)
+
+
+def test_slow_odometry_holds_repeats_or_predicts():
+    sc = load_scenario("paper").with_overrides(duration_s=2.0)
+    out = {}
+    for mode in ("hold", "repeat", "predict"):
+        s = dataclasses.replace(sc, sensors=SensorSpec(odometry_rate_hz=10.0, between_samples=mode))
+        _, out[mode] = run_closed_loop(s)
+    assert out["hold"]["odometry_samples"] == 20 and out["hold"]["ticks_without_sample"] == 180
+    assert out["repeat"]["ticks_without_sample"] == 0 and out["predict"]["ticks_without_sample"] == 0
+    assert out["hold"]["thrust_rms_n"] != out["repeat"]["thrust_rms_n"] != out["predict"]["thrust_rms_n"]
+
+
+# ---- predictor --------------------------------------------------------------------------------------
+
+def test_prediction_tracks_the_plant_better_than_holding():
+    """Nominal plant (no model error, current, disturbance; fast thrusters): 0.2 s ahead on the same
+    wrench the model predicts the state to a small fraction of what holding the sample misses."""
+    sc = load_scenario("paper")
+    th = dataclasses.replace(sc.vehicle.thrusters, time_constant_s=1e-3)
+    veh = dataclasses.replace(sc.vehicle, thrusters=th)
+    sc = dataclasses.replace(sc, vehicle=veh, current=dataclasses.replace(sc.current, enabled=False),
+                             disturbance=dataclasses.replace(sc.disturbance, enabled=False),
+                             model_error=dataclasses.replace(sc.model_error, max_fraction=0.0),
+                             eta0=np.array([0, 0, 2.0, 0.05, -0.05, 0.3]), nu0=np.array([0.3, 0.1, 0, 0, 0, 0.1]))
+    plant = sc.make_plant()
+    ctrl = make_controller("blf", veh, sc.reference(), sc.boundaries)
+    pred = StatePredictor(ctrl.model, max_step_s=0.01)
+    u = np.array([0.6, -0.3, 0.2, 0.5, 0.4, 0.4, 0.4, 0.4])
+    f = plant.demanded_thrust(u)
+    tau = ctrl.allocator.B @ f
+    eta0, nu0 = plant.eta, plant.nu
+    plant.advance(u, 0.002)          # let the (1 ms) lag settle to the commanded thrust
+    eta0, nu0 = plant.eta, plant.nu
+    pred.applied(0.0, tau)
+    for _ in range(20):
+        plant.advance(u, 0.01)
+    eta_p, nu_p = pred.predict(0.0, eta0, nu0, 0.2)
+    x_true = np.concatenate((plant.eta, plant.nu))
+    err_pred = np.abs(np.concatenate((eta_p, nu_p)) - x_true)
+    err_hold = np.abs(np.concatenate((eta0, nu0)) - x_true)
+    assert err_pred[:3].max() < 0.05 * err_hold[:3].max()
+    assert err_pred[6:9].max() < 0.1 * err_hold[6:9].max()
+
+
+# ---- thruster faults ----------------------------------------------------------------------------------
+
+def _plant_with(faults):
+    sc = load_scenario("paper")
+    sc = dataclasses.replace(sc, current=dataclasses.replace(sc.current, enabled=False),
+                             disturbance=dataclasses.replace(sc.disturbance, enabled=False),
+                             thruster_faults=tuple(FaultSpec(f.thruster, f.at_s, f.kind, f.factor) for f in faults))
+    return sc.make_plant()
+
+
+def test_thruster_faults_in_the_plant():
+    u = np.full(8, 0.5)               # 0.25 of the limit: 15 N forward on each
+    plant = _plant_with((ThrusterFault(1, 1.0, "dies"), ThrusterFault(2, 1.0, "sticks"),
+                         ThrusterFault(3, 1.0, "weakens", 0.4)))
+    for _ in range(100):
+        plant.advance(u, 0.01)
+    T = plant.T
+    f0 = 15.0 * (1.0 - math.exp(-1.0 / T))                     # healthy: the lag from 0 over 1 s
+    np.testing.assert_allclose(plant.thrust, f0, rtol=1e-9)
+    for _ in range(20):                                         # 0.2 s after the faults
+        plant.advance(-u, 0.01)
+    f = plant.thrust
+    k = math.exp(-0.2 / T)
+    assert f[0] == pytest.approx(f0 * k, rel=1e-9)                     # dead: decays to 0
+    assert f[1] == pytest.approx(f0, rel=1e-12)                        # stuck at its force at 1 s
+    assert f[2] == pytest.approx(-4.5 + (f0 + 4.5) * k, rel=1e-9)      # weakened: 0.4 x -11.25 N
+    assert f[3] == pytest.approx(-11.25 + (f0 + 11.25) * k, rel=1e-9)  # healthy
+    np.testing.assert_allclose(plant.demanded_thrust(-u)[:4], [0.0, f0, -4.5, -11.25])
+
+
+def test_fault_keys_are_validated_naming_the_key():
+    for faults, key in (([{"thruster": 1, "at_s": 5.0, "kind": "explodes"}], r"thruster_faults\[0\]\.kind"),
+                        ([{"thruster": 9, "at_s": 5.0, "kind": "dies"}], r"thruster_faults\[0\]\.thruster"),
+                        ([{"thruster": 2, "at_s": 1.0, "kind": "weakens", "factor": 1.5}],
+                         r"thruster_faults\[0\]\.factor"),
+                        ([{"thruster": 2, "at": 1.0, "kind": "dies"}], r"thruster_faults\[0\]\.at")):
+        with pytest.raises(ConfigError, match=key):
+            scenario_from_dict(_paper(thruster_faults=faults))
+    with pytest.raises(ConfigError, match="controller_vehicle"):
+        scenario_from_dict(_paper(controller_vehicle="/nonexistent/vehicle.toml"))
+
+
+def test_a_dead_thruster_is_dropped_when_reported_and_the_run_continues():
+    d = _paper(thruster_faults=[{"thruster": 1, "at_s": 2.0, "kind": "dies", "report_after_s": 0.5}],
+               duration_s=6.0)
+    sc = scenario_from_dict(d)
+    rec, s = run_closed_loop(sc)
+    t, f1 = rec.col("t"), rec.col("f1")
+    assert np.any(np.abs(f1[t < 2.0]) > 1.0)
+    assert np.all(f1[t >= 2.5] == 0.0)               # the allocation no longer uses T1
+    assert s["thrusters_dropped"] == [1] and s["dofs_unreachable"] == []
+    assert s["dbcd_outside_s"] == 0.0 and s["yaw_outside_s"] == 0.0
+    # never reported: the allocation keeps commanding the dead thruster
+    d["thruster_faults"][0]["report_after_s"] = -1.0
+    rec2, s2 = run_closed_loop(scenario_from_dict(d))
+    assert s2["thrusters_dropped"] == [] and np.any(np.abs(rec2.col("f1")[t >= 2.5]) > 1.0)
+
+
+def test_float_and_reference_laws_agree_with_a_thruster_dropped():
+    sc = load_scenario("paper")
+    ref = make_controller("blf", sc.vehicle, sc.reference(), sc.boundaries, impl="reference")
+    fast = make_controller("blf", sc.vehicle, sc.reference(), sc.boundaries)
+    on = np.ones(8, bool)
+    on[[0, 5]] = False
+    assert ref.set_thruster_available(on) == fast.set_thruster_available(on) == ()
+    rng = np.random.default_rng(2)
+    for k in range(50):
+        eta = sc.eta0 + rng.normal(size=6) * [0.5, 0.5, 0.5, 0.05, 0.05, 0.2]
+        nu = rng.normal(size=6) * 0.1
+        a, b = ref.step(0.01 * k, eta, nu), fast.step(0.01 * k, eta, nu)
+        np.testing.assert_allclose(a.thrust, b.thrust, rtol=1e-9, atol=1e-9)
+        assert a.thrust[0] == 0.0 and a.thrust[5] == 0.0
+    on[1] = False
+    assert fast.set_thruster_available(on) == ("x", "yaw")
+
+
+def test_controller_vehicle_file_is_the_controllers_model(tmp_path):
+    text = resources.files("vehicle").joinpath("data/odin.toml").read_text()
+    (tmp_path / "heavy.toml").write_text(text.replace("mass_kg = 116.0", "mass_kg = 150.0"))
+    sc = scenario_from_dict(_paper(controller_vehicle=str(tmp_path / "heavy.toml")))
+    assert sc.controller_params.mass == 150.0 and sc.vehicle.mass == 116.0
+    assert sc.true_vehicle().mass != 150.0
