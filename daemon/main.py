@@ -69,6 +69,13 @@ def _run(args, cfg) -> int:
         sys.stderr.write(f"rtd: configuration ok: {args.config}\n")
         for line in overlay_lines(cfg):            # the parameter overlay (params.state_file), if any
             sys.stderr.write(f"rtd: {line}\n")
+        from allocation.envelope import current_envelope
+        env = current_envelope(cfg.vehicle)         # the largest steady current the thrusters hold
+        ax = env.axes
+        sys.stderr.write(f"rtd: current envelope ({env.margin:.0%} thrust margin), body frame, m/s: "
+                         f"surge +{ax['+x']:.2f}/-{ax['-x']:.2f}, sway +{ax['+y']:.2f}/-{ax['-y']:.2f}, "
+                         f"heave down {ax['+z']:.2f}/up {ax['-z']:.2f}; any horizontal heading "
+                         f"{env.horizontal_min:.2f} (worst at {env.horizontal_min_deg:g} deg)\n")
         return 0
     from daemon.loop import Daemon
     try:

@@ -34,6 +34,9 @@ def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = Fals
     [[thruster_faults]] act in the plant at their time and reach the allocation report_after_s later."""
     ctrl = make_controller(controller, sc.controller_params, sc.reference(), sc.boundaries,
                            sc.controller_tables, period=sc.dt)
+    envelope = current_check(sc)
+    if envelope["current_beyond_envelope"]:
+        event(log, "current_beyond_envelope", logging.WARNING, **envelope)
     plant = sc.make_plant()
     dt = sc.dt
     n = int(round(sc.duration_s / dt))
@@ -86,7 +89,27 @@ def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = Fals
                     "odometry_lost_in_outage": sensors.lost_in_outage, "ticks_without_sample": held,
                     "thrusters_dropped": [i + 1 for i in np.flatnonzero(~available)],
                     "dofs_unreachable": list(unreachable)})
+    summary.update(envelope)
     return rec, summary
+
+
+def current_check(sc: Scenario, margin: float = 0.2) -> dict:
+    """The scenario's mean current against the current envelope of the controller's vehicle file
+    (allocation.envelope): along the current's mean direction for a body-frame current, the minimum over
+    horizontal directions for a current fixed in NED (the vehicle turns under it)."""
+    from allocation.envelope import current_direction, current_envelope, limit_along
+    from vehicle.dynamics import Model
+    from allocation import allocator_for
+    cs = sc.current
+    params = sc.controller_params
+    if cs.frame == "body":
+        d = current_direction(cs.alpha_mean, cs.beta_mean)
+        limit = limit_along(Model(params), allocator_for(params.thrusters), d, margin)
+    else:
+        limit = current_envelope(params, margin).horizontal_min
+    speed = cs.mean_speed if cs.enabled else 0.0
+    return {"current_mean_m_s": speed, "current_envelope_m_s": round(limit, 3), "current_envelope_margin": margin,
+            "current_beyond_envelope": bool(speed > limit)}
 
 
 def _judged(ctrl, out, t, eta):

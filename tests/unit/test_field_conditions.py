@@ -227,3 +227,48 @@ def test_controller_vehicle_file_is_the_controllers_model(tmp_path):
     sc = scenario_from_dict(_paper(controller_vehicle=str(tmp_path / "heavy.toml")))
     assert sc.controller_params.mass == 150.0 and sc.vehicle.mass == 116.0
     assert sc.true_vehicle().mass != 150.0
+
+
+# ---- current envelope ---------------------------------------------------------------------------------
+
+def test_current_envelope_of_odin_is_the_damping_balance():
+    """Surge: the allocation delivers 210 s = 148.49 N at most (T1, T4 at +60, T2, T3 at -45, test_allocation);
+    holding station asks 20 V + 87 V^2 = F (1 - margin): V = (-20 + sqrt(400 + 348 F (1 - m)))/174.
+    Down (+z): the vertical thrusters push 4 x 60 = 240 N up against 20 V + 87 V^2 + (W - B)."""
+    from allocation.envelope import current_envelope
+    from vehicle.params import load_vehicle
+    p = load_vehicle()
+    wb = p.weight - p.buoyancy
+
+    def v(F):
+        return (-20.0 + math.sqrt(400.0 + 348.0 * F)) / 174.0
+    for m in (0.0, 0.2):
+        env = current_envelope(p, margin=m, step_deg=45.0)
+        assert env.axes["+x"] == pytest.approx(v(148.49242404917496 * (1 - m)), abs=2e-4)
+        assert env.axes["+y"] == pytest.approx(env.axes["+x"], abs=2e-4)
+        assert env.axes["+z"] == pytest.approx(v(240.0 * (1 - m) - wb), abs=2e-4)
+        assert env.horizontal_min <= env.axes["+x"]
+    on = np.ones(8, bool)
+    on[0] = False
+    assert current_envelope(p, 0.2, 45.0, available=on).horizontal_min < 0.7 * env.horizontal_min
+
+
+def test_run_flags_a_current_beyond_the_envelope():
+    sc = load_scenario("paper").with_overrides(duration_s=0.5)
+    _, s = run_closed_loop(sc)
+    assert not s["current_beyond_envelope"] and s["current_envelope_m_s"] > 0.9
+    strong = dataclasses.replace(sc, current=dataclasses.replace(sc.current, mean_speed=1.15, max_speed=2.0))
+    _, s = run_closed_loop(strong)
+    assert s["current_beyond_envelope"] and s["current_mean_m_s"] == 1.15
+
+
+def test_rtd_check_reports_the_current_envelope():
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[2]
+    r = subprocess.run([sys.executable, "-m", "daemon.main", "--config", "daemon/config/sitl.toml", "--check"],
+                       capture_output=True, text=True, cwd=root, timeout=120)
+    assert r.returncode == 0, r.stderr
+    line = [ln for ln in r.stderr.splitlines() if "current envelope" in ln]
+    assert line and "surge +1.06/-1.06" in line[0] and "any horizontal heading 1.02" in line[0]
