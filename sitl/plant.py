@@ -351,6 +351,11 @@ class Plant:
                 S[S_F + 2 * nt + j] = 1.0
             self._next_fault += 1
 
+    def push(self, delta_nu) -> None:
+        """An impulsive push: add delta_nu (body frame, 6) to the velocity (scenario `[[pushes]]`)."""
+        for i in range(6):
+            self._S[S_X + 6 + i] = float(self._S[S_X + 6 + i]) + float(delta_nu[i])
+
     def demanded_thrust(self, command: np.ndarray) -> np.ndarray:
         """Signed-square map with the asymmetric limits, then the dead band, then the faults (gain, stuck)."""
         f = command_to_thrust(command, self.fmax, self.frev)

@@ -49,6 +49,7 @@ def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = Fals
     available = np.ones(sc.vehicle.thrusters.count, dtype=bool)
     unreachable: tuple = ()
     command = np.zeros(sc.vehicle.thrusters.count)
+    pushes = list(sc.pushes)
     out = None
     held = 0
     wall0 = time.perf_counter()
@@ -60,6 +61,8 @@ def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = Fals
             if lost and not unreachable:
                 event(log, "allocation_dofs_lost", t=round(t, 3), dofs=list(lost))
             unreachable = lost
+        while pushes and pushes[0].at_s <= t + 1e-9:
+            plant.push(pushes.pop(0).delta_nu)
         eta, nu = plant.eta, plant.nu
         fresh, t_s, eta_m, nu_m = sensors.measure(t, eta, nu)
         if eta_m is not None and (fresh or mode != "hold"):
@@ -90,6 +93,13 @@ def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = Fals
                     "thrusters_dropped": [i + 1 for i in np.flatnonzero(~available)],
                     "dofs_unreachable": list(unreachable)})
     summary.update(envelope)
+    # with shell restarts the log's r_outer is the active shell; the time outside the original one too
+    f1 = sc.boundaries.funnel_1
+    t_log, d_log = rec.col("t"), rec.col("dist")
+    r_orig = f1.rho_inf + (f1.rho_0 - f1.rho_inf) * np.exp(-f1.lam * t_log)
+    summary.update({"shell_restarts": getattr(ctrl, "shell_restarts", 0),
+                    "outside_original_shell_s": float(np.count_nonzero(
+                        (d_log >= r_orig) | (d_log <= rec.col("r_inner"))) * dt)})
     return rec, summary
 
 

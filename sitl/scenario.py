@@ -22,7 +22,7 @@ from sitl.plant import Plant, ThrusterFault
 BUILTIN = ("paper",)
 _TOP_KEYS = {"name", "description", "duration_s", "seed", "vehicle", "controller_vehicle", "control_rate_hz",
              "plant_step_s", "thrust_scale", "initial", "reference", "boundaries", "current", "disturbance",
-             "model_error", "controller", "sensors", "thruster_faults"}
+             "model_error", "controller", "sensors", "thruster_faults", "pushes"}
 
 
 @dataclass(frozen=True)
@@ -124,6 +124,7 @@ class Scenario:
     # None: the controller gets `vehicle` (nominal) and the plant its seeded perturbation
     controller_vehicle: VehicleParams | None = None
     thruster_faults: tuple = ()
+    pushes: tuple = ()
 
     @property
     def controller_params(self) -> VehicleParams:
@@ -212,6 +213,26 @@ class FaultSpec:
         return self.at_s + self.report_after_s
 
 
+@dataclass(frozen=True)
+class PushSpec:
+    """One `[[pushes]]` entry: at at_s the body velocity jumps by delta_nu (6: u v w p q r), a push."""
+    at_s: float
+    delta_nu: tuple[float, ...]
+
+    def validate(self):
+        if not self.at_s >= 0:
+            raise ValueError("at_s: must be >= 0")
+        if len(self.delta_nu) != 6:
+            raise ValueError("delta_nu: needs 6 values (u v w p q r)")
+
+
+def _pushes(items) -> tuple:
+    if not isinstance(items, list):
+        raise ConfigError("pushes: expected an array of tables [[pushes]]")
+    return tuple(sorted((dataclass_from_table(PushSpec, t, f"pushes[{i}]") for i, t in enumerate(items)),
+                        key=lambda p: p.at_s))
+
+
 def _thruster_faults(items, n_thr: int) -> tuple:
     if not isinstance(items, list):
         raise ConfigError("thruster_faults: expected an array of tables [[thruster_faults]]")
@@ -298,6 +319,7 @@ def scenario_from_dict(d: dict, source: str = "scenario") -> Scenario:
         source=source,
         controller_vehicle=None if cv is None else _load_vehicle_key(cv, "controller_vehicle", source),
         thruster_faults=faults,
+        pushes=_pushes(d.get("pushes", [])),
     )
     if sc.controller_vehicle is not None and sc.controller_vehicle.thrusters.count != vehicle.thrusters.count:
         raise ConfigError("controller_vehicle: must have as many thrusters as `vehicle` "

@@ -179,6 +179,7 @@ class BlfController(Controller):
     """The paper's sphere region tracking controller, with its own observer state."""
 
     name = "blf"
+    restarts_shell = True
 
     def __init__(self, model, reference, boundaries: Boundaries, gains: BlfGains = BlfGains(), **kw):
         super().__init__(model, reference, boundaries, **kw)
@@ -219,7 +220,7 @@ class BlfController(Controller):
 
         # ---- translational channel -----------------------------------------------------------
         z = eta[:3] - ref.p
-        a, a_dot, a_ddot = self._f1.eps(t)
+        a, a_dot, a_ddot = self._f1.eps(t - self._t0_1)    # the active shell (restarts move t0)
         b = self.boundaries.eps_1b
         z_dot = R @ v - ref.v                       # eq. (1)
         alpha1, alpha1_dot, s, W, guard = guarded_alpha1(z, z_dot, w, R, ref.v, ref.a, a, a_dot, a_ddot, b,

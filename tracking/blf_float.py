@@ -213,11 +213,11 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
     z_3, alpha_1 into O; n(eta, nu) and the observer state into S.
     ref: (p_d (3), p_d_dot (3), p_d_ddot (3), psi_d, psi_d_dot, psi_d_ddot), NED.
     LP: (beta_1, beta_2, guard_fraction, rho_01, rho_inf1, lambda_1, eps_1b, rho_02, rho_inf2, lambda_2,
-         M1 (9, row-major), M2^-1 (9, row-major)).
+         M1 (9, row-major), M2^-1 (9, row-major), t0_1: start of the active shell).
     Returns (guard, V1, V2, W, W2, z4, alpha2, rho_1(t), rho_2(t))."""
     (beta_1, beta_2, gf, rho_01, rho_inf1, lam_1, b, rho_02, rho_inf2, lam_2,
      M00, M01, M02, M10, M11, M12, M20, M21, M22,
-     Mi00, Mi01, Mi02, Mi10, Mi11, Mi12, Mi20, Mi21, Mi22) = LP
+     Mi00, Mi01, Mi02, Mi10, Mi11, Mi12, Mi20, Mi21, Mi22, t0_1) = LP
     (pdx, pdy, pdz, vdx, vdy, vdz, adx, ady, adz, psi_d, psi_d_dot, psi_d_ddot) = ref
     n0, n1, n2, n3, n4, n5 = nominal_terms(eta, nu, MC)
     S[S_N + 0], S[S_N + 1], S[S_N + 2] = n0, n1, n2
@@ -240,7 +240,7 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
 
     # ---- translational channel -----------------------------------------------------------------
     zx, zy, zz = x - pdx, y - pdy, zp - pdz                          # z_a1
-    rho_1, a, a_dot, a_ddot = funnel_eps(rho_01, rho_inf1, lam_1, t)
+    rho_1, a, a_dot, a_ddot = funnel_eps(rho_01, rho_inf1, lam_1, t - t0_1)   # active shell (restarts)
     s_true = zx * zx + zy * zy + zz * zz
     band = a - b
     lo, hi = b + gf * band, a - gf * band
@@ -459,15 +459,16 @@ class BlfFloatController(Controller):
     BlfController.obs holds them."""
 
     name = "blf"
+    restarts_shell = True
 
     def __init__(self, model, reference, boundaries: Boundaries, gains: BlfGains = BlfGains(), **kw):
-        super().__init__(model, reference, boundaries, **kw)
         self.gains = g = gains
+        self._LP_model = ()
+        super().__init__(model, reference, boundaries, **kw)
         bd = boundaries
         M1 = model.M1
-        self._LP = ((float(g.beta_1), float(g.beta_2), float(g.guard_fraction), float(bd.rho_01),
-                     float(bd.rho_inf1), float(bd.lambda_1), float(bd.eps_1b), float(bd.rho_02),
-                     float(bd.rho_inf2), float(bd.lambda_2)) + _flat(M1) + _flat(model.M2_inv))
+        self._LP_model = _flat(M1) + _flat(model.M2_inv)
+        self._shell_changed()
         p = model.p
         W, B = float(p.weight), float(p.buoyancy)
         xg, yg, zg = (float(v) for v in p.r_g)
@@ -494,6 +495,13 @@ class BlfFloatController(Controller):
         self._S = self._buffer(state_size(n))
         self._O = self._buffer(output_size(n))
         self._last_extra = {}
+
+    def _shell_changed(self):
+        """The law's parameter tuple with the active shell (at construction and after a restart)."""
+        g, bd, f1 = self.gains, self.boundaries, self._f1
+        self._LP = ((float(g.beta_1), float(g.beta_2), float(g.guard_fraction), float(f1.rho_0),
+                     float(f1.rho_inf), float(f1.lam), float(bd.eps_1b), float(bd.rho_02),
+                     float(bd.rho_inf2), float(bd.lambda_2)) + self._LP_model + (float(self._t0_1),))
 
     def _allocation_changed(self):
         """The allocator's matrices as tuples of floats (at construction and after a thruster mask)."""
@@ -532,6 +540,8 @@ class BlfFloatController(Controller):
         rt = (rp[0], rp[1], rp[2], rv[0], rv[1], rv[2], ra[0], ra[1], ra[2],
               float(ref.psi), float(ref.psi_dot), float(ref.psi_ddot))
         et = tuple(eta.tolist()) if isinstance(eta, np.ndarray) else tuple(float(x) for x in eta)
+        if self.boundaries.restart:
+            self.update_shell(t, math.sqrt((et[0] - rp[0]) ** 2 + (et[1] - rp[1]) ** 2 + (et[2] - rp[2]) ** 2))
         nt = tuple(nu.tolist()) if isinstance(nu, np.ndarray) else tuple(float(x) for x in nu)
         S, O = self._S, self._O
         K1, K2, K3, K4 = self._K

@@ -31,6 +31,14 @@ class Boundaries:
     rho_02: float = 0.5
     rho_inf2: float = 0.1
     lambda_2: float = 0.1
+    # Recovery outside the shell (not in the paper; docs/control-law.md, "Recovery outside the shell"):
+    # on an outer breach the BLF law restarts its prescribed-time shell at rho_0' = (1 + restart_margin) d
+    # (d the distance then), shrinking at restart_lambda (0: lambda_1) to rho_inf1 - restart_undershoot,
+    # and returns to the original shell once the restarted one lies inside it.
+    restart: bool = False
+    restart_margin: float = 0.2
+    restart_undershoot: float = 0.05
+    restart_lambda: float = 0.0
 
     def validate(self):
         if not self.eps_1b > 0:
@@ -43,6 +51,35 @@ class Boundaries:
             raise ValueError("rho_02: need rho_02 >= rho_inf2 > 0")
         if not (self.lambda_1 >= 0 and self.lambda_2 >= 0):
             raise ValueError("lambda_1: must be >= 0")
+        if not self.restart_margin > 0:
+            raise ValueError("restart_margin: must be > 0")
+        if not 0 < self.restart_undershoot < self.rho_inf1 - math.sqrt(self.eps_1b):
+            raise ValueError("restart_undershoot: must be in (0, rho_inf1 - sqrt(eps_1b))")
+        if not self.restart_lambda >= 0:
+            raise ValueError("restart_lambda: must be >= 0")
+        if self.restart and self.lambda_1 == 0 and self.restart_lambda == 0:
+            raise ValueError("restart_lambda: a restarted shell must shrink (lambda_1 or restart_lambda > 0)")
+
+    @property
+    def restart_rate(self) -> float:
+        return self.restart_lambda if self.restart_lambda > 0 else self.lambda_1
+
+    def push_outside_bound(self, distance: float, dv: float, decel: float) -> float:
+        """Upper bound on the time outside the original shell after a push of dv (m/s) that carries the
+        vehicle out at `distance` (m, where it crosses the shell), when the return law decelerates it at
+        `decel` (m/s^2) or more (full thrust against the push; damping only helps): the vehicle stops
+        within dv/decel s and dv^2/(2 decel) m; the last restart is at most at that distance, and the
+        restarted shell is back inside the original one restart_return_bound later."""
+        return dv / decel + self.restart_return_bound(distance + dv * dv / (2.0 * decel))
+
+    def restart_return_bound(self, distance: float) -> float:
+        """Upper bound on the time from a restart at `distance` until the restarted shell lies inside the
+        original one (and the law is back on it): the restarted radius
+        rho'(s) = rho_inf' + (rho_0' - rho_inf') e^{-lambda' s}, rho_inf' = rho_inf1 - u, falls below
+        rho_inf1 <= rho_1(t) at s* = ln((rho_0' - rho_inf') / u) / lambda'."""
+        rho0 = (1.0 + self.restart_margin) * distance
+        rinf = self.rho_inf1 - self.restart_undershoot
+        return math.log(max(rho0 - rinf, self.restart_undershoot) / self.restart_undershoot) / self.restart_rate
 
     @property
     def funnel_1(self) -> Funnel:
@@ -111,6 +148,10 @@ class Controller:
         self._t_prev = None
         self._jumps = sorted(getattr(reference, "jumps", []))
         self.last_achieved = np.zeros(6)
+        self._f1_orig = self._f1
+        self._t0_1 = 0.0              # start time of the active translational shell (restarts move it)
+        self.shell_restarts = 0
+        self.shell_restarted = False  # a restarted shell is active
 
     @classmethod
     def from_vehicle(cls, params: VehicleParams, reference, boundaries: Boundaries, **kw):
@@ -119,6 +160,36 @@ class Controller:
     def reset(self):
         self._t_prev = None
         self.last_achieved = np.zeros(6)
+        self._f1, self._t0_1, self.shell_restarts, self.shell_restarted = self._f1_orig, 0.0, 0, False
+        self._shell_changed()
+
+    # ---- recovery outside the shell (Boundaries.restart; docs/control-law.md) -------------------------
+    restarts_shell = False      # laws with a prescribed-time shell set this (BLF)
+
+    def outer_radius(self, t: float) -> float:
+        """The active shell's outer radius at t."""
+        return self._f1.rho(t - self._t0_1)
+
+    def update_shell(self, t: float, distance: float) -> bool:
+        """Before the law at t: return to the original shell once the restarted one lies inside it;
+        restart the shell at (1 + margin) distance on an outer breach. Returns True on a restart."""
+        bd = self.boundaries
+        if not (bd.restart and self.restarts_shell):
+            return False
+        if self.shell_restarted and self._f1.rho(t - self._t0_1) <= self._f1_orig.rho(t):
+            self._f1, self._t0_1, self.shell_restarted = self._f1_orig, 0.0, False
+            self._shell_changed()
+        if distance >= self.outer_radius(t):
+            self._f1 = Funnel((1.0 + bd.restart_margin) * distance, bd.rho_inf1 - bd.restart_undershoot,
+                              bd.restart_rate)
+            self._t0_1, self.shell_restarted = t, True
+            self.shell_restarts += 1
+            self._shell_changed()
+            return True
+        return False
+
+    def _shell_changed(self):
+        """Hook for implementations that cache the shell's parameters."""
 
     # the DOFs every law here commands (roll and pitch are left to the restoring moments)
     CONTROLLED_DOFS = ("x", "y", "z", "yaw")
@@ -147,6 +218,8 @@ class Controller:
         if self._t_prev is not None and self._jumps:
             # a join in (t_prev, t]: the number of jump times <= t grew
             jump = bisect.bisect_right(self._jumps, t) > bisect.bisect_right(self._jumps, self._t_prev)
+        if self.boundaries.restart:
+            self.update_shell(t, math.sqrt(float((eta[:3] - ref.p) @ (eta[:3] - ref.p))))
         wrench, extra = self.law(t, eta, nu, ref)
         nonfinite = not math.isfinite(float(np.abs(wrench).sum()))   # any NaN/inf makes the sum so
         if nonfinite:
@@ -173,7 +246,7 @@ class Controller:
         z = eta[:3] - ref.p
         dist = math.sqrt(float(z @ z))
         r_in = math.sqrt(self.boundaries.eps_1b)
-        r_out = self._f1.rho(t)
+        r_out = self.outer_radius(t)
         yaw_err = wrap_angle(float(eta[5]) - ref.psi)
         yaw_bound = self._f2.rho(t)
         z6 = np.zeros(6)

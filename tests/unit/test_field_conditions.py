@@ -272,3 +272,64 @@ def test_rtd_check_reports_the_current_envelope():
     assert r.returncode == 0, r.stderr
     line = [ln for ln in r.stderr.splitlines() if "current envelope" in ln]
     assert line and "surge +1.06/-1.06" in line[0] and "any horizontal heading 1.02" in line[0]
+
+
+# ---- recovery outside the shell ----------------------------------------------------------------------
+
+def _pushed(restart: bool, lam: float = 0.3, duration: float = 75.0, dv: float = 1.0):
+    d = _paper(duration_s=duration, pushes=[{"at_s": 40.0, "delta_nu": [dv, 0.0, 0.0, 0.0, 0.0, 0.0]}])
+    d["boundaries"] = dict(d["boundaries"], restart=restart, restart_lambda=lam)
+    return scenario_from_dict(d)
+
+
+def test_a_push_out_of_the_shell_restarts_it_and_the_time_outside_is_bounded():
+    """1 m/s push at 40 s: the shell restarts around the error (never outside the active shell after the
+    breach tick), the vehicle is back inside the original shell within the derived bound."""
+    from allocation.envelope import required_wrench  # noqa: F401  (the same model numbers)
+    sc = _pushed(True)
+    rec, s = run_closed_loop(sc)
+    t, dist = rec.col("t"), rec.col("dist")
+    f1 = sc.boundaries.funnel_1
+    r_orig = np.array([f1.rho(x) for x in t])
+    out = (dist >= r_orig) & (t >= 40.0)
+    assert s["shell_restarts"] >= 1 and out.any()
+    t_first = t[out][0]
+    t_back = t[(t > t_first) & ~out][0] if np.any((t > t_first) & ~out) else np.inf
+    assert not np.any(out[t > t_back])                     # once back, it stays back
+    # decel: the weakest horizontal thrust of the allocation (148.5 N / sqrt 2 along 45 deg, by the
+    # envelope test's numbers: 2 thrusters at +60 and 2 at -45 give 105 N along a diagonal) over m + m_A
+    decel = 105.0 / (116.0 + 58.0)
+    bound = sc.boundaries.push_outside_bound(f1.rho(t_first), 1.0, decel)
+    assert t_back - t_first <= bound, (t_back - t_first, bound)
+    assert s["dbcd_outside_s"] <= 0.05                     # outside the active shell: the breach ticks only
+    assert s["outside_original_shell_s"] == pytest.approx(t_back - t_first, abs=0.02)
+    # without restarts the guarded law also brings it back, but the barrier saturates the thrusters
+    _, s0 = run_closed_loop(_pushed(False))
+    assert s0["shell_restarts"] == 0 and 0 < s0["outside_original_shell_s"] < bound
+    assert s0["thrust_tv_n_per_s"] > s["thrust_tv_n_per_s"]
+
+
+def test_restart_keys_are_validated():
+    d = _paper()
+    d["boundaries"] = dict(d["boundaries"], restart=True, restart_undershoot=0.5)
+    with pytest.raises(ConfigError, match=r"boundaries\.restart_undershoot"):
+        scenario_from_dict(d)
+    with pytest.raises(ConfigError, match=r"pushes\[0\]\.delta_nu"):
+        scenario_from_dict(_paper(pushes=[{"at_s": 1.0, "delta_nu": [1.0]}]))
+
+
+def test_float_and_reference_laws_agree_through_a_restart():
+    sc = _pushed(True)
+    ref = make_controller("blf", sc.vehicle, sc.reference(), sc.boundaries, impl="reference")
+    fast = make_controller("blf", sc.vehicle, sc.reference(), sc.boundaries)
+    plant = sc.make_plant()
+    for k in range(300):
+        t = 0.01 * k
+        if k == 100:
+            plant.push([1.5, 0.5, 0, 0, 0, 0])
+        a, b = ref.step(t, plant.eta, plant.nu), fast.step(t, plant.eta, plant.nu)
+        for f in ("wrench", "thrust"):
+            np.testing.assert_allclose(getattr(a, f), getattr(b, f), rtol=1e-9, atol=1e-9, err_msg=f"{f} {k}")
+        assert a.r_outer == pytest.approx(b.r_outer, rel=1e-12) and a.guard_active == b.guard_active
+        plant.advance(a.command, 0.01)
+    assert ref.shell_restarts == fast.shell_restarts >= 1
