@@ -27,8 +27,18 @@ class CurrentSpec:
     beta_mean: float = 0.0         # sideslip angle, rad
     beta_std: float = 0.05
     angle_time_constant_s: float = 30.0
+    # time profile of the mean speed: [[t_s, mean_speed], ...], piecewise linear, held beyond its ends
+    # (a step: two points a plant period apart); empty: the constant mean_speed
+    profile: tuple[tuple[float, ...], ...] = ()
 
     def validate(self):
+        for i, pt in enumerate(self.profile):
+            if len(pt) != 2:
+                raise ValueError(f"profile: point {i} must be [t_s, mean_speed]")
+            if i and not pt[0] > self.profile[i - 1][0]:
+                raise ValueError(f"profile: times must increase (point {i})")
+            if not self.min_speed <= pt[1] <= self.max_speed:
+                raise ValueError(f"profile: point {i}: mean_speed must lie in [min_speed, max_speed]")
         if self.frame not in ("body", "ned"):
             raise ValueError("frame: must be 'body' or 'ned'")
         for k in ("std_speed", "alpha_std", "beta_std"):
@@ -39,6 +49,18 @@ class CurrentSpec:
                 raise ValueError(f"{k}: must be > 0")
         if not self.min_speed <= self.mean_speed <= self.max_speed:
             raise ValueError("mean_speed: must lie in [min_speed, max_speed]")
+
+
+def profile_value(profile, t: float, default: float) -> float:
+    """Piecewise-linear interpolation of [[t, value], ...] at t, held beyond its ends."""
+    if not profile:
+        return default
+    if t <= profile[0][0]:
+        return float(profile[0][1])
+    for (t0, v0), (t1, v1) in zip(profile[:-1], profile[1:]):
+        if t <= t1:
+            return float(v0 + (v1 - v0) * (t - t0) / (t1 - t0))
+    return float(profile[-1][1])
 
 
 class GaussMarkov:

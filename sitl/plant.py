@@ -25,7 +25,7 @@ from vehicle.dynamics import N_MODEL_CONSTANTS, FastModel, model_constants, nu_d
 from vehicle.jit import JIT_ENABLED, maybe_njit
 from vehicle.params import VehicleParams
 
-from sitl.environment import Current, Disturbance, current_vector_f, ensure_draws
+from sitl.environment import Current, Disturbance, current_vector_f, ensure_draws, profile_value
 
 # ---- layouts of the flat arrays ------------------------------------------------------------------------
 # P (parameters): model constants [0, N_MODEL_CONSTANTS), then B (6 x n row-major), then the thrusters
@@ -269,6 +269,9 @@ class Plant:
         for fault in faults:
             if fault.thruster > nt:
                 raise ValueError(f"thruster_faults: thruster {fault.thruster} does not exist (the vehicle has {nt})")
+        self._profile = current.spec.profile
+        self._mean_speed = current.spec.mean_speed
+        self._oe = N_MODEL_CONSTANTS + 6 * nt + 4
         self._faults = sorted(faults, key=lambda f: f.at_s)
         self._next_fault = 0
         S = np.zeros(S_F + 4 * nt)
@@ -373,6 +376,9 @@ class Plant:
             raise ValueError(f"command: expected {self.n_thr} values, got {len(command)}")
         if self._next_fault < len(self._faults):
             self._apply_faults()
+        if self._profile:
+            # the current's mean speed on its time profile, at the start of each period (held over it)
+            self._P[self._oe + E_MEAN] = profile_value(self._profile, float(self._S[S_T]), self._mean_speed)
         n = max(1, int(round(duration / self.h)))
         h = duration / n
         gs, dist = self._gms, self._disturbance

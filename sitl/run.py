@@ -117,7 +117,7 @@ def current_check(sc: Scenario, margin: float = 0.2) -> dict:
         limit = limit_along(Model(params), allocator_for(params.thrusters), d, margin)
     else:
         limit = current_envelope(params, margin).horizontal_min
-    speed = cs.mean_speed if cs.enabled else 0.0
+    speed = max([cs.mean_speed] + [v for _, v in cs.profile]) if cs.enabled else 0.0
     return {"current_mean_m_s": speed, "current_envelope_m_s": round(limit, 3), "current_envelope_margin": margin,
             "current_beyond_envelope": bool(speed > limit)}
 

@@ -73,6 +73,11 @@ class SitlServer:
         if not (self.rate > 0 and math.isfinite(self.rate)):
             raise ConfigError("rate: must be > 0")
         self.dt = 1.0 / self.rate
+        unsupported = sc.sensors.udp_unsupported() if sensor_errors else []
+        if unsupported or sc.pushes:
+            what = [f"sensors.{k}" for k in unsupported] + (["pushes"] if sc.pushes else [])
+            raise ConfigError(f"{what[0]}: not applied over MAVLink by rt-sitl serve (use rt-sitl run; "
+                              f"all: {', '.join(what)})")
         self.timeout_s = float(timeout_s)
         self.connect_timeout_s = float(connect_timeout_s)
         self.frame_id = M.MAV_FRAME_LOCAL_NED if frame == "ned" else M.MAV_FRAME_LOCAL_FRD

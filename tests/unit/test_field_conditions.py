@@ -333,3 +333,21 @@ def test_float_and_reference_laws_agree_through_a_restart():
         assert a.r_outer == pytest.approx(b.r_outer, rel=1e-12) and a.guard_active == b.guard_active
         plant.advance(a.command, 0.01)
     assert ref.shell_restarts == fast.shell_restarts >= 1
+
+
+def test_current_time_profile_steps_the_mean_speed():
+    d = _paper()
+    d["current"] = dict(d["current"], std_speed=0.0, alpha_std=0.0, beta_std=0.0, mean_speed=0.2,
+                        profile=[[0.0, 0.2], [1.0, 0.2], [1.01, 0.9]])
+    sc = scenario_from_dict(d)
+    plant = sc.make_plant()
+    speeds = []
+    for _ in range(200):
+        plant.advance(np.zeros(8), 0.01)
+        speeds.append(float(np.linalg.norm(plant.current.vector)))
+    assert speeds[50] == pytest.approx(0.2, abs=1e-12) and speeds[150] == pytest.approx(0.9, abs=1e-12)
+    _, s = run_closed_loop(sc.with_overrides(duration_s=0.2))
+    assert s["current_mean_m_s"] == 0.9
+    d["current"]["profile"] = [[0.0, 0.2], [0.0, 0.5]]
+    with pytest.raises(ConfigError, match=r"current\.profile"):
+        scenario_from_dict(d)
