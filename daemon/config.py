@@ -203,7 +203,8 @@ class DaemonConfig:
         from tracking.laws import make_controller
         try:
             return make_controller(self.controller_type, self.vehicle, self.reference(), self.boundaries,
-                                   self.controller_tables, "controller", period=self.period_s)
+                                   self.controller_tables, "controller", period=self.period_s,
+                                   rate_key="loop.rate_hz")
         except ImportError as e:
             raise ConfigError(f"controller.type: law {self.controller_type!r} is not available ({e})") from None
 

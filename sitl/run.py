@@ -33,7 +33,7 @@ def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = Fals
     ("repeat") or on the sample predicted forward to the tick ("predict", tracking.predict).
     [[thruster_faults]] act in the plant at their time and reach the allocation report_after_s later."""
     ctrl = make_controller(controller, sc.controller_params, sc.reference(), sc.boundaries,
-                           sc.controller_tables, period=sc.dt)
+                           sc.controller_tables, period=sc.dt, rate_key="control_rate_hz")
     envelope = current_check(sc)
     if envelope["current_beyond_envelope"]:
         event(log, "current_beyond_envelope", logging.WARNING, **envelope)

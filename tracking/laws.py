@@ -33,16 +33,29 @@ def validate_tables(tables: dict, where: str = "controller") -> None:
         gains_for(kind, table, f"{where}.{kind}")
 
 
+def check_rate(boundaries: Boundaries, gains, period: float, rate_key: str = "rate_hz") -> None:
+    """Refuse a control period too long for the BLF law's gains and boundaries (tracking/rates.py),
+    naming the rate key and the minimum rate."""
+    from .rates import minimum_rate_hz
+    f_min = minimum_rate_hz(boundaries, gains)
+    if 1.0 / period < f_min - 1e-9:
+        raise ConfigError(f"{rate_key}: {1.0 / period:g} Hz is below the minimum {f_min:.1f} Hz the BLF law "
+                          f"needs with these gains and boundaries (sampled-data check, docs/control-law.md "
+                          f"'Rates'; rho_inf1, eps_1b, rho_inf2 and beta set it)")
+
+
 def make_controller(kind: str, params: VehicleParams, reference, boundaries: Boundaries,
                     tables: dict | None = None, where: str = "controller", period: float = 0.01,
-                    impl: str = "float"):
+                    impl: str = "float", rate_key: str = "rate_hz"):
     """tables: {"blf": {...}, "a": {...}, "b": {...}} gain overrides (TOML tables); period: the
-    nominal control period in seconds; impl: the BLF implementation, one of BLF_IMPLS."""
+    nominal control period in seconds (checked against the BLF law's minimum rate, ConfigError naming
+    rate_key); impl: the BLF implementation, one of BLF_IMPLS."""
     tables = tables or {}
     model = FastModel(params)
     if kind in CONTROLLERS:
         gains = gains_for(kind, tables.get(kind), f"{where}.{kind}")
     if kind == "blf":
+        check_rate(boundaries, gains, period, rate_key)
         if impl == "float":
             from .blf_float import BlfFloatController
             return BlfFloatController(model, reference, boundaries, gains, period=period)

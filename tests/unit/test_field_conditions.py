@@ -351,3 +351,33 @@ def test_current_time_profile_steps_the_mean_speed():
     d["current"]["profile"] = [[0.0, 0.2], [0.0, 0.5]]
     with pytest.raises(ConfigError, match=r"current\.profile"):
         scenario_from_dict(d)
+
+
+# ---- rates ------------------------------------------------------------------------------------------
+
+def test_fastest_modes_of_table_i_by_hand():
+    """a = 0.25, b = 0.09: lambda_1 = -(0.34)(4.34)/0.0256 = -57.64, W_s = 8/0.0256 = 312.5, r = sqrt(0.17);
+    trace -57.94, det 57.64 * 0.3 + 4 * 312.5 * 0.17 = 229.79: |lambda_f| = (57.94 + sqrt(57.94^2 - 4 det))/2.
+    Yaw, e = 0.01: g = -51, W2 = 100: trace -51.3, det 15.3 + 200."""
+    from tracking.blf import BlfGains
+    from tracking.controller import Boundaries
+    from tracking.rates import fastest_modes, minimum_rate_hz
+    lt, ly = fastest_modes(Boundaries(), BlfGains())
+    tr, det = 0.34 * 4.34 / 0.0256 + 0.3, 0.34 * 4.34 / 0.0256 * 0.3 + 4 * 312.5 * 0.17
+    assert lt == pytest.approx((tr + math.sqrt(tr * tr - 4 * det)) / 2, rel=1e-12)
+    assert ly == pytest.approx((51.3 + math.sqrt(51.3 ** 2 - 4 * 215.3)) / 2, rel=1e-12)
+    assert minimum_rate_hz(Boundaries(), BlfGains()) == pytest.approx(lt * 0.75, rel=1e-12)
+    # a wider final band relaxes it
+    assert minimum_rate_hz(Boundaries(rho_inf1=0.8, rho_inf2=0.2), BlfGains()) < 20.0
+
+
+def test_a_slow_loop_is_refused_naming_the_key_and_the_minimum():
+    sc = load_scenario("paper")
+    with pytest.raises(ConfigError, match=r"control_rate_hz: 20 Hz is below the minimum 40\.2 Hz"):
+        run_closed_loop(dataclasses.replace(sc, control_rate_hz=20.0).with_overrides(duration_s=0.1))
+    run_closed_loop(dataclasses.replace(sc, control_rate_hz=50.0).with_overrides(duration_s=0.1))
+    # law A has no such check
+    run_closed_loop(dataclasses.replace(sc, control_rate_hz=20.0).with_overrides(duration_s=0.1), controller="a")
+    from daemon.config import config_from_dict
+    with pytest.raises(ConfigError, match=r"loop\.rate_hz: 20 Hz is below"):
+        config_from_dict({"loop": {"rate_hz": 20.0}, "reference": {"type": "paper_dubins"}})
