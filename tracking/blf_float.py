@@ -15,7 +15,7 @@ tuples and preallocated float buffers; no dicts, no objects) and are decorated w
 `tracking.jit.maybe_njit`: plain Python unless RT_JIT=1 and numba is installed (SITL campaigns).
 Buffers are Python lists in plain mode (fast element access) and numpy float arrays when compiled.
 
-Notation as tracking/blf.py (ERRATA): s = ||z_a1||^2, a = eps_1a, b = eps_1b, m = (a+b)/2,
+Notation as tracking/blf.py (docs/paper-notes.md): s = ||z_a1||^2, a = eps_1a, b = eps_1b, m = (a+b)/2,
 D = (a-s)(s-b), W = dV1/ds; yaw: z_2 = psi - psi_d, e = eps_2a, W2 = dV2/d(z_2^2).
 """
 from __future__ import annotations
@@ -87,7 +87,7 @@ def funnel_eps(rho_0, rho_inf, lam, t):
 
 @maybe_njit
 def shell_terms(s, a, a_dot, b):
-    """V1 (5), W = dV1/ds (6) with C_a = (a-b)^2/2 (ERRATA), and c(s, a, a_dot) of alpha_1 (14) corrected
+    """V1 (5), W = dV1/ds (6) with C_a = (a-b)^2/2 (docs/paper-notes.md), and c(s, a, a_dot) of alpha_1 (14) corrected
     with its partials (c, dc/ds, dc/da, dc/da_dot); tracking/blf.py V1 .. alpha1_gain in one pass."""
     m = 0.5 * (a + b)
     ab = a - b
@@ -99,7 +99,7 @@ def shell_terms(s, a, a_dot, b):
     W_s = ab2 * (D + 4.0 * sm * sm) / (2.0 * D * D * D)       # dW/ds
     W_a = ((-0.5 * ab2 + 2.0 * sm * ab) / (2.0 * D * D)       # dW/da (dm/da = 1/2, dD/da = s - b)
            - sm * ab2 * (s - b) / (D * D * D))
-    c = (s - b) * a_dot / (2.0 * s * ab) - (a + b) * sm / ab2 - 0.5 * W     # (14), ERRATA
+    c = (s - b) * a_dot / (2.0 * s * ab) - (a + b) * sm / ab2 - 0.5 * W     # (14), corrected (docs/paper-notes.md)
     c_s = a_dot * b / (2.0 * ab * s * s) - (a + b) / ab2 - 0.5 * W_s
     c_a = (-(s - b) * a_dot / (2.0 * s * ab2)
            - ((s - a - b) / ab2 - 2.0 * (a + b) * sm / (ab2 * ab))
