@@ -90,7 +90,7 @@ def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = Fals
                     "plant_step_s": sc.plant_step_s, "integrator": "rk4",
                     "odometry_samples": sensors.samples, "odometry_dropped": sensors.dropped,
                     "odometry_lost_in_outage": sensors.lost_in_outage, "ticks_without_sample": held,
-                    "thrusters_dropped": [i + 1 for i in np.flatnonzero(~available)],
+                    "thrusters_dropped": [int(i) + 1 for i in np.flatnonzero(~available)],
                     "dofs_unreachable": list(unreachable)})
     summary.update(envelope)
     # with shell restarts the log's r_outer is the active shell; the time outside the original one too

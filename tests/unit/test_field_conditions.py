@@ -196,6 +196,8 @@ def test_a_dead_thruster_is_dropped_when_reported_and_the_run_continues():
     assert np.any(np.abs(f1[t < 2.0]) > 1.0)
     assert np.all(f1[t >= 2.5] == 0.0)               # the allocation no longer uses T1
     assert s["thrusters_dropped"] == [1] and s["dofs_unreachable"] == []
+    import json
+    json.dumps(s)                                    # the summary rt-sitl run writes
     assert s["dbcd_outside_s"] == 0.0 and s["yaw_outside_s"] == 0.0
     # never reported: the allocation keeps commanding the dead thruster
     d["thruster_faults"][0]["report_after_s"] = -1.0
