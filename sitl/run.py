@@ -23,6 +23,14 @@ from analysis.summary import summarize
 log = logging.getLogger("rt-sitl.run")
 
 
+#: summary keys of the in-process field conditions (sensors, faults, envelope, restarts), which the
+#: process demo (rtd + rt-sitl serve) does not compute
+FIELD_KEYS = ("odometry_samples", "odometry_dropped", "odometry_lost_in_outage", "ticks_without_sample",
+              "thrusters_dropped", "dofs_unreachable", "current_mean_m_s", "current_envelope_m_s",
+              "current_envelope_margin", "current_beyond_envelope", "shell_restarts",
+              "outside_original_shell_s")
+
+
 def run_closed_loop(sc: Scenario, controller: str = "blf", progress: bool = False):
     """Returns (Log, summary dict). The controller gets the nominal vehicle file (or the scenario's
     controller_vehicle); the plant the seeded, perturbed one.

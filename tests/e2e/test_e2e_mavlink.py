@@ -138,7 +138,9 @@ def test_demo_lockstep_matches_in_process(tmp_path):
     assert (out / "log.npz").exists()
 
     _, ref = run_closed_loop(load_scenario("paper").with_overrides(duration_s=DEMO_S), "blf")
-    assert set(ref) - {"wall_s"} <= set(s)                     # same keys as the in-process run (+ more)
+    # same keys as the in-process run (+ more), but its field-condition keys (sitl.run.FIELD_KEYS)
+    from sitl.run import FIELD_KEYS
+    assert set(ref) - {"wall_s"} - set(FIELD_KEYS) <= set(s)
     for k in ("duration_s", "ticks", "dbcd_outside_s", "yaw_outside_s", "reference_jumps", "nonfinite_ticks"):
         assert s[k] == ref[k], k
     for k in ("steady_dbcd_max_m", "steady_dbcd_mean_m", "min_outer_margin_m", "min_inner_margin_m"):

@@ -383,3 +383,9 @@ def test_a_slow_loop_is_refused_naming_the_key_and_the_minimum():
     from daemon.config import config_from_dict
     with pytest.raises(ConfigError, match=r"loop\.rate_hz: 20 Hz is below"):
         config_from_dict({"loop": {"rate_hz": 20.0}, "reference": {"type": "paper_dubins"}})
+
+
+def test_field_keys_are_the_summary_keys_the_run_adds():
+    from sitl.run import FIELD_KEYS
+    _, s = run_closed_loop(load_scenario("paper").with_overrides(duration_s=0.1))
+    assert set(FIELD_KEYS) <= set(s)
