@@ -178,6 +178,7 @@ class DaemonConfig:
     controller_tables: dict
     boundaries: Boundaries
     reference_table: dict
+    failed_thrusters: tuple = ()                # controller.failed_thrusters: 1-based, dropped from the allocation
     can: dict = field(default_factory=dict)     # raw [can] table (as written)
     source: str = ""
     can_settings: "CanSettings | None" = None   # parsed from `can` by wire.dronecan.parse_can_table (CAN outputs)
@@ -202,11 +203,20 @@ class DaemonConfig:
     def make_controller(self):
         from tracking.laws import make_controller
         try:
-            return make_controller(self.controller_type, self.vehicle, self.reference(), self.boundaries,
+            ctrl = make_controller(self.controller_type, self.vehicle, self.reference(), self.boundaries,
                                    self.controller_tables, "controller", period=self.period_s,
                                    rate_key="loop.rate_hz")
         except ImportError as e:
             raise ConfigError(f"controller.type: law {self.controller_type!r} is not available ({e})") from None
+        if self.failed_thrusters:
+            import numpy as np
+            available = np.ones(self.vehicle.thrusters.count, dtype=bool)
+            available[[i - 1 for i in self.failed_thrusters]] = False
+            lost = ctrl.set_thruster_available(available)     # the allocation re-solves on the rest
+            if lost:
+                raise ConfigError(f"controller.failed_thrusters: the remaining thrusters cannot produce "
+                                  f"{', '.join(lost)}")
+        return ctrl
 
 
 def _table(d: dict, key: str) -> dict:
@@ -253,8 +263,13 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
     if kind not in CONTROLLERS:
         raise ConfigError(f"controller.type: expected one of {', '.join(CONTROLLERS)}, got {kind!r}")
     tables = {}
+    failed = ctrl.get("failed_thrusters", [])
+    n_thr = vehicle.thrusters.count
+    if not isinstance(failed, list) or not all(
+            isinstance(i, int) and not isinstance(i, bool) and 1 <= i <= n_thr for i in failed):
+        raise ConfigError(f"controller.failed_thrusters: expected a list of thruster numbers 1..{n_thr}")
     for k, v in ctrl.items():
-        if k == "type":
+        if k in ("type", "failed_thrusters"):
             continue
         if k not in CONTROLLERS:
             raise ConfigError(f"controller.{k}: unknown key (known: type, {', '.join(CONTROLLERS)})")
@@ -277,7 +292,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         arming=dataclass_from_table(ArmingConfig, _table(d, "arming"), "arming"),
         telemetry=dataclass_from_table(TelemetryConfig, _table(d, "telemetry"), "telemetry"),
         log=dataclass_from_table(LogConfig, _table(d, "log"), "log"),
-        controller_type=kind, controller_tables=tables,
+        controller_type=kind, controller_tables=tables, failed_thrusters=tuple(sorted(set(failed))),
         boundaries=dataclass_from_table(Boundaries, _table(d, "boundaries"), "boundaries"),
         reference_table=ref_table,
         can=_table(d, "can"),

@@ -70,7 +70,13 @@ def _run(args, cfg) -> int:
         for line in overlay_lines(cfg):            # the parameter overlay (params.state_file), if any
             sys.stderr.write(f"rtd: {line}\n")
         from allocation.envelope import current_envelope
-        env = current_envelope(cfg.vehicle)         # the largest steady current the thrusters hold
+        import numpy as np
+        available = np.ones(cfg.vehicle.thrusters.count, dtype=bool)
+        available[[i - 1 for i in cfg.failed_thrusters]] = False
+        if cfg.failed_thrusters:
+            sys.stderr.write(f"rtd: failed thrusters (controller.failed_thrusters, dropped from the "
+                             f"allocation): {', '.join(f'T{i}' for i in cfg.failed_thrusters)}\n")
+        env = current_envelope(cfg.vehicle, available=available)   # the largest steady current held
         ax = env.axes
         sys.stderr.write(f"rtd: current envelope ({env.margin:.0%} thrust margin), body frame, m/s: "
                          f"surge +{ax['+x']:.2f}/-{ax['-x']:.2f}, sway +{ax['+y']:.2f}/-{ax['-y']:.2f}, "

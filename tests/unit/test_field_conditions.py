@@ -389,3 +389,17 @@ def test_field_keys_are_the_summary_keys_the_run_adds():
     from sitl.run import FIELD_KEYS
     _, s = run_closed_loop(load_scenario("paper").with_overrides(duration_s=0.1))
     assert set(FIELD_KEYS) <= set(s)
+
+
+def test_rtd_config_drops_failed_thrusters():
+    from daemon.config import config_from_dict
+    cfg = config_from_dict({"controller": {"type": "blf", "failed_thrusters": [1]},
+                            "reference": {"type": "paper_dubins"}})
+    ctrl = cfg.make_controller()
+    assert list(ctrl.allocator.available) == [False] + [True] * 7
+    out = ctrl.step(0.0, np.array([1.0, 1.0, 1.4, 0, 0, 0]), np.zeros(6))
+    assert out.thrust[0] == 0.0 and np.any(np.abs(out.thrust[1:]) > 0.1)
+    with pytest.raises(ConfigError, match=r"controller\.failed_thrusters: the remaining thrusters cannot produce x, yaw"):
+        config_from_dict({"controller": {"failed_thrusters": [1, 2]}, "reference": {"type": "paper_dubins"}})
+    with pytest.raises(ConfigError, match=r"controller\.failed_thrusters: expected"):
+        config_from_dict({"controller": {"failed_thrusters": [9]}, "reference": {"type": "paper_dubins"}})
