@@ -99,7 +99,7 @@ def shell_terms(s, a, a_dot, b):
     W_s = ab2 * (D + 4.0 * sm * sm) / (2.0 * D * D * D)       # dW/ds
     W_a = ((-0.5 * ab2 + 2.0 * sm * ab) / (2.0 * D * D)       # dW/da (dm/da = 1/2, dD/da = s - b)
            - sm * ab2 * (s - b) / (D * D * D))
-    c = (s - b) * a_dot / (2.0 * s * ab) - (a + b) * sm / ab2 - 0.5 * W     # (14), ERRATA
+    c = (s - b) * a_dot / (2.0 * s * ab) - (a + b) * sm / ab2 - 0.5 * W     # (14), corrected (docs/paper-notes.md)
     c_s = a_dot * b / (2.0 * ab * s * s) - (a + b) / ab2 - 0.5 * W_s
     c_a = (-(s - b) * a_dot / (2.0 * s * ab2)
            - ((s - a - b) / ab2 - 2.0 * (a + b) * sm / (ab2 * ab))
@@ -241,7 +241,7 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
 
     # ---- translational channel -----------------------------------------------------------------
     zx, zy, zz = x - pdx, y - pdy, zp - pdz                          # z_a1
-    rho_1, a, a_dot, a_ddot = funnel_eps(rho_01, rho_inf1, lam_1, t - t0_1)
+    rho_1, a, a_dot, a_ddot = funnel_eps(rho_01, rho_inf1, lam_1, t - t0_1)   # active shell (restarts)
     s_true = zx * zx + zy * zy + zz * zz
     band = a - b
     lo, hi = b + gf * band, a - gf * band
@@ -255,7 +255,14 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
     zdx = R00 * u + R01 * v + R02 * w - vdx                          # eq. (1): z_dot = R v - p_d_dot
     zdy = R10 * u + R11 * v + R12 * w - vdy
     zdz = R20 * u + R21 * v + R22 * w - vdz
-    s_dot = 2.0 * (zx * zdx + zy * zdy + zz * zdz)
+    # s_dot of the guarded s (docs/control-law.md, Guards): the true rate inside the band, the clamp's
+    # own motion g a_dot / (1-g) a_dot on a clamp, so alpha_1_dot is the derivative of the guarded alpha_1
+    if s_true > hi:
+        s_dot = (1.0 - gf) * a_dot
+    elif s_true < lo:
+        s_dot = gf * a_dot
+    else:
+        s_dot = 2.0 * (zx * zdx + zy * zdy + zz * zdz)
     c_dot = c_s * s_dot + c_a * a_dot + c_ad * a_ddot
     qdx = adx + c_dot * zx + c * zdx
     qdy = ady + c_dot * zy + c * zdy
@@ -282,12 +289,14 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
     z2_true = wrap_angle_f(psi - psi_d)
     zmax = math.sqrt(e * (1.0 - gf))
     z2 = min(max(z2_true, -zmax), zmax)
-    guard = guard or z2 != z2_true
+    yaw_clamped = z2 != z2_true
+    guard = guard or yaw_clamped
     V2, W2, gy, gy_z, gy_e, gy_ed = yaw_terms(z2, e, e_dot)
     phi_dot = p_ + (sph * q_ + cph * r_) * sth / cth                 # eq. (2)
     theta_dot = cph * q_ - sph * r_
     psi_dot = (sph * q_ + cph * r_) / cth
-    z2_dot = psi_dot - psi_d_dot
+    # z2_dot of the guarded z_2: the true rate inside, d/dt(+-sqrt(eps (1-g))) on a clamp
+    z2_dot = (z2 * e_dot / (2.0 * e)) if yaw_clamped else (psi_dot - psi_d_dot)
     psi_star = psi_d_dot + gy * z2                                   # eq. (15), yaw row
     gy_dot = gy_z * z2_dot + gy_e * e_dot + gy_ed * e_ddot
     psi_star_dot = psi_d_ddot + gy_dot * z2 + gy * z2_dot
@@ -453,14 +462,16 @@ class BlfFloatController(Controller):
     (the model make_controller gives every law)."""
 
     name = "blf"
+    restarts_shell = True
 
     def __init__(self, model, reference, boundaries: Boundaries, gains: BlfGains = BlfGains(), **kw):
-        super().__init__(model, reference, boundaries, **kw)
         self.gains = g = gains
+        self._M_flat = ()                   # set below; _shell_changed may run inside Controller.__init__
+        super().__init__(model, reference, boundaries, **kw)
         bd = boundaries
         M1 = model.M1
         self._M_flat = _flat(M1) + _flat(model.M2_inv)
-        self._LP = self._law_parameters()
+        self._shell_changed()
         p = model.p
         W, B = float(p.weight), float(p.buoyancy)
         xg, yg, zg = (float(v) for v in p.r_g)
@@ -471,12 +482,7 @@ class BlfFloatController(Controller):
         # (18) on v with k1..k4 and (19) on omega with p1..p4
         self._K = tuple((float(k),) * 3 + (float(pp),) * 3 for k, pp in (
             (g.k1, g.p1), (g.k2, g.p2), (g.k3, g.p3), (g.k4, g.p4)))
-        al = self.allocator
-        self._ABT = _rows(al.B.T)
-        self._ABp = _rows(al.B_pinv)
-        self._lower, self._upper = _flat(al.lower), _flat(al.upper)
-        self._centre = _flat(al.centre_offset)
-        self._masks = _rows(al.groups)
+        self._allocation_changed()
         self._wlim = _flat(self.wrench_limit)
         MBi = np.zeros((6, 6))
         MBi[:3, :3] = model.M1_inv
@@ -493,6 +499,20 @@ class BlfFloatController(Controller):
         self._O = self._buffer(output_size(n))
         self._last_extra = {}
 
+    def _shell_changed(self):
+        """The law's parameters follow the funnels in use (configured, restarted by a reference switch or by
+        a recovery outside the shell): Controller calls this whenever they change."""
+        self._LP = self._law_parameters()
+
+    def _allocation_changed(self):
+        """The allocator's matrices as tuples of floats (at construction and after a thruster mask)."""
+        al = self.allocator
+        self._ABT = _rows(al.B.T)
+        self._ABp = _rows(al.B_pinv)
+        self._lower, self._upper = _flat(al.lower), _flat(al.upper)
+        self._centre = _flat(al.centre_offset)
+        self._masks = _rows(al.groups)
+
     @staticmethod
     def _buffer(size: int):
         return np.zeros(size) if JIT_ACTIVE else [0.0] * size
@@ -500,7 +520,6 @@ class BlfFloatController(Controller):
     def _law_parameters(self) -> tuple:
         """LP of `blf_law` for the funnels now in use (configured, or restarted by a reference switch)."""
         g, f1, f2 = self.gains, self._f1, self._f2
-        self._lp_funnels = (f1, f2)
         return ((float(g.beta_1), float(g.beta_2), float(g.guard_fraction), float(f1.rho_0), float(f1.rho_inf),
                  float(f1.lam), float(self.boundaries.eps_1b), float(f2.rho_0), float(f2.rho_inf), float(f2.lam))
                 + self._M_flat + (float(f1.t0), float(f2.t0)))
@@ -508,7 +527,6 @@ class BlfFloatController(Controller):
     def reset(self):
         super().reset()
         self._S = self._buffer(state_size(self._n_thr))
-        self._LP = self._law_parameters()
 
     def observer_state(self):
         S = self._S
@@ -524,8 +542,6 @@ class BlfFloatController(Controller):
         t = float(t)
         if self._pending is not None:                # a reference switch (Controller.request_switch)
             self._apply_switch(t, eta)
-        if self._lp_funnels[0] is not self._f1 or self._lp_funnels[1] is not self._f2:
-            self._LP = self._law_parameters()
         ref = self.reference.sample(t)
         jump = False
         if self._t_prev is not None and self._jumps:
@@ -534,6 +550,8 @@ class BlfFloatController(Controller):
         rt = (rp[0], rp[1], rp[2], rv[0], rv[1], rv[2], ra[0], ra[1], ra[2],
               float(ref.psi), float(ref.psi_dot), float(ref.psi_ddot))
         et = tuple(eta.tolist()) if isinstance(eta, np.ndarray) else tuple(float(x) for x in eta)
+        if self.boundaries.restart:
+            self.update_shell(t, math.sqrt((et[0] - rp[0]) ** 2 + (et[1] - rp[1]) ** 2 + (et[2] - rp[2]) ** 2))
         nt = tuple(nu.tolist()) if isinstance(nu, np.ndarray) else tuple(float(x) for x in nu)
         S, O = self._S, self._O
         K1, K2, K3, K4 = self._K
