@@ -104,11 +104,18 @@ def test_scenario_holds_both_funnels_with_link_delay(sc):
     assert s["saturated_fraction"] == 0.0 and s["guard_ticks"] == 0
 
 
-def test_old_boundaries_chatter_with_one_period_of_delay(sc):
-    """The same start and plant with the old boundaries (k_r = 217 1/s): once the shell has shrunk, one
-    control period of delay makes the thrusters chatter between their limits and the vehicle leaves."""
+def test_old_boundaries_chatter_with_one_period_of_delay(sc, monkeypatch):
+    """The same start and plant with the old boundaries (k_r = 217 1/s): the sampled-data check
+    (tracking/rates.py) refuses them at 100 Hz; run anyway, once the shell has shrunk one control period of
+    delay makes the thrusters chatter between their limits and the vehicle leaves."""
     import dataclasses
+
+    from tracking import laws
+    from vehicle.params import ConfigError
     old = dataclasses.replace(sc.boundaries, rho_01=1.5, rho_inf1=0.4, eps_1b=0.09, rho_inf2=0.15)
+    with pytest.raises(ConfigError, match="below the minimum"):
+        laws.check_rate(old, laws.gains_for("blf", sc.controller_tables.get("blf"), "controller.blf"), sc.dt)
+    monkeypatch.setattr(laws, "check_rate", lambda *a, **kw: None)
     s = _delayed_run(sc, 40.0, 1, old)
     print(f"\n[old boundaries, 1 period of delay] outside {s['dbcd_outside_s']} s, saturated "
           f"{s['saturated_fraction']:.3f}, tv {s['thrust_tv_n_per_s']:.0f} N/s")
