@@ -88,6 +88,7 @@ class Daemon:
         self.safety = SafetyMachine.from_config(cfg.safety, cfg.arming)
         self.odom = OdometryInput.from_config(cfg)
         self.links = links
+        links.vehicle.shed_ids = frozenset(self.odom.msg_ids)   # a wall-clock backlog sheds only the odometry stream
         self.outputs = OutputSet(outputs, can_only=(cfg.outputs == ("can",)))
         mode = lambda: self.safety.mode.name.lower()    # noqa: E731
         self.links.mode_name = self.outputs.mode_name = mode

@@ -133,6 +133,16 @@ def new_mav(source_system: int, source_component: int, signing: SigningState | N
     return mav
 
 
+def peek_msgid(data: bytes) -> int:
+    """The message id in the header of the first frame of a datagram (MAVLink 2 or 1), -1 if none; no CRC
+    check (only to decide what may be shed, never to accept)."""
+    if len(data) >= 10 and data[0] == 0xFD:
+        return data[7] | (data[8] << 8) | (data[9] << 16)
+    if len(data) >= 6 and data[0] == 0xFE:
+        return data[5]
+    return -1
+
+
 def _classify(bad, signing: SigningState | None = None) -> str:
     reason = str(getattr(bad, "reason", "")).lower()
     if "signature" in reason and signing is not None:
@@ -367,10 +377,15 @@ class _UdpLink(Link):
     def _seen(self, addr, msgs) -> None:
         """A datagram from `addr` gave valid `msgs`."""
 
+    #: message ids whose older datagrams `read_peers(keep_last=...)` may shed (set by the owner: the
+    #: odometry stream of the vehicle link); a datagram of any other message is always parsed
+    shed_ids: frozenset = frozenset()
+
     def read_peers(self, max_datagrams: int = 4096, budget_s: float = 0.005, keep_last: int = 0) -> list:
-        """(peer, message) pairs of the pending datagrams. `keep_last` > 0: of a batch, only the newest
-        `keep_last` datagrams are parsed; older ones are shed unparsed and counted (`rx_shed`), so a flood
-        costs a receive call per datagram, not a parse."""
+        """(peer, message) pairs of the pending datagrams. `keep_last` > 0: of a batch, older datagrams than
+        the newest `keep_last` whose message id (read from the header, `peek_msgid`) is in `shed_ids` are shed
+        unparsed and counted (`rx_shed`): a flood of a stream costs a receive call per datagram, not a
+        parse, and nothing else is ever dropped."""
         out: list = []
         if budget_s <= 0 or self._sock is None:
             return out
@@ -398,10 +413,14 @@ class _UdpLink(Link):
                 continue
             self._take(data, addr, out)
         if batch:
-            if len(batch) > keep_last:
-                self.rx_shed += len(batch) - keep_last
-                del batch[:-keep_last]
-            for data, addr in batch:
+            old, keep = batch[:-keep_last], batch[-keep_last:]
+            shed = self.shed_ids
+            for data, addr in old:      # older samples of a stream the newest ones supersede: not parsed
+                if peek_msgid(data) in shed:
+                    self.rx_shed += 1
+                else:                   # anything else (PARAM_VALUE, HEARTBEAT, COMMAND_ACK, ...) is kept
+                    self._take(data, addr, out)
+            for data, addr in keep:
                 self._take(data, addr, out)
         return out
 

@@ -147,7 +147,11 @@ def test_mavproxy_lists_sets_arms_and_disarms_rtd(procs, tmp_path):
         refusals = refused()
         assert 1 <= mp.count(r"BLF_K2 not set", mark) <= refusals <= 3
         assert json.loads(state.read_text())["params"] == {"controller.blf.k1": 0.4}
+        # MAVProxy's `disarm` is for the autopilot: it sends target_component 0, a broadcast, which rtd ignores
+        # (an autopilot disarm must not disarm rtd, issue 10); `long` addresses rtd's component (191)
         mp.cmd("disarm")
+        assert not rtd.wait_err(r"event=disarmed", 2.0)
+        mp.cmd("long COMPONENT_ARM_DISARM 0")
         assert mp.expect(r"COMMAND_ACK: COMPONENT_ARM_DISARM: ACCEPTED", 10.0), "\n".join(mp.lines)
         assert rtd.wait_err(r"event=disarmed", 5.0)
         mp.cmd("param fetch BLF_K2")

@@ -9,6 +9,8 @@ import select
 import socket
 import time
 
+import numpy as np
+
 import pytest
 
 from daemon.config import config_from_dict
@@ -408,23 +410,34 @@ def test_gcs_flood_costs_a_bounded_quota_per_control_period():
 
 
 def test_vehicle_backlog_is_shed_to_the_newest_on_the_wall_clock():
+    """A wall-clock backlog sheds older ODOMETRY (the stream the newest supersedes) unparsed; every other
+    message in it (parameters, heartbeats, acks of an autopilot) is still read; lockstep sheds nothing."""
     from daemon.loop import VEHICLE_KEEP
+    from wire.mavlink import odometry
     dm, clock = gcs_daemon()
     v = dm.links.vehicle
+    assert v.shed_ids == frozenset({M.MAVLINK_MSG_ID_ODOMETRY})
     s = Sender(port_of(v), sys_id=1)
+    eta, nu = np.zeros(6), np.zeros(6)
     try:
         for k in range(100):
-            s.send(M.MAVLink_named_value_int_message(k, b"seq", k))
+            s.send(odometry(1000 * (k + 1), eta, nu))
+            if k % 10 == 0:
+                s.send(M.MAVLink_named_value_int_message(k, b"seq", k))
         time.sleep(0.1)
-        got = v.read_peers(1024, 1.0, keep_last=VEHICLE_KEEP)
-        assert [m.value for _, m in got] == list(range(100 - VEHICLE_KEEP, 100)) and v.rx_shed == 100 - VEHICLE_KEEP
+        got = [m for _, m in v.read_peers(1024, 1.0, keep_last=VEHICLE_KEEP)]
+        odo = [m.time_usec for m in got if m.get_type() == "ODOMETRY"]
+        others = [m.value for m in got if m.get_type() == "NAMED_VALUE_INT"]
+        assert others == list(range(0, 100, 10))                 # nothing but the odometry stream is shed
+        assert odo[-1] == 100_000 and v.rx_shed == 100 - len(odo) and len(odo) <= VEHICLE_KEEP
         for k in range(20):
-            s.send(M.MAVLink_named_value_int_message(k, b"seq", k))
+            s.send(odometry(200_000 + 1000 * k, eta, nu))
         time.sleep(0.1)
+        n0, shed0 = v.rx_msgs, v.rx_shed
         for _ in range(20):                                    # lockstep: every message is read and judged
-            if v.rx_msgs < VEHICLE_KEEP + 20:
+            if v.rx_msgs < n0 + 20:
                 dm.service_links(True)
-        assert v.rx_shed == 100 - VEHICLE_KEEP and v.rx_msgs == VEHICLE_KEEP + 20
+        assert v.rx_shed == shed0 and v.rx_msgs == n0 + 20
     finally:
         dm.close()
         s.close()
