@@ -493,6 +493,15 @@ class BlfFloatController(Controller):
         self._O = self._buffer(output_size(n))
         self._last_extra = {}
 
+    def kernel_constants(self) -> tuple:
+        """What `blf_control_step` takes between `ref` and the buffers S, O, in its order: (LP, MC, K1,
+        K2, K3, K4, ABT, ABp, lower, upper, centre, masks, wlim, MBi, f_fwd, f_rev, lag, lag_keep,
+        lag_mean): for a caller that runs the tick itself (sitl/fastrun.py's compiled closed loop)."""
+        K1, K2, K3, K4 = self._K
+        return (self._LP, self._MC, K1, K2, K3, K4, self._ABT, self._ABp, self._lower, self._upper,
+                self._centre, self._masks, self._wlim, self._MBi, self._fmax, self._frev, self._lag,
+                self._lag_keep, self._lag_mean)
+
     @staticmethod
     def _buffer(size: int):
         return np.zeros(size) if JIT_ACTIVE else [0.0] * size

@@ -31,9 +31,10 @@ LIBRARIES = {
 PROJECT = set(PROGRAMS) | set(LIBRARIES)
 TRANSPORTS = {"pymavlink", "can", "dronecan", "socket", "serial", "subprocess", "threading"}
 HEAVY = {"sitl", "matplotlib", "sympy", "rtctl", "scipy", "numba", "dask", "distributed"}
-#: the one place a heavy package may be imported from, lazily and only on request: tracking/jit.py loads
-#: numba when RT_JIT=1 (SITL campaigns); importing the daemon with RT_JIT unset must still load none
-OPTIONAL_HEAVY = {("tracking/jit.py", "numba")}
+#: the one place a heavy package may be imported from, lazily and only on request: vehicle/jit.py (whose
+#: decorator tracking/jit.py re-exports) loads numba when RT_JIT=1 (SITL campaigns); importing the daemon
+#: with RT_JIT unset must still load none
+OPTIONAL_HEAVY = {("vehicle/jit.py", "numba")}
 
 
 def imports(path: Path):
@@ -93,7 +94,7 @@ def test_math_libraries_do_no_io(lib):
 
 
 def test_daemon_imports_no_plotting_or_simulator():
-    bad = [f"{f.relative_to(ROOT)}:{ln} imports {top}" for pkg in ("daemon", "tracking", "wire", "runtime")
+    bad = [f"{f.relative_to(ROOT)}:{ln} imports {top}" for pkg in ("daemon", "vehicle", "tracking", "wire", "runtime")
            for f in sources(pkg) for top, ln in imports(f) if top in HEAVY | {"analysis"}
            and (f.relative_to(ROOT).as_posix(), top) not in OPTIONAL_HEAVY]
     assert not bad, bad
