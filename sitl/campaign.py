@@ -5,7 +5,10 @@
     rt-sitl campaign --scenario NAME --seeds N --out DIR          (a plain seed sweep)
 
 Every run is the closed loop of `rt-sitl run` (sitl.run.run_closed_loop; the controller object comes
-from tracking.laws.make_controller with its default implementation). A spec (TOML; example:
+from tracking.laws.make_controller with its default implementation). When the run allows it (the BLF
+float law; sitl.fastrun.fast_path_reason) it takes the fast path, sitl.fastrun.run_fast: the same loop
+and the same summary without the per-tick log, compiled whole by numba when the workers compile
+(`--jit`); a row's `path` ("fast" | "loop") and `compiled` say what ran. A spec (TOML; example:
 sitl/campaigns/current-x-model-error.toml):
 
     name = "..."                 optional
@@ -26,6 +29,13 @@ cell uses scenario seed seed0 + j and the j-th draw of [random] (the same draws 
 random numbers, so cells differ by their grid values only). A run's id is a hash of its resolved
 scenario, controller and parameters: DIR/runs/<id>.json holds its row, and a run whose row exists is
 skipped (resume after an interruption, or grow a campaign by more seeds).
+
+Compilation (`--jit auto|on|off`, default auto): `on` runs the local workers with RT_JIT=1 (numba, the
+extra `fast`; fresh processes, since RT_JIT is read at import; compiled code is cached on disk, see
+vehicle.jit), `auto` does so when numba is installed and the runs to do add up to at least
+JIT_AUTO_MIN_S simulated seconds (below that a worker's numba start costs more than it saves), `off`
+never. A process started with RT_JIT=1 compiles whatever the option. Dask workers compile when they
+were started with RT_JIT=1.
 
 Writes DIR/runs.csv (and runs.parquet when pyarrow is installed), DIR/campaign.json (totals, and per
 cell: runs, violations, the Clopper-Pearson 95 % upper bound on the violation probability, margin and
@@ -82,6 +92,9 @@ ROW_METRICS = ("dbcd_outside_s", "yaw_outside_s", "dbcd_max_excess_m", "yaw_max_
                "min_outer_margin_m", "min_inner_margin_m", "min_yaw_margin_rad", "steady_dbcd_mean_m",
                "steady_dbcd_max_m", "steady_yaw_max_rad", "thrust_rms_n", "saturated_fraction",
                "guard_ticks", "nonfinite_ticks", "duration_s")
+#: --jit auto compiles the workers from this many simulated seconds of runs to do
+JIT_AUTO_MIN_S = 600.0
+JIT_MODES = ("auto", "on", "off")
 
 
 # ---- the spec ----------------------------------------------------------------------------------------
@@ -359,25 +372,36 @@ def expand(spec: CampaignSpec) -> list[dict]:
 
 # ---- one run (in a worker) -----------------------------------------------------------------------------
 def run_task(task: dict) -> dict:
-    """One closed-loop run -> its row. A run that fails is a row with `error` (and counts as a violation)."""
-    from sitl.run import run_closed_loop
+    """One closed-loop run -> its row. A run that fails is a row with `error` (and counts as a violation).
+    The fast path (sitl.fastrun.run_fast) when the task allows it (task["fast"], default true) and the
+    scenario/controller do, else sitl.run.run_closed_loop; the row's `path` and `compiled` say which."""
+    from sitl import fastrun
+    from sitl import run as loop
     from sitl.scenario import scenario_from_dict
+    from vehicle.jit import JIT_ENABLED
 
     row = {"run_id": task["run_id"], "cell": task["cell"], "seed": task["seed"], **task["params"]}
     t0 = time.perf_counter()
+    path = fastrun.PATH_LOOP
     try:
         sc = scenario_from_dict(task["scenario"], task["source"])
-        _, summary = run_closed_loop(sc, task["controller"])
+        if task.get("fast", True) and fastrun.fast_path_reason(sc, task["controller"]) is None:
+            path = fastrun.PATH_FAST
+            summary = fastrun.run_fast(sc, task["controller"])
+        else:
+            _, summary = loop.run_closed_loop(sc, task["controller"])
     except Exception as e:          # a diverging run must not stop the campaign; it is reported
         row.update({m: None for m in ROW_METRICS})
-        row.update({"violation": True, "error": f"{type(e).__name__}: {e}",
-                    "wall_s": round(time.perf_counter() - t0, 3)})
+        row.update({"violation": True, "error": f"{type(e).__name__}: {e}", "path": path,
+                    "compiled": JIT_ENABLED, "wall_s": round(time.perf_counter() - t0, 3)})
         return row
     row.update({m: summary.get(m) for m in ROW_METRICS})
     row["violation"] = bool(summary["dbcd_outside_s"] > 0 or summary["yaw_outside_s"] > 0
                             or summary["nonfinite_ticks"] > 0)
     row["error"] = ""
-    row["wall_s"] = summary.get("wall_s")
+    row["path"] = path
+    row["compiled"] = JIT_ENABLED
+    row["wall_s"] = round(time.perf_counter() - t0, 3)      # the whole run: scenario, plant, loop
     return row
 
 
@@ -385,15 +409,25 @@ def run_task(task: dict) -> dict:
 class _LocalPool:
     """The local executor: inline for one job, else a process pool. Entering submits every run (so the
     worker processes exist before the progress bar's thread starts); the iterator yields rows as runs
-    finish. Leaving early (Ctrl-C) cancels the runs not started."""
+    finish. Leaving early (Ctrl-C) cancels the runs not started. `compile_workers`: the workers are
+    fresh processes (spawn) started with RT_JIT=1, even for one job (this process did not compile)."""
 
-    def __init__(self, tasks: list[dict], jobs: int):
+    def __init__(self, tasks: list[dict], jobs: int, compile_workers: bool = False):
         self.tasks, self.jobs, self.ex, self.futures = tasks, jobs, None, []
+        self.compile_workers = compile_workers
+        self._env_saved = None
 
     def __enter__(self):
-        if self.jobs > 1 and self.tasks:
+        if (self.jobs > 1 or self.compile_workers) and self.tasks:
             from concurrent.futures import ProcessPoolExecutor
-            self.ex = ProcessPoolExecutor(max_workers=self.jobs)
+            ctx = None
+            if self.compile_workers:
+                import multiprocessing
+                from vehicle.jit import ENV_VAR
+                ctx = multiprocessing.get_context("spawn")
+                self._env_saved = (ENV_VAR, os.environ.get(ENV_VAR))
+                os.environ[ENV_VAR] = "1"         # read by the workers' vehicle.jit when they import it
+            self.ex = ProcessPoolExecutor(max_workers=self.jobs, mp_context=ctx)
             self.futures = [self.ex.submit(run_task, t) for t in self.tasks]
         return self._rows()
 
@@ -409,7 +443,34 @@ class _LocalPool:
     def __exit__(self, *exc):
         if self.ex is not None:
             self.ex.shutdown(wait=True, cancel_futures=True)
+        if self._env_saved is not None:
+            key, old = self._env_saved
+            if old is None:
+                os.environ.pop(key, None)
+            else:
+                os.environ[key] = old
         return False
+
+
+def compile_workers(mode: str, todo: list[dict]) -> bool:
+    """Whether the local workers should be started with RT_JIT=1 (see --jit): never when this process
+    already compiles (its workers inherit it) or numba is missing; `auto` from JIT_AUTO_MIN_S simulated
+    seconds of runs to do."""
+    if mode not in JIT_MODES:
+        raise ConfigError(f"--jit: expected one of {', '.join(JIT_MODES)}, got {mode!r}")
+    from vehicle.jit import JIT_ENABLED
+    if mode == "off" or JIT_ENABLED or not todo:
+        return False
+    import importlib.util
+    if importlib.util.find_spec("numba") is None:
+        if mode == "on":
+            event(log, "campaign_no_numba", level=logging.WARNING,
+                  reason="--jit on: numba is not installed (extra 'fast'); the runs are plain Python")
+        return False
+    if mode == "on":
+        return True
+    simulated = sum(float(t["scenario"].get("duration_s", 200.0)) for t in todo)
+    return simulated >= JIT_AUTO_MIN_S
 
 
 class _DaskPool:
@@ -526,21 +587,25 @@ def summarize_campaign(spec: CampaignSpec, rows: list[dict]) -> dict:
 
 
 def run_campaign(spec: CampaignSpec, out_dir: Path, jobs: int | None = None, scheduler: str | None = None,
-                 progress: bool = False, plot: bool = True) -> dict:
+                 progress: bool = False, plot: bool = True, jit: str = "auto", fast: bool = True) -> dict:
     """Run every run of the spec not already done under out_dir, then write the table, campaign.json
-    and the plots. Returns the campaign.json content."""
+    and the plots. Returns the campaign.json content. jit: see --jit (local workers only); fast: False
+    runs every run through the normal loop (sitl.run.run_closed_loop)."""
     out_dir = Path(out_dir)
     run_dir = out_dir / "runs"
     run_dir.mkdir(parents=True, exist_ok=True)
     tasks = expand(spec)
     done = done_rows(run_dir)
     todo = list({t["run_id"]: t for t in tasks if t["run_id"] not in done}.values())   # identical runs once
+    if not fast:
+        todo = [{**t, "fast": False} for t in todo]
     n_jobs = (os.cpu_count() or 1) if jobs is None else max(1, int(jobs))
     n_jobs = min(n_jobs, max(1, len(todo)))
+    compiled = False if scheduler else compile_workers(jit, todo)
     event(log, "campaign_start", name=spec.name, runs=len(tasks), done=len(tasks) - len(todo), todo=len(todo),
-          executor=scheduler or f"local x{n_jobs}")
+          executor=scheduler or f"local x{n_jobs}", compile_workers=compiled, fast=fast)
     wall0 = time.perf_counter()
-    pool = _DaskPool(todo, scheduler) if scheduler else _LocalPool(todo, n_jobs)
+    pool = _DaskPool(todo, scheduler) if scheduler else _LocalPool(todo, n_jobs, compiled)
     with pool as results:
         bar = _Progress(len(tasks), len(tasks) - len(todo), progress)
         try:
@@ -582,6 +647,11 @@ def add_parser(sub):
     p.add_argument("--jobs", type=int, default=None, help="local worker processes (default: all cores)")
     p.add_argument("--scheduler", default=None, help="Dask scheduler address, e.g. tcp://HOST:8786")
     p.add_argument("--no-plot", action="store_true", help="skip the figures")
+    p.add_argument("--jit", choices=JIT_MODES, default="auto",
+                   help="local workers compiled by numba (RT_JIT=1): auto (numba installed and >= "
+                        f"{JIT_AUTO_MIN_S:.0f} simulated s to run), on, off")
+    p.add_argument("--loop", action="store_true",
+                   help="every run through the normal loop with its per-tick log (no fast path)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=cmd_campaign)
 
@@ -602,7 +672,7 @@ def cmd_campaign(args) -> int:
             raise ConfigError("--seeds: must be >= 1")
         spec = seed_sweep(args.scenario, args.seeds, args.controller or "blf", args.duration)
     res = run_campaign(spec, args.out, jobs=args.jobs, scheduler=args.scheduler, progress=not args.quiet,
-                       plot=not args.no_plot)
+                       plot=not args.no_plot, jit=args.jit, fast=not args.loop)
     keep = ("name", "runs", "violations", "violation_rate", "violation_upper_95", "errors", "executed", "skipped",
             "wall_s", "runs_per_s", "executor")
     print(json.dumps({k: res[k] for k in keep}, indent=2))

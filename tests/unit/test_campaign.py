@@ -203,12 +203,14 @@ def test_violation_means_time_outside_either_funnel(tmp_path):
 
 
 def test_a_failing_run_is_a_row_not_a_crash(tmp_path, monkeypatch):
+    import sitl.fastrun
     import sitl.run
 
     def boom(sc, controller="blf", progress=False):
         raise FloatingPointError("diverged")
 
     monkeypatch.setattr(sitl.run, "run_closed_loop", boom)
+    monkeypatch.setattr(sitl.fastrun, "run_fast", boom)
     res = cp.run_campaign(spec(seeds=2), tmp_path, jobs=1, plot=False)
     assert res["errors"] == 2 and res["violations"] == 2
     row = json.loads(next((tmp_path / "runs").glob("*.json")).read_text())
