@@ -34,6 +34,13 @@ can_send_us_*, can_service_us_*   the per-tick cost the CAN output adds to the d
                     the encoding alone (and can_encode_dronecan_us_*: the same with dronecan's serialiser).
 can_lockstep_rtf, can_demo_latency_us_*   the lockstep demo with --output can (ODOMETRY sent -> RawCommand
                     decoded by the SITL).
+campaign_run_s      one 200 s paper run on the campaign's fast path (sitl.fastrun.run_fast: scenario, plant,
+                    draws and the compiled closed loop with its metrics), median of 3 seeds after a warm-up
+                    run, in a fresh RT_JIT=1 process; campaign_run_loop_s the normal loop with its per-tick
+                    log (sitl.run.run_closed_loop, compiled plant and law) in the same process;
+                    campaign_run_speedup their ratio; campaign_run_plain_s the fast path as plain Python
+                    (no numba); campaign_runs_per_core_s = 1 / campaign_run_s. `rt-sitl bench --campaign-run`
+                    gives these alone.
 Targets: tick p99 <= 150 us, latency p99 <= 1 ms, lockstep_rtf >= 50, rss <= 80 MB.
 """
 from __future__ import annotations
@@ -310,6 +317,74 @@ def bench_plant(periods: int = 5000, scenario: str = "paper") -> dict:
     return res
 
 
+def _campaign_run_child(duration: float, scenario: str, fast_runs: int, loop_runs: int) -> None:
+    """Child of `bench_campaign_run`: times run_fast (after one warm-up run) and run_closed_loop in this
+    process's mode (RT_JIT decides). Prints JSON."""
+    from sitl.fastrun import run_fast
+    from sitl.run import run_closed_loop
+    from sitl.scenario import load_scenario
+    from vehicle.jit import JIT_ENABLED
+
+    sc = load_scenario(scenario).with_overrides(duration_s=duration)
+    t0 = time.perf_counter()
+    run_fast(sc.with_overrides(seed=1000))              # warm-up: numba load/compile, reference table
+    warm_s = time.perf_counter() - t0
+    fast, kernel = [], []
+    for seed in range(fast_runs):
+        t0 = time.perf_counter()
+        s = run_fast(sc.with_overrides(seed=seed))
+        fast.append(time.perf_counter() - t0)
+        kernel.append(s["wall_s"])
+    loop = []
+    for seed in range(loop_runs):
+        t0 = time.perf_counter()
+        run_closed_loop(sc.with_overrides(seed=seed))
+        loop.append(time.perf_counter() - t0)
+    print(json.dumps({"compiled": JIT_ENABLED, "warm_s": warm_s, "fast_s": fast, "kernel_s": kernel,
+                      "loop_s": loop}), flush=True)
+
+
+def bench_campaign_run(duration: float = 200.0, scenario: str = "paper", plain: bool = True) -> dict:
+    """campaign_run_*: one paper run on the campaign's fast path, compiled, against the normal loop in the
+    same process; and the fast path plain (see the module docstring). Each mode in a fresh process."""
+    import importlib.util
+    import os
+    import subprocess
+
+    root = str(Path(__file__).resolve().parent.parent)
+
+    def child(jit: bool, fast_runs: int, loop_runs: int) -> dict:
+        env = {k: v for k, v in os.environ.items() if k != "RT_JIT"}
+        env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+        if jit:
+            env["RT_JIT"] = "1"
+        code = (f"import sitl.bench as b; b._campaign_run_child({float(duration)!r}, {scenario!r}, "
+                f"{int(fast_runs)}, {int(loop_runs)})")
+        r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env,
+                           stdin=subprocess.DEVNULL, timeout=1800)
+        if r.returncode != 0:
+            raise RuntimeError(f"campaign run bench child failed: {r.stderr[-2000:]}")
+        return json.loads(r.stdout.strip().splitlines()[-1])
+
+    res = {"campaign_run_sim_s": float(duration), "campaign_run_s": None, "campaign_run_kernel_s": None,
+           "campaign_run_loop_s": None, "campaign_run_speedup": None, "campaign_runs_per_core_s": None,
+           "campaign_run_plain_s": None, "campaign_run_compiled": False}
+    if importlib.util.find_spec("numba") is not None:
+        c = child(True, 3, 1)
+        if not c["compiled"]:
+            raise RuntimeError("RT_JIT=1 did not compile the campaign loop")
+        fast = float(np.median(c["fast_s"]))
+        loop = float(np.median(c["loop_s"]))
+        res.update({"campaign_run_s": round(fast, 4), "campaign_run_kernel_s": round(float(np.median(c["kernel_s"])), 4),
+                    "campaign_run_loop_s": round(loop, 3), "campaign_run_speedup": round(loop / fast, 1),
+                    "campaign_runs_per_core_s": round(1.0 / fast, 2), "campaign_run_compiled": True,
+                    "campaign_run_warmup_s": round(c["warm_s"], 2)})
+    if plain:
+        p = child(False, 1, 0)
+        res["campaign_run_plain_s"] = round(float(np.median(p["fast_s"])), 3)
+    return res
+
+
 def _can_sink(n_transfers: int, timeout_s: float, status_rate_hz: float) -> int:
     """Child process of `bench_can`: the SITL's receiving side (SlcanServer + EmulatedEscs, as in
     `rt-sitl serve --commands can`). Prints READY <port>, then DONE {t_frame, t_decoded} per RawCommand."""
@@ -441,6 +516,7 @@ def run_bench(duration: float = 200.0, ticks: int = 3000, scenario: str = "paper
     base0 = baseline_us()
     res.update(bench_tick(scenario, controller, ticks))
     res.update(bench_plant(scenario=scenario))
+    res.update(bench_campaign_run(scenario=scenario))
     tmp = None
     if out is None:
         tmp = tempfile.TemporaryDirectory(prefix="rt-bench-")
@@ -501,12 +577,17 @@ def add_parser(sub):
     p.add_argument("--no-can", action="store_true", help="skip the CAN figures (can_*)")
     p.add_argument("--can-duration", type=float, default=50.0, help="simulated seconds of the CAN lockstep demo")
     p.add_argument("--plant", action="store_true", help="only the plant period, plain and compiled (plant_*)")
+    p.add_argument("--campaign-run", action="store_true",
+                   help="only one paper run on the campaign's fast path vs the normal loop (campaign_run_*)")
     p.set_defaults(func=cmd_bench)
 
 
 def cmd_bench(args) -> int:
     if args.plant:
         print(json.dumps(bench_plant(scenario=args.scenario), indent=2))
+        return 0
+    if args.campaign_run:
+        print(json.dumps(bench_campaign_run(scenario=args.scenario), indent=2))
         return 0
     res = run_bench(args.duration, args.ticks, args.scenario, args.controller, args.out, not args.no_can,
                     args.can_duration)
