@@ -42,8 +42,8 @@ from vehicle.jit import JIT_ENABLED, maybe_njit
 
 from sitl.environment import ensure_draws
 from sitl.plant import S_X, advance_kernel
-from sitl.scenario import SensorSpec
-from sitl.scenario import Scenario
+from sitl.run import current_check
+from sitl.scenario import Scenario, SensorSpec
 
 #: the value of a row's `path` for each loop
 PATH_FAST, PATH_LOOP = "fast", "loop"
@@ -264,4 +264,11 @@ def run_fast(sc: Scenario, controller: str = "blf") -> dict:
     summary.update({"wall_s": round(wall, 3), "control_rate_hz": sc.control_rate_hz,
                     "plant_step_s": sc.plant_step_s, "integrator": "rk4", "path": PATH_FAST,
                     "compiled": bool(JIT_ENABLED)})
+    # the field-condition keys of run_closed_loop, for the runs fast_path_reason lets through: every tick
+    # has its odometry sample, no thruster is dropped, the shell is never restarted (the active one is the
+    # original, so time outside it is dbcd_outside_s)
+    summary.update({"odometry_samples": n, "odometry_dropped": 0, "odometry_lost_in_outage": 0,
+                    "ticks_without_sample": 0, "thrusters_dropped": [], "dofs_unreachable": [],
+                    **current_check(sc), "shell_restarts": 0,
+                    "outside_original_shell_s": summary["dbcd_outside_s"]})
     return summary
