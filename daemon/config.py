@@ -135,6 +135,7 @@ class SafetyConfig:
     child_frame_ids: tuple[int, ...] = (12,)    # MAV_FRAME_BODY_FRD
     breach_policy: str = "neutral"              # guarantee lost: "neutral" | "hold" | "disarm"
     breach_grace_s: float = 0.5                 # outside the outer bound / yaw funnel this long -> policy
+    breach_recovery_outside_s: float = 5.0      # ... or this long in all, summed over fail-safe recoveries
     divergence_window_s: float = 2.0            # divergence guard window
     divergence_growth_m: float = 1.0            # distance growth over the window (with saturation) -> policy
     divergence_saturation: float = 0.9          # fraction of the window's ticks saturated
@@ -147,6 +148,8 @@ class SafetyConfig:
             raise ValueError(f"breach_policy: expected one of {', '.join(BREACH_POLICIES)}, got {self.breach_policy!r}")
         if not (math.isfinite(self.breach_grace_s) and 0 <= self.breach_grace_s <= 10):
             raise ValueError("breach_grace_s: must be in [0, 10] s")
+        if not (math.isfinite(self.breach_recovery_outside_s) and 0 < self.breach_recovery_outside_s <= 600):
+            raise ValueError("breach_recovery_outside_s: must be in (0, 600] s")
         if not (math.isfinite(self.divergence_window_s) and 0.1 <= self.divergence_window_s <= 60):
             raise ValueError("divergence_window_s: must be in [0.1, 60] s")
         if not (math.isfinite(self.divergence_growth_m) and self.divergence_growth_m > 0):

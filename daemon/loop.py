@@ -137,6 +137,7 @@ class Daemon:
         self.errors = LoopErrors()
         self._tick_sent = False
         self._reset_pending = True
+        self._arm_reset = True                  # the next law reset starts a new arm episode (GuaranteeMonitor)
         self._mission_start: float | None = None
         self._gcs_quota = GCS_PER_PERIOD
         self._quota_reset = -float("inf")
@@ -453,8 +454,8 @@ class Daemon:
         if sm.output_enabled:
             if self._reset_pending:
                 self.ctrl.reset()
-                self.monitor.reset()
-                self._reset_pending = False
+                self.monitor.reset(arm=self._arm_reset)   # a recovery keeps the episode's outside time
+                self._reset_pending = self._arm_reset = False
                 self.mission.on_controller_reset()     # re-plans a run-time reference from the pose now
             if self._mission_start is None:
                 self._mission_start = t_ref
@@ -520,6 +521,7 @@ class Daemon:
                 if ev.kind == "armed":
                     self._mission_start = None
                     self._anchor_pending = self.anchored
+                    self._arm_reset = True
 
     # ---- arm conditions ----------------------------------------------------------------------------------
     def arm_check(self, now: float) -> str | None:

@@ -234,10 +234,20 @@ class GuaranteeMonitor:
       saturated the allocation and the distance grew by at least `growth_m` from the window's first tick
       to now -> FaultReport(DIVERGED).
 
-    `observe(now, out)` returns the fault once (when it fires); `reset()` at every arm / law reset."""
+    * across fail-safe recoveries: once the vehicle has been inside in this arm episode, the time it spends
+      outside while the law runs is summed over recoveries (`reset(arm=False)`) until it is inside again;
+      `recovery_outside_s` of it -> FaultReport(BREACH). A vehicle that keeps tripping a fail-safe and
+      recovering outside its funnel is stopped, not restarted forever.
+
+    `observe(now, out)` returns the fault once (when it fires); `reset()` at every arm, `reset(arm=False)`
+    at a law reset after a fail-safe recovery."""
 
     def __init__(self, grace_s: float = 0.5, window_s: float = 2.0, growth_m: float = 1.0,
-                 saturation: float = 0.9):
+                 saturation: float = 0.9, recovery_outside_s: float = 5.0):
+        self.recovery_outside_s = float(recovery_outside_s)
+        self.episode_inside = False           # inside both funnels at least once since the arm
+        self.outside_total = 0.0              # time outside since last inside, summed over recoveries
+        self._t_prev: float | None = None
         self.grace_s = float(grace_s)
         self.window_s = float(window_s)
         self.growth_m = float(growth_m)
@@ -247,9 +257,13 @@ class GuaranteeMonitor:
     @classmethod
     def from_config(cls, safety) -> "GuaranteeMonitor":
         return cls(safety.breach_grace_s, safety.divergence_window_s, safety.divergence_growth_m,
-                   safety.divergence_saturation)
+                   safety.divergence_saturation, safety.breach_recovery_outside_s)
 
-    def reset(self) -> None:
+    def reset(self, arm: bool = True) -> None:
+        if arm:
+            self.episode_inside = False
+            self.outside_total = 0.0
+        self._t_prev = None
         self.state = BreachState.NONE
         self.outside_since: float | None = None
         self.was_inside = False               # inside both funnels at least once since the reset
@@ -263,6 +277,16 @@ class GuaranteeMonitor:
         dist, r_out = float(out.distance), float(out.r_outer)
         yaw_e, yaw_b = abs(float(out.yaw_error)), float(out.yaw_bound)
         outside = not (dist <= r_out) or not (yaw_e <= yaw_b)        # NaN counts as outside
+        dt = 0.0 if self._t_prev is None else max(0.0, now - self._t_prev)
+        self._t_prev = now
+        if outside and self.episode_inside:                          # summed across fail-safe recoveries
+            self.outside_total += dt
+            if self.outside_total >= self.recovery_outside_s - 1e-9:
+                self._fired = True
+                self.state = BreachState.LOST
+                return FaultReport(Fault.BREACH, f"outside the funnels for {self.outside_total:.2f} s in all "
+                                   f"since last inside, across fail-safe recoveries (limit "
+                                   f"{self.recovery_outside_s:g} s)")
         if outside and not self.was_inside:
             self.state = BreachState.OUTSIDE                          # not yet in: no grace clock
         elif outside:
@@ -277,7 +301,8 @@ class GuaranteeMonitor:
                         f"|yaw error| {yaw_e:.2f} rad > bound {yaw_b:.2f} rad")
                 return FaultReport(Fault.BREACH, f"{what} for {dur:.2f} s (grace {self.grace_s:g} s)")
         else:
-            self.was_inside = True
+            self.was_inside = self.episode_inside = True
+            self.outside_total = 0.0
             self.outside_since = None
             self.state = BreachState.NONE
         sat = bool(out.saturated)

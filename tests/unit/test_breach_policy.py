@@ -385,3 +385,41 @@ def test_rtctl_status_shows_breach_policy_and_state():
     funnel.update(breach=0.0, breach_policy=1.0)
     st = build_status(Snapshot(url="u", opened=0.0, funnel=funnel, funnel_rx=0.0), now=0.0)
     assert "breach     policy hold; guarantee holds" in status_text(st)
+
+
+def test_outside_time_is_summed_across_failsafe_recoveries():
+    """A vehicle that keeps tripping a fail-safe and recovering outside its funnel (each stretch shorter than
+    the grace time) is stopped once its outside time since it was last inside reaches
+    safety.breach_recovery_outside_s; an arm starts a new episode; being inside again clears the sum."""
+    from types import SimpleNamespace as NS
+
+    from daemon.safety import GuaranteeMonitor
+    from wire.telemetry import Fault
+    mon = GuaranteeMonitor(grace_s=0.5, recovery_outside_s=2.0)
+    inside = NS(distance=0.4, r_outer=1.0, yaw_error=0.0, yaw_bound=0.5, saturated=False)
+    out = NS(distance=1.5, r_outer=1.0, yaw_error=0.0, yaw_bound=0.5, saturated=False)
+    t, fired = 0.0, None
+    for _ in range(10):
+        mon.observe(t, inside)
+        t += 0.01
+    for cycle in range(20):                  # 0.4 s outside (< grace), then a fail-safe and a recovery
+        for _ in range(40):
+            fired = mon.observe(t, out) or fired
+            t += 0.01
+        if fired:
+            break
+        mon.reset(arm=False)
+    assert fired is not None and fired.code == Fault.BREACH and "across fail-safe recoveries" in fired.text
+    assert 2.0 - 1e-9 <= mon.outside_total < 2.1 and cycle == 5
+    mon.reset()                               # a new arm: a new episode, nothing summed
+    assert mon.outside_total == 0.0 and not mon.episode_inside
+    assert mon.observe(t, out) is None
+    mon2 = GuaranteeMonitor(grace_s=0.5, recovery_outside_s=2.0)   # inside again in between: the sum restarts
+    t = 0.0
+    for cycle in range(20):
+        mon2.observe(t, inside)
+        t += 0.01
+        for _ in range(40):
+            assert mon2.observe(t, out) is None
+            t += 0.01
+        mon2.reset(arm=False)
