@@ -41,10 +41,12 @@ def open_link(cfg: DaemonConfig, key: str, store: SigningStore | None = None) ->
         opts["signing"] = store.add(key, SigningState(cfg.signing_key, SIGNING_LINK_IDS[key],
                                                       cfg.signing.allow_unsigned))
     try:
-        return open_url(getattr(L, key), key, L.source_system, L.source_component, L.client_timeout_s, L.baud,
-                        **opts)
+        lk = open_url(getattr(L, key), key, L.source_system, L.source_component, L.client_timeout_s, L.baud,
+                      **opts)
     except LinkError as e:
         raise LinkUnavailable(key, str(e)) from None
+    lk.lean_codec = cfg.loop.codec == "lean"
+    return lk
 
 
 def open_links(cfg: DaemonConfig) -> LinkSet:

@@ -28,6 +28,10 @@ if TYPE_CHECKING:
 OUTPUT_KINDS = ("mavlink", "rc_override", "can")      # in the order they are built and named
 OUTPUTS = ("mavlink", "can", "both", "rc_override", "rc_override+can")   # the usual spellings of `output`
 CLOCKS = ("wall", "lockstep")
+#: loop.codec: the hot messages by wire.fastlink on unsigned links ("lean"), or pymavlink for all ("pymavlink")
+CODECS = ("lean", "pymavlink")
+#: loop.law_impl: the BLF law as plain floats (tracking/blf_float.py) or the numpy reference (tracking/blf.py)
+LAW_IMPLS = ("float", "reference")
 SOURCES = ("odometry", "ardupilot")
 BREACH_POLICIES = ("neutral", "hold", "disarm")
 TOP_KEYS = ("vehicle", "output", "links", "loop", "safety", "arming", "telemetry", "log", "controller",
@@ -114,12 +118,18 @@ class LinksConfig:
 class LoopConfig:
     rate_hz: float = 100.0
     clock: str = "wall"                         # "wall" | "lockstep"
+    codec: str = "lean"                         # CODECS; "pymavlink": the codec before issue 13 (benchmarks)
+    law_impl: str = "float"                     # LAW_IMPLS (blf); "reference": the numpy law (benchmarks)
 
     def validate(self):
         if not (math.isfinite(self.rate_hz) and 1.0 <= self.rate_hz <= 2000.0):
             raise ValueError("rate_hz: must be in [1, 2000]")
         if self.clock not in CLOCKS:
             raise ValueError(f"clock: expected one of {', '.join(CLOCKS)}, got {self.clock!r}")
+        if self.codec not in CODECS:
+            raise ValueError(f"codec: expected one of {', '.join(CODECS)}, got {self.codec!r}")
+        if self.law_impl not in LAW_IMPLS:
+            raise ValueError(f"law_impl: expected one of {', '.join(LAW_IMPLS)}, got {self.law_impl!r}")
 
 
 @dataclass(frozen=True)
@@ -372,7 +382,8 @@ class DaemonConfig:
         from tracking.laws import make_controller
         try:
             return make_controller(self.controller_type, self.vehicle, self.reference(), self.boundaries,
-                                   self.controller_tables, "controller", period=self.period_s)
+                                   self.controller_tables, "controller", period=self.period_s,
+                                   impl=self.loop.law_impl)
         except ImportError as e:
             raise ConfigError(f"controller.type: law {self.controller_type!r} is not available ({e})") from None
         except (ValueError, TypeError, ArithmeticError) as e:    # a check the tables' validation left to the law

@@ -38,6 +38,7 @@ from daemon.safety import FaultReport, Mode
 from wire import ardupilot as ap
 from wire.dronecan.codec import (HEALTH_CRITICAL, HEALTH_ERROR, HEALTH_OK, HEALTH_WARNING, MODE_MAINTENANCE,
                                  MODE_OPERATIONAL)
+from wire import fastlink
 from wire.dronecan.esc import EscState, EscStatus
 from wire.mavlink import M, Link, actuator_controls, new_mav
 from wire.telemetry import Fault
@@ -73,9 +74,15 @@ class MavlinkOutput:
         self.lockstep = lockstep
         self.sent = 0
         self.failed = 0
+        self.lean = 0                           # frames encoded by wire.fastlink (the rest: pymavlink)
 
     def send(self, commands, time_usec: int, armed: bool) -> bool:
-        ok = self.link.send(actuator_controls(time_usec, commands, armed, self.lockstep))
+        lk = self.link
+        if getattr(lk, "lean_send", False):     # unsigned: the lean codec, byte-identical to pymavlink's frame
+            ok = lk.send_frame(fastlink.pack_actuator_controls(lk.mav, time_usec, commands, armed, self.lockstep))
+            self.lean += 1
+        else:
+            ok = lk.send(actuator_controls(time_usec, commands, armed, self.lockstep))
         self.sent += 1
         if not ok:
             self.failed += 1
@@ -91,7 +98,7 @@ class MavlinkOutput:
         pass
 
     def counters(self) -> dict:
-        return {"sent": self.sent, "failed": self.failed}
+        return {"sent": self.sent, "failed": self.failed, "lean": self.lean}
 
 
 class CanOutput:
@@ -295,6 +302,7 @@ class RcOverrideOutput:
         self.clock = clock
         self.mode = None                       # callable -> daemon.safety.Mode
         self.sent = self.failed = self.live = self.neutral_sent = self.released = self.skipped = 0
+        self.lean = 0                          # frames encoded by wire.fastlink (the rest: pymavlink)
         self.last_pwm: list[int] | None = None
         self.last_kind = ""                    # "live" | "neutral" | "release"
 
@@ -306,8 +314,18 @@ class RcOverrideOutput:
         ts, tc = self.session.target
         return ap_rc_override(ts, tc, vals)
 
+    def _frame(self, vals: list[int]) -> bytes:
+        """The RC_CHANNELS_OVERRIDE frame with our mav's seq and ids: wire.fastlink (byte-identical) unless
+        the link asks for pymavlink (``lean_codec`` off, or a signing link) or our mav signs."""
+        mav = self.mav
+        if getattr(self.link, "lean_send", False) and not mav.signing.sign_outgoing:
+            ts, tc = self.session.target
+            self.lean += 1
+            return fastlink.encode_rc_channels_override(mav.seq, mav.srcSystem, mav.srcComponent, ts, tc, vals)
+        return self._message(vals).pack(mav)
+
     def _write(self, vals: list[int]) -> bool:
-        ok = self.link.write(self._message(vals).pack(self.mav))
+        ok = self.link.write(self._frame(vals))
         self.mav.seq = (self.mav.seq + 1) % 256
         self.sent += 1
         if not ok:
@@ -362,7 +380,7 @@ class RcOverrideOutput:
 
     def counters(self) -> dict:
         return {"sent": self.sent, "failed": self.failed, "live": self.live, "neutral": self.neutral_sent,
-                "released": self.released, "skipped_no_target": self.skipped}
+                "released": self.released, "skipped_no_target": self.skipped, "lean": self.lean}
 
 
 def ap_rc_override(target_system: int, target_component: int, vals: list[int]):

@@ -4,7 +4,7 @@
 and either collects its stderr lines or writes them to a file, bounds every wait by a deadline, and stops
 the child as a group (SIGTERM, then SIGKILL to the process group): never by name.
 `child_env(root)` is the environment of a child: `root` first on the path, unbuffered output, no rtctl
-default URL inherited.
+default URL inherited, no RT_JIT (rtd never loads numba; rt-sitl serve chooses its plant with ``--jit``).
 
 No orphans (issue 15, item 14): a tool that starts children calls `install_stop_handlers()` once in its
 main thread. Then SIGTERM / SIGINT / SIGHUP raise SystemExit in it (so its `finally` blocks stop their
@@ -33,6 +33,7 @@ MAX_QUEUED_LINES = 100_000
 MAX_ERR_LINES = 200_000
 
 RTCTL_ENV = "RTCTL_CONNECT"
+JIT_ENV = "RT_JIT"            # vehicle.jit.ENV_VAR (not imported here: runtime ships with the daemon)
 STOP_GRACE_S = 5.0            # stop_all: SIGTERM, then SIGKILL after this long
 
 _PR_SET_PDEATHSIG = 1
@@ -98,11 +99,14 @@ def install_stop_handlers() -> None:
 
 
 def child_env(root: Path | str) -> dict:
-    """The environment of a child: `root` first on PYTHONPATH, PYTHONUNBUFFERED=1, no RTCTL_CONNECT."""
+    """The environment of a child: `root` first on PYTHONPATH, PYTHONUNBUFFERED=1, no RTCTL_CONNECT, no
+    RT_JIT: a parent's RT_JIT=1 never reaches rtd (which must not load numba); rt-sitl serve sets its own
+    from ``--jit`` (sitl.cli)."""
     e = dict(os.environ)
     e["PYTHONPATH"] = str(root) + (os.pathsep + e["PYTHONPATH"] if e.get("PYTHONPATH") else "")
     e["PYTHONUNBUFFERED"] = "1"
     e.pop(RTCTL_ENV, None)
+    e.pop(JIT_ENV, None)
     return e
 
 

@@ -3,12 +3,22 @@
     rt-sitl bench [--duration 200] [--ticks 3000] [--scenario paper] [--controller blf] [--out DIR]
     rt-sitl bench --plant          (only the plant period, plain and compiled)
 
-tick_us_p50/p99     one daemon tick in process, on states of a closed-loop run: ODOMETRY decode (pymavlink)
-                    + sanity check + quaternion->Euler + observer/law/allocation (Controller.step; for blf
-                    the float law, tracking/blf_float.py) + HIL_ACTUATOR_CONTROLS encode. Also reported
-                    split: law_us_*, io_us_*. In the same run, interleaved on the same states:
-                    tick_reference_us_* (the tick with the numpy law tracking/blf.py), tick_lean_us_* (float
-                    law + the lean codec wire/fastlink.py), law_reference_us_* (numpy law alone),
+Before and after in one run: every figure of issue 13's targets is measured twice in the same `rt-sitl
+bench`, the old code path selected by flags (nothing is taken from an older run):
+  before_tick_us_*    = tick_reference_us_*: the numpy law (make_controller impl="reference") and pymavlink's
+                        codec, interleaved tick by tick with the new tick on the same states;
+  before_lockstep_rtf, before_latency_us_*, before_rss_mb: the lockstep demo with rtd's
+                        [loop] codec = "pymavlink", law_impl = "reference" and rt-sitl serve --jit off
+                        (plain-Python plant), run just before the "after" demo (rtd as shipped, serve
+                        --jit auto: the compiled plant when numba is importable; lockstep_plant_compiled);
+  load_avg_start/end, cpus, baseline_us/baseline_drift: how loaded and steady the machine was.
+tick_us_p50/p99     one daemon tick in process, on states of a closed-loop run, as rtd runs it on an unsigned
+                    link: ODOMETRY decode (wire/fastlink.py) + sanity check + quaternion->Euler +
+                    observer/law/allocation (Controller.step; for blf the float law, tracking/blf_float.py)
+                    + HIL_ACTUATOR_CONTROLS encode (wire/fastlink.py). Also reported split: law_us_*,
+                    io_us_* (lean decode + encode). In the same run, interleaved on the same states:
+                    tick_reference_us_* (the numpy law tracking/blf.py + pymavlink's codec: before),
+                    tick_lean_us_* (the same code as tick), law_reference_us_* (numpy law alone),
                     decode_/encode_pymavlink_us_* / decode_/encode_lean_us_*, and their ratios law_speedup,
                     tick_speedup (tick_reference / tick_lean), decode_speedup, encode_speedup.
 instructions        `python -m sitl.bench --callgrind [PATH ...]` (valgrind): instructions per tick of each
@@ -34,12 +44,14 @@ can_send_us_*, can_service_us_*   the per-tick cost the CAN output adds to the d
                     the encoding alone (and can_encode_dronecan_us_*: the same with dronecan's serialiser).
 can_lockstep_rtf, can_demo_latency_us_*   the lockstep demo with --output can (ODOMETRY sent -> RawCommand
                     decoded by the SITL).
-Targets: tick p99 <= 150 us, latency p99 <= 1 ms, lockstep_rtf >= 50, rss <= 80 MB.
+Targets: tick p50 <= 60 us, p99 <= 150 us, latency p99 <= 1 ms, lockstep_rtf >= 50, rss <= 80 MB (`met`).
 """
 from __future__ import annotations
 
 import gc
 import json
+import os
+import subprocess
 import sys
 import tempfile
 import time
@@ -49,7 +61,7 @@ import numpy as np
 
 from runtime.procs import ChildProcess, child_env
 
-TARGETS = {"tick_us_p99": 150.0, "latency_us_p99": 1000.0, "lockstep_rtf": 50.0, "rss_mb": 80.0}
+TARGETS = {"tick_us_p50": 60.0, "tick_us_p99": 150.0, "latency_us_p99": 1000.0, "lockstep_rtf": 50.0, "rss_mb": 80.0}
 
 
 def _pct(a, q):
@@ -64,11 +76,12 @@ def _tick_setup(scenario: str, controller: str, ticks: int):
     """Closed-loop states of `scenario` and their ODOMETRY frames (recorded, not timed), and one callable
     per path of TICK_PATHS (None where it does not apply: the reference/float pair is the BLF law's):
 
-    tick            the daemon's tick as wired today: ODOMETRY decode (pymavlink) + sanity check +
-                    quaternion->Euler + Controller.step (make_controller's default: for blf the float
-                    law) + HIL_ACTUATOR_CONTROLS encode (pymavlink)
-    tick_reference  the same with the numpy law (tracking/blf.py): the tick before the float law
-    tick_lean       the same with the float law and the lean codec (wire/fastlink.py): once it is wired in
+    tick            the daemon's tick as wired (unsigned links): ODOMETRY decode (wire/fastlink.py) + sanity
+                    check + quaternion->Euler + Controller.step (make_controller's default: for blf the float
+                    law) + HIL_ACTUATOR_CONTROLS encode (wire/fastlink.py)
+    tick_reference  the tick before issue 13: the numpy law (tracking/blf.py) and pymavlink's codec (also
+                    rtd's codec on a signed link)
+    tick_lean       the float law and the lean codec: the same code as `tick` (its own controller)
     law             Controller.step alone (make_controller's default: for blf the float law)
     law_reference   the same with the numpy law (blf only)
     decode_*, encode_*   the codec alone, pymavlink / lean
@@ -151,7 +164,7 @@ def _tick_setup(scenario: str, controller: str, ticks: int):
 
     enc = new_mav(1, 191)
     paths = {
-        "tick": daemon_tick(ctrls["tick"], new_mav(1, 191), new_mav(1, 191)),
+        "tick": lean_tick(ctrls["tick"], new_mav(1, 191)),
         "tick_reference": daemon_tick(ctrls["tick_reference"], new_mav(1, 191), new_mav(1, 191)) if blf else None,
         "tick_lean": lean_tick(ctrls["tick_lean"], new_mav(1, 191)),
         "law": law(ctrls["law"]),
@@ -182,8 +195,8 @@ def bench_tick(scenario: str = "paper", controller: str = "blf", ticks: int = 30
             t0 = pc()
             f(k)
             times[name].append((pc() - t0) * 1e6)
-    # the split of today's tick: the law alone on the same states, and the pymavlink codec
-    io = np.asarray(times["decode_pymavlink"]) + np.asarray(times["encode_pymavlink"])
+    # the split of today's tick: the law alone on the same states, and the lean codec
+    io = np.asarray(times["decode_lean"]) + np.asarray(times["encode_lean"])
     res = {"io_us_p50": _pct(io, 50), "io_us_p99": _pct(io, 99)}
     for name in times:
         res[f"{name}_us_p50"], res[f"{name}_us_p99"] = _pct(times[name], 50), _pct(times[name], 99)
@@ -437,29 +450,45 @@ def run_bench(duration: float = 200.0, ticks: int = 3000, scenario: str = "paper
               out: Path | None = None, can: bool = True, can_duration: float = 50.0) -> dict:
     from sitl.demo import run_demo
 
-    res = {"scenario": scenario, "controller": controller}
+    res = {"scenario": scenario, "controller": controller, "load_avg_start": round(os.getloadavg()[0], 2),
+           "cpus": os.cpu_count()}
     base0 = baseline_us()
     res.update(bench_tick(scenario, controller, ticks))
     res.update(bench_plant(scenario=scenario))
-    tmp = None
-    if out is None:
-        tmp = tempfile.TemporaryDirectory(prefix="rt-bench-")
-        out = Path(tmp.name)
-    try:
-        s = run_demo(Path(out), scenario, None, duration, controller, realtime=False, plot=False)
-    finally:
-        if tmp is not None:
-            tmp.cleanup()
+    # the lockstep demo before and after issue 13, in this run: rtd with the numpy law and pymavlink's codec
+    # against a plain-Python plant, then rtd as shipped (float law, lean codec) against the compiled plant
+    demos = {}
+    for tag, kw in (("before", {"jit": "off", "rtd_loop": {"codec": "pymavlink", "law_impl": "reference"}}),
+                    ("after", {"jit": "auto"})):
+        tmp = None
+        dout = out
+        if dout is None:
+            tmp = tempfile.TemporaryDirectory(prefix=f"rt-bench-{tag}-")
+            dout = Path(tmp.name)
+        elif tag == "before":
+            dout = Path(out) / "before"
+        try:
+            demos[tag] = run_demo(Path(dout), scenario, None, duration, controller, realtime=False, plot=False,
+                                  **kw)
+        finally:
+            if tmp is not None:
+                tmp.cleanup()
+    s, b = demos["after"], demos["before"]
     res.update({
         "latency_us_p50": s.get("latency_us_p50"), "latency_us_p99": s.get("latency_us_p99"),
         "lockstep_rtf": s.get("sitl_rtf"), "lockstep_sim_s": s.get("duration_s"),
         "lockstep_wall_s": s.get("wall_s"), "rss_mb": s.get("daemon_maxrss_mb"),
+        "lockstep_plant_compiled": s.get("sitl_plant_compiled"),
         "late_commands": s.get("late_commands"), "missing_commands": s.get("missing_commands"),
         "dbcd_outside_s": s.get("dbcd_outside_s"), "yaw_outside_s": s.get("yaw_outside_s"),
+        "before_latency_us_p50": b.get("latency_us_p50"), "before_latency_us_p99": b.get("latency_us_p99"),
+        "before_lockstep_rtf": b.get("sitl_rtf"), "before_rss_mb": b.get("daemon_maxrss_mb"),
+        "before_lockstep_plant_compiled": b.get("sitl_plant_compiled"),
+        "before_missing_commands": b.get("missing_commands"), "before_dbcd_outside_s": b.get("dbcd_outside_s"),
+        "before_tick_us_p50": res.get("tick_reference_us_p50"), "before_tick_us_p99": res.get("tick_reference_us_p99"),
     })
-    # per-step budget of the lockstep loop, and what a step would need for the rtf target
-    if s.get("wall_s") and s.get("ticks"):
-        res["lockstep_step_us"] = round(float(s["wall_s"]) / int(s["ticks"]) * 1e6, 1)
+    if s.get("sitl_rtf") and b.get("sitl_rtf"):
+        res["lockstep_rtf_speedup"] = round(float(s["sitl_rtf"]) / float(b["sitl_rtf"]), 2)
     if can:
         res.update(bench_can())
         tmp = tempfile.TemporaryDirectory(prefix="rt-bench-can-")
@@ -480,6 +509,7 @@ def run_bench(duration: float = 200.0, ticks: int = 3000, scenario: str = "paper
         })
     # the same reference workload before and after: its spread says how steady the machine was
     base1 = baseline_us()
+    res["load_avg_end"] = round(os.getloadavg()[0], 2)
     res["baseline_us"] = min(base0, base1)
     res["baseline_drift"] = round(max(base0, base1) / min(base0, base1), 3)
     for k in ("tick_us_p50", "tick_us_p99", "law_us_p50", "plant_us_p50", "latency_us_p50"):

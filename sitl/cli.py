@@ -21,6 +21,30 @@ from pathlib import Path
 from vehicle.params import ConfigError
 
 STARTS_CHILDREN = ("demo", "bench", "soak")     # subcommands that run rtd / rt-sitl serve as child processes
+JIT_MODES = ("auto", "on", "off")                # rt-sitl serve --jit: the compiled plant (vehicle.jit)
+
+
+def select_jit(mode: str, environ=None) -> bool:
+    """RT_JIT for this process from `rt-sitl serve --jit` (before vehicle.jit is imported: it reads the
+    variable once): "on" and "auto" compile the plant when numba is importable, "off" never. Returns whether
+    compilation was asked for (with "on" and no numba: False, and `cmd_serve` refuses to start)."""
+    import importlib.util
+    import os
+
+    env = os.environ if environ is None else environ
+    want = mode != "off" and importlib.util.find_spec("numba") is not None
+    env["RT_JIT"] = "1" if want else "0"
+    return want
+
+
+def _preselect_jit(argv) -> None:
+    """`rt-sitl serve`: apply --jit before any subcommand module imports the plant."""
+    if not argv or argv[0] != "serve":
+        return
+    pre = argparse.ArgumentParser(add_help=False)
+    pre.add_argument("--jit", choices=JIT_MODES, default="auto")
+    ns, _ = pre.parse_known_args(argv[1:])
+    select_jit(ns.jit)
 
 
 def _add_run(sub):
@@ -59,6 +83,7 @@ def cmd_plot(args) -> int:
 def main(argv=None) -> int:
     logging.basicConfig(level=logging.INFO, stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s %(message)s")
+    _preselect_jit(sys.argv[1:] if argv is None else list(argv))
     ap = argparse.ArgumentParser(prog="rt-sitl", description=__doc__.splitlines()[0])
     sub = ap.add_subparsers(dest="cmd", required=True)
     _add_run(sub)

@@ -290,8 +290,10 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
              controller: str = "blf", realtime: bool = False, gcs_port: int = 0, plot: bool = True,
              sensor_errors: bool = True, on_ready=None, output: str = "mavlink", autopilot: str = "none",
              rtd_vehicle: str | None = None, script: str | None = None,
-             signing_key: str = "") -> dict:
-    """Run the two-process demo; returns the summary dict (also written to out/summary.json)."""
+             signing_key: str = "", jit: str = "auto", rtd_loop: dict | None = None) -> dict:
+    """Run the two-process demo; returns the summary dict (also written to out/summary.json). `jit`: rt-sitl
+    serve --jit (the plant compiled or not); `rtd_loop`: extra keys of rtd's [loop] table (the bench's
+    "before": codec = "pymavlink", law_impl = "reference")."""
     sc = load_scenario(scenario).with_overrides(seed=seed, duration_s=duration)
     if autopilot not in AUTOPILOTS:
         raise ConfigError(f"autopilot: expected one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
@@ -324,7 +326,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     sitl_argv = [py, "-m", "sitl.cli", "serve", "--scenario", scenario, "--seed", str(sc.seed),
                  "--duration", repr(sc.duration_s), "--url", "udpin:127.0.0.1:0",
                  "--mode", "realtime" if realtime else "lockstep", "--record", str(truth_path), "--ready",
-                 "--connect-timeout", "30"]
+                 "--connect-timeout", "30", "--jit", jit]
     if not sensor_errors:
         sitl_argv.append("--no-sensor-errors")
     if use_can:
@@ -335,7 +337,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     sitl = ChildProcess(sitl_argv, env=env, stderr_path=out / "sitl.log")
     rtd = runner = None
     try:
-        ready = sitl.wait_out("READY ", 30.0)
+        ready = sitl.wait_out("READY ", 30.0 if jit == "off" else 180.0)   # a first numba compile: ~25 s
         if ready is None:
             raise RuntimeError(f"rt-sitl serve did not start (see {out / 'sitl.log'})")
         ready_info = json.loads(ready)
@@ -343,6 +345,8 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         gport, port_note = choose_gcs_port(gcs_port)
         cfg = daemon_config_for(sc, scenario, controller, port, gport, dlog_path, realtime, output,
                                 ready_info.get("can_url", ""), autopilot)
+        if rtd_loop:
+            cfg["loop"].update(rtd_loop)
         if rtd_vehicle:                        # rtd's nominal model differs from the plant (e.g. odin on a BlueROV2)
             cfg["vehicle"] = rtd_vehicle if rtd_vehicle in BUILTIN_VEHICLES else str(Path(rtd_vehicle).resolve())
         if signing_key:
@@ -427,6 +431,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         "bad_commands": sitl_stats.get("bad_commands"),
         "sitl_steps": sitl_stats.get("steps"),
         "sitl_rtf": sitl_stats.get("rtf"),
+        "sitl_plant_compiled": ready_info.get("plant_compiled"),
         "latency_us_p50": sitl_stats.get("latency_us_p50"),
         "latency_us_p99": sitl_stats.get("latency_us_p99"),
         "daemon_rows_matched": matched,

@@ -368,6 +368,9 @@ def add_parser(sub):
                    help="accept RawCommand only from this node id (rtd's can.node_id); 0 = any")
     p.add_argument("--can-capture", type=Path, default=None,
                    help="write every CAN frame received from the daemon to this .npz")
+    p.add_argument("--jit", choices=("auto", "on", "off"), default="auto",
+                   help="the plant compiled by numba (vehicle.jit): auto = when numba is importable, on = "
+                        "required, off = plain Python (same results, slower)")
     p.add_argument("--autopilot", choices=("none", "ardusub"), default="none",
                    help="ardusub: emulate ArduSub's MAVLink surface (streams on request, parameters, "
                         "RC_CHANNELS_OVERRIDE to RCIN-passthrough outputs) in front of the plant")
@@ -383,6 +386,25 @@ def add_parser(sub):
     p.set_defaults(func=cmd_serve)
 
 
+def plant_mode(jit: str, sc) -> bool:
+    """Check the plant's mode against --jit (sitl.cli set RT_JIT from it before the plant was imported)
+    and, compiled, run one period on a throwaway plant so the compile (or the cache load) happens before
+    READY, not in the first lockstep step. Returns whether the plant is compiled."""
+    from vehicle.jit import JIT_ENABLED
+
+    if jit == "on" and not JIT_ENABLED:
+        raise ConfigError("jit: 'on' needs numba (pip install region-tracking[fast]) and RT_JIT not forced "
+                          "off before the plant was imported")
+    if jit == "off" and JIT_ENABLED:
+        raise ConfigError("jit: 'off', but the plant was already compiled in this process (RT_JIT=1)")
+    t0 = time.perf_counter()
+    if JIT_ENABLED:
+        warm = sc.make_plant()
+        warm.advance(np.zeros(warm.n_thr), sc.dt)
+    event(log, "sitl_plant", jit=jit, compiled=JIT_ENABLED, warmup_s=round(time.perf_counter() - t0, 3))
+    return JIT_ENABLED
+
+
 def cmd_serve(args) -> int:
     from sitl.scenario import load_scenario
 
@@ -390,6 +412,7 @@ def cmd_serve(args) -> int:
     for h in logging.getLogger().handlers:     # one event per line, key=value, as rtd
         h.setFormatter(KeyValueFormatter())
     sc = load_scenario(args.scenario).with_overrides(seed=args.seed, duration_s=args.duration)
+    compiled = plant_mode(getattr(args, "jit", "auto"), sc)
     ardusub = getattr(args, "autopilot", "none") == "ardusub"
     try:
         link = Link(args.url, "sitl", 1, M.MAV_COMP_ID_AUTOPILOT1 if ardusub else MAV_COMP_ID_VIO)
@@ -422,7 +445,8 @@ def cmd_serve(args) -> int:
     signal.signal(signal.SIGTERM, srv.stop)
     signal.signal(signal.SIGINT, srv.stop)
     if args.ready:
-        info = {"local": link.local_address, "url": args.url, "commands": args.commands}
+        info = {"local": link.local_address, "url": args.url, "commands": args.commands,
+                "plant_compiled": compiled}
         if srv.autopilot is not None:
             info.update(srv.autopilot.info())
         if can is not None:

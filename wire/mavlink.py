@@ -43,6 +43,7 @@ from dataclasses import dataclass
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from . import fastlink
 from .signing import SigningState, signed_mavlink_class
 
 from . import mavlink_esc  # noqa: E402
@@ -196,6 +197,11 @@ class Link:
         self.reopens = 0                # successful reopens
         self._reported_up = True
         self.tap = None                 # callable(frame bytes): every valid frame received and sent (.tlog)
+        #: the lean codec (wire.fastlink) on the hot path while the link does not sign: ODOMETRY datagrams
+        #: decoded by it (UDP links), HIL_ACTUATOR_CONTROLS / RC_CHANNELS_OVERRIDE encoded by it (rtd's
+        #: outputs); False: pymavlink for everything (rtd's ``loop.codec = "pymavlink"``, the bench's before)
+        self.lean_codec = True
+        self.rx_lean = 0                # frames decoded by the lean codec (also in rx_msgs)
         self._setup(max_clients=max_clients, lock_peer=lock_peer, peer=peer)
         self._open()
 
@@ -325,6 +331,20 @@ class Link:
     def send(self, msg) -> bool:
         return self.write(self.pack(msg))
 
+    @property
+    def lean_send(self) -> bool:
+        """May a caller encode its frames with wire.fastlink (`send_frame`)? Not when the link signs."""
+        return self.lean_codec and self.signing is None
+
+    def send_frame(self, buf: bytes) -> bool:
+        """A frame encoded by the caller with this link's `mav` seq and ids (wire.fastlink, unsigned): the
+        link's seq advanced and the frame tapped exactly as `pack` does, then written."""
+        mav = self.mav
+        mav.seq = (mav.seq + 1) % 256
+        if self.tap is not None and self.has_peer:
+            self.tap(buf)
+        return self.write(buf)
+
     def send_to(self, peer, msg) -> bool:
         """`msg` to one peer (a ``udpin`` client address); other transports have one peer: `send`."""
         return self.send(msg)
@@ -343,7 +363,7 @@ class Link:
     def counters(self) -> dict:
         c = {"up": self.up, "losses": self.losses, "reopens": self.reopens, "rx_msgs": self.rx_msgs,
              "rx_datagrams": self.rx_datagrams, "rx_shed": self.rx_shed,
-             "tx_msgs": self.tx_msgs, "tx_errors": self.tx_errors}
+             "tx_msgs": self.tx_msgs, "tx_errors": self.tx_errors, "rx_lean": self.rx_lean}
         if self.signing is not None:
             c["signing"] = self.signing.counters()
         return c
@@ -406,11 +426,27 @@ class _UdpLink(Link):
         return out
 
     def _take(self, data: bytes, addr, out: list) -> None:
-        msgs = self._parse(data, per_datagram=True)
+        msgs = self._lean(data) if self.lean_codec and self.signing is None else None
+        if msgs is None:
+            msgs = self._parse(data, per_datagram=True)
         if msgs:
             self._seen(addr, msgs)
         peer = addr if self.kind == "udpin" else None
         out.extend((peer, m) for m in msgs)
+
+
+    def _lean(self, data: bytes) -> list | None:
+        """A datagram that is exactly one unsigned ODOMETRY frame with a good CRC, decoded by wire.fastlink
+        (counted and tapped as `_parse` does); None: anything else, for pymavlink (which parses or counts it).
+        Only on a link without signing: a signing link verifies every frame through pymavlink."""
+        m = fastlink.decode_odometry(data)
+        if m is None:
+            return None
+        self.rx_msgs += 1
+        self.rx_lean += 1
+        if self.tap is not None:
+            self.tap(bytes(data))
+        return [m]
 
 
 class UdpInLink(_UdpLink):
