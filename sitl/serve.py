@@ -3,7 +3,7 @@
     rt-sitl serve [--scenario paper|PATH] [--seed N] [--duration S] [--url udpin:127.0.0.1:14560]
                   [--mode lockstep|realtime] [--rate HZ] [--timeout S] [--record truth.npz] [--ready]
                   [--commands mavlink|can] [--can-transport slcan|socketcan] [--can-channel vcan0]
-                  [--can-port P] [--esc-status-rate 20] [--can-capture frames.npz]
+                  [--can-port P] [--esc-status-rate 20] [--can-capture frames.npz] [--jit auto|on|off]
 
 Sends HEARTBEAT (1 Hz wall) and ODOMETRY (#331) at the odometry rate (default: the scenario's control
 rate, 100 Hz): frame_id LOCAL_NED (or LOCAL_FRD with --frame frd), child_frame_id BODY_FRD, the body-to-NED
@@ -29,6 +29,9 @@ publish esc.Status (default 20 Hz each, on the wall clock) with the plant's actu
 Sensor noise and odometry drop-outs come from the scenario's [sensors] table (stream 4 of its seed;
 --no-sensor-errors turns them off). A dropped ODOMETRY is not sent and the plant advances on the held
 command without waiting. The true state of every step is recorded (--record) for the demo's summary.
+
+--jit auto (default) compiles the plant with numba when it is importable (on: required, off: plain Python);
+sitl.cli sets RT_JIT from it before the plant is imported, and one period runs before READY (`plant_mode`).
 """
 from __future__ import annotations
 
