@@ -489,6 +489,10 @@ def run_bench(duration: float = 200.0, ticks: int = 3000, scenario: str = "paper
     })
     if s.get("sitl_rtf") and b.get("sitl_rtf"):
         res["lockstep_rtf_speedup"] = round(float(s["sitl_rtf"]) / float(b["sitl_rtf"]), 2)
+    # per-step budget of the lockstep loop (rtf 50 at 100 Hz needs <= 200 us)
+    for key, d in (("lockstep_step_us", s), ("before_lockstep_step_us", b)):
+        if d.get("wall_s") and d.get("ticks"):
+            res[key] = round(float(d["wall_s"]) / int(d["ticks"]) * 1e6, 1)
     if can:
         res.update(bench_can())
         tmp = tempfile.TemporaryDirectory(prefix="rt-bench-can-")
