@@ -260,3 +260,41 @@ def test_serve_jit_on_without_compilation_is_refused():
         with pytest.raises(ConfigError, match="^jit: 'on'"):
             plant_mode("on", sc)
         assert plant_mode("off", sc) is False
+
+
+@pytest.mark.parametrize("key, value", [("codec", "struct"), ("law_impl", "numba"), ("codec", 1)])
+def test_loop_codec_and_law_impl_are_validated_naming_the_key(key, value):
+    import tomllib
+    from pathlib import Path
+
+    from daemon.config import config_from_dict
+    from vehicle.params import ConfigError
+
+    d = tomllib.loads((Path(__file__).resolve().parents[2] / "daemon" / "config" / "sitl.toml").read_text())
+    d.setdefault("loop", {})[key] = value
+    with pytest.raises(ConfigError, match=f"^loop.{key}"):
+        config_from_dict(d)
+
+
+def test_loop_codec_and_law_impl_select_the_links_codec_and_the_law():
+    import tomllib
+    from pathlib import Path
+
+    from daemon.assemble import open_link
+    from daemon.config import config_from_dict
+    from tracking.blf import BlfController
+    from tracking.blf_float import BlfFloatController
+
+    d = tomllib.loads((Path(__file__).resolve().parents[2] / "daemon" / "config" / "sitl.toml").read_text())
+    d["links"] = dict(d.get("links", {}), vehicle="udpin:127.0.0.1:0", gcs="")
+    shipped = config_from_dict(d)
+    d["loop"] = dict(d.get("loop", {}), codec="pymavlink", law_impl="reference")
+    before = config_from_dict(d)
+    assert isinstance(shipped.make_controller(), BlfFloatController)
+    assert isinstance(before.make_controller(), BlfController)
+    for cfg, lean in ((shipped, True), (before, False)):
+        lk = open_link(cfg, "vehicle")
+        try:
+            assert lk.lean_codec is lean and lk.lean_send is lean
+        finally:
+            lk.close()
