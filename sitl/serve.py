@@ -3,7 +3,7 @@
     rt-sitl serve [--scenario paper|PATH] [--seed N] [--duration S] [--url udpin:127.0.0.1:14560]
                   [--mode lockstep|realtime] [--rate HZ] [--timeout S] [--record truth.npz] [--ready]
                   [--commands mavlink|can] [--can-transport slcan|socketcan] [--can-channel vcan0]
-                  [--can-port P] [--esc-status-rate 20] [--can-capture frames.npz]
+                  [--can-port P] [--esc-status-rate 20] [--can-capture frames.npz] [--jit auto|on|off]
 
 Sends HEARTBEAT (1 Hz wall) and ODOMETRY (#331) at the odometry rate (default: the scenario's control
 rate, 100 Hz): frame_id LOCAL_NED (or LOCAL_FRD with --frame frd), child_frame_id BODY_FRD, the body-to-NED
@@ -29,6 +29,9 @@ publish esc.Status (default 20 Hz each, on the wall clock) with the plant's actu
 Sensor noise and odometry drop-outs come from the scenario's [sensors] table (stream 4 of its seed;
 --no-sensor-errors turns them off). A dropped ODOMETRY is not sent and the plant advances on the held
 command without waiting. The true state of every step is recorded (--record) for the demo's summary.
+
+--jit auto (default) compiles the plant with numba when it is importable (on: required, off: plain Python);
+sitl.cli sets RT_JIT from it before the plant is imported, and one period runs before READY (`plant_mode`).
 """
 from __future__ import annotations
 
@@ -390,6 +393,9 @@ def add_parser(sub):
                    help="accept RawCommand only from this node id (rtd's can.node_id); 0 = any")
     p.add_argument("--can-capture", type=Path, default=None,
                    help="write every CAN frame received from the daemon to this .npz")
+    p.add_argument("--jit", choices=("auto", "on", "off"), default="auto",
+                   help="the plant compiled by numba (vehicle.jit): auto = when numba is importable, on = "
+                        "required, off = plain Python (same results, slower)")
     p.add_argument("--autopilot", choices=("none", "ardusub"), default="none",
                    help="ardusub: emulate ArduSub's MAVLink surface (streams on request, parameters, "
                         "RC_CHANNELS_OVERRIDE to RCIN-passthrough outputs) in front of the plant")
@@ -405,6 +411,25 @@ def add_parser(sub):
     p.set_defaults(func=cmd_serve)
 
 
+def plant_mode(jit: str, sc) -> bool:
+    """Check the plant's mode against --jit (sitl.cli set RT_JIT from it before the plant was imported)
+    and, compiled, run one period on a throwaway plant so the compile (or the cache load) happens before
+    READY, not in the first lockstep step. Returns whether the plant is compiled."""
+    from vehicle.jit import JIT_ENABLED
+
+    if jit == "on" and not JIT_ENABLED:
+        raise ConfigError("jit: 'on' needs numba (pip install region-tracking[fast]) and RT_JIT not forced "
+                          "off before the plant was imported")
+    if jit == "off" and JIT_ENABLED:
+        raise ConfigError("jit: 'off', but the plant was already compiled in this process (RT_JIT=1)")
+    t0 = time.perf_counter()
+    if JIT_ENABLED:
+        warm = sc.make_plant()
+        warm.advance(np.zeros(warm.n_thr), sc.dt)
+    event(log, "sitl_plant", jit=jit, compiled=JIT_ENABLED, warmup_s=round(time.perf_counter() - t0, 3))
+    return JIT_ENABLED
+
+
 def cmd_serve(args) -> int:
     from sitl.scenario import load_scenario
 
@@ -412,6 +437,7 @@ def cmd_serve(args) -> int:
     for h in logging.getLogger().handlers:     # one event per line, key=value, as rtd
         h.setFormatter(KeyValueFormatter())
     sc = load_scenario(args.scenario).with_overrides(seed=args.seed, duration_s=args.duration)
+    compiled = plant_mode(getattr(args, "jit", "auto"), sc)
     ardusub = getattr(args, "autopilot", "none") == "ardusub"
     try:
         link = Link(args.url, "sitl", 1, M.MAV_COMP_ID_AUTOPILOT1 if ardusub else MAV_COMP_ID_VIO)
@@ -444,7 +470,8 @@ def cmd_serve(args) -> int:
     signal.signal(signal.SIGTERM, srv.stop)
     signal.signal(signal.SIGINT, srv.stop)
     if args.ready:
-        info = {"local": link.local_address, "url": args.url, "commands": args.commands}
+        info = {"local": link.local_address, "url": args.url, "commands": args.commands,
+                "plant_compiled": compiled}
         if srv.autopilot is not None:
             info.update(srv.autopilot.info())
         if can is not None:
