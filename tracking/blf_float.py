@@ -27,6 +27,8 @@ import numpy as np
 
 from .blf import BlfGains
 from .controller import Boundaries, ControlOutput, Controller
+from vehicle.dynamics import model_constants, n_terms_f
+
 from .jit import JIT_ACTIVE, maybe_njit
 
 PI = math.pi
@@ -123,59 +125,6 @@ def yaw_terms(z, e, e_dot):
 
 
 @maybe_njit
-def nominal_terms(eta, nu, MC):
-    """n(eta, nu) = C_RB(nu) nu + C_A(nu) nu + D(nu) nu + g(eta), no current: the known part of eq. (4)
-    (Fossen 3.60, 6.43, 6.59-6.61, 4.6); vehicle.dynamics.FastModel.n_terms with nu_c = 0.
-    MC: (m, xg, yg, zg, I_o (9, row-major), M_A diag (6), D_l (6), D_q (6), W - B, gx, gy, gz)."""
-    (m, xg, yg, zg, I00, I01, I02, I10, I11, I12, I20, I21, I22,
-     ma0, ma1, ma2, ma3, ma4, ma5, dl0, dl1, dl2, dl3, dl4, dl5, dq0, dq1, dq2, dq3, dq4, dq5,
-     WB, gx, gy, gz) = MC
-    u, v, w, p, q, r = nu
-    # C_RB(nu) nu = [m (w x v - w x (r_g x w)); m r_g x (w x v) + w x I_o w]   (Fossen 3.60)
-    c0 = q * w - r * v
-    c1 = r * u - p * w
-    c2 = p * v - q * u
-    gw0 = yg * r - zg * q
-    gw1 = zg * p - xg * r
-    gw2 = xg * q - yg * p
-    t0 = m * (c0 - (q * gw2 - r * gw1))
-    t1 = m * (c1 - (r * gw0 - p * gw2))
-    t2 = m * (c2 - (p * gw1 - q * gw0))
-    h0 = I00 * p + I01 * q + I02 * r
-    h1 = I10 * p + I11 * q + I12 * r
-    h2 = I20 * p + I21 * q + I22 * r
-    t3 = m * (yg * c2 - zg * c1) + (q * h2 - r * h1)
-    t4 = m * (zg * c0 - xg * c2) + (r * h0 - p * h2)
-    t5 = m * (xg * c1 - yg * c0) + (p * h1 - q * h0)
-    # C_A(nu) nu = [w x a1; v x a1 + w x a2], a = M_A nu   (Fossen 6.43)
-    a0, a1, a2 = ma0 * u, ma1 * v, ma2 * w
-    b0, b1, b2 = ma3 * p, ma4 * q, ma5 * r
-    t0 += q * a2 - r * a1
-    t1 += r * a0 - p * a2
-    t2 += p * a1 - q * a0
-    t3 += (v * a2 - w * a1) + (q * b2 - r * b1)
-    t4 += (w * a0 - u * a2) + (r * b0 - p * b2)
-    t5 += (u * a1 - v * a0) + (p * b1 - q * b0)
-    # D(nu) nu   (Fossen 6.59-6.61)
-    t0 += (dl0 + dq0 * abs(u)) * u
-    t1 += (dl1 + dq1 * abs(v)) * v
-    t2 += (dl2 + dq2 * abs(w)) * w
-    t3 += (dl3 + dq3 * abs(p)) * p
-    t4 += (dl4 + dq4 * abs(q)) * q
-    t5 += (dl5 + dq5 * abs(r)) * r
-    # g(eta)   (Fossen 4.6)
-    sph, cph = math.sin(eta[3]), math.cos(eta[3])
-    sth, cth = math.sin(eta[4]), math.cos(eta[4])
-    t0 += WB * sth
-    t1 += -WB * cth * sph
-    t2 += -WB * cth * cph
-    t3 += -gy * cth * cph + gz * cth * sph
-    t4 += gz * sth + gx * cth * cph
-    t5 += -gx * cth * sph - gy * sth
-    return t0, t1, t2, t3, t4, t5
-
-
-@maybe_njit
 def observer_step(S, nu, h, K1, K2, K3, K4):
     """Observer (18)-(19), implicit (backward) Euler to the measurement nu over h, per component
     (tracking/observer.py). f_prev, v_hat, d_hat, v_tilde live in S. h <= 0 (first tick, repeated time)
@@ -220,7 +169,10 @@ def blf_law(t, eta, nu, ref, LP, MC, K1, K2, K3, K4, S, O):
      M00, M01, M02, M10, M11, M12, M20, M21, M22,
      Mi00, Mi01, Mi02, Mi10, Mi11, Mi12, Mi20, Mi21, Mi22, t0_1, t0_2) = LP
     (pdx, pdy, pdz, vdx, vdy, vdz, adx, ady, adz, psi_d, psi_d_dot, psi_d_ddot) = ref
-    n0, n1, n2, n3, n4, n5 = nominal_terms(eta, nu, MC)
+    # n(eta, nu) = C_RB(nu) nu + C_A(nu) nu + D(nu) nu + g(eta), no current: the known part of eq. (4)
+    # (Fossen 3.60, 6.43, 6.59-6.61, 4.6): the plant's own float terms (vehicle.dynamics.n_terms_f), MC its
+    # constants (vehicle.dynamics.model_constants)
+    n0, n1, n2, n3, n4, n5 = n_terms_f(MC, eta[3], eta[4], nu[0], nu[1], nu[2], nu[3], nu[4], nu[5], 0.0, 0.0, 0.0)
     S[S_N + 0], S[S_N + 1], S[S_N + 2] = n0, n1, n2
     S[S_N + 3], S[S_N + 4], S[S_N + 5] = n3, n4, n5
     # observer (18)-(19), implicit Euler to this measurement
@@ -473,12 +425,8 @@ class BlfFloatController(Controller):
         self._M_flat = _flat(M1) + _flat(model.M2_inv)
         self._shell_changed()
         p = model.p
-        W, B = float(p.weight), float(p.buoyancy)
-        xg, yg, zg = (float(v) for v in p.r_g)
-        xb, yb, zb = (float(v) for v in p.r_b)
-        self._MC = ((float(p.mass), xg, yg, zg) + _flat(model.I_o) + _flat(np.diag(model.MA))
-                    + _flat(p.damping_linear) + _flat(p.damping_quadratic)
-                    + (W - B, xg * W - xb * B, yg * W - yb * B, zg * W - zb * B))
+        mc = model_constants(p)                    # Fossen (8.1) constants, vehicle.dynamics layout
+        self._MC = mc if JIT_ACTIVE else mc.tolist()
         # (18) on v with k1..k4 and (19) on omega with p1..p4
         self._K = tuple((float(k),) * 3 + (float(pp),) * 3 for k, pp in (
             (g.k1, g.p1), (g.k2, g.p2), (g.k3, g.p3), (g.k4, g.p4)))
