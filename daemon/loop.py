@@ -99,8 +99,8 @@ class Daemon:
             o.mode = lambda: self.safety.mode
         self.monitor = GuaranteeMonitor.from_config(cfg.safety)
         self.breach_policy = BreachPolicy[cfg.safety.breach_policy.upper()]
-        self.anchored = is_anchored(self.ctrl.reference)
-        self._anchor_pending = self.anchored
+        self.anchored = is_anchored(self.ctrl.reference)      # time since arm, also in lockstep
+        self._anchor_pending = True      # the pose of the first law tick after an arm is still to be taken
         self.safety.arm_check = self.arm_check
         self.stats = TickStats(self.period)
         self.feed = TelemetryFeed(cfg.telemetry, clock(), self.safety, self.odom, self.stats, links, self.outputs)
@@ -461,10 +461,12 @@ class Daemon:
             try:
                 eta, nu = self.odom.state()
                 if self._anchor_pending:
-                    self.ctrl.reference.anchor(eta)
                     self._anchor_pending = False
-                    event(log, "reference_anchored", x=float(eta[0]), y=float(eta[1]), z=float(eta[2]),
-                          psi=float(eta[5]))
+                    self.mission.on_arm(eta)           # origin of missions / guided targets in the armed-pose frame
+                    if is_anchored(self.ctrl.reference):     # not once a mission replaced it
+                        self.ctrl.reference.anchor(eta)
+                        event(log, "reference_anchored", x=float(eta[0]), y=float(eta[1]), z=float(eta[2]),
+                              psi=float(eta[5]))
                 out = self.ctrl.step(t, eta, nu)
                 c = out.command
                 mx = float(np.abs(c).max())        # NaN propagates: one reduction checks and bounds
@@ -518,7 +520,7 @@ class Daemon:
                 self._reset_pending = True
                 if ev.kind == "armed":
                     self._mission_start = None
-                    self._anchor_pending = self.anchored
+                    self._anchor_pending = True
 
     # ---- arm conditions ----------------------------------------------------------------------------------
     def arm_check(self, now: float) -> str | None:
@@ -539,10 +541,10 @@ class Daemon:
             return None
         eta, _ = self.odom.state()
         ref = self.ctrl.reference
-        if self.anchored:
+        if is_anchored(ref):
             ref, t = ref.anchored_at(eta), 0.0
         else:
-            t = self.odom.last_time_usec * 1e-6 if self.lockstep else 0.0
+            t = self.odom.last_time_usec * 1e-6 if (self.lockstep and not self.anchored) else 0.0
         rep = self.ctrl.report(t, eta, ref.sample(t))
         if not rep.distance < rep.r_outer:
             return (f"distance to the reference {rep.distance:.2f} m is outside the outer radius "

@@ -14,6 +14,13 @@ Upload (vehicle side of the protocol, docs/operating.md#missions): MISSION_COUNT
 is re-requested every `item_timeout_s`, `max_retries` times, then the transfer is cancelled (MISSION_ACK
 OPERATION_CANCELLED); duplicates and out-of-order items re-request the expected one; a MISSION_ACK from the
 peer cancels; a bad upload is refused whole with its MAV_MISSION_RESULT and leaves the running mission as it was.
+
+Frames: positional items and guided targets in MAV_FRAME_LOCAL_NED, or in the armed-pose frame
+(`wire.mission.ARMED_POSE_FRAME` = MAV_FRAME_LOCAL_FRD: x forward along the heading at arm, y right, z down,
+from the position at arm). The loop hands the pose of the first law tick after each arm to `on_arm`; such
+items keep their frame (a download returns them as uploaded) and are converted to NED with the pose of the
+last arm (`tracking.reference.ArmPose`) whenever a reference is planned from them, so a new arm flies them
+from the new pose. Before the first arm there is no such pose: they are refused (UNSUPPORTED_FRAME).
 """
 from __future__ import annotations
 
@@ -24,12 +31,12 @@ from dataclasses import dataclass, replace
 import numpy as np
 
 from runtime.events import event
-from tracking.reference import PlanLimits, Route, Stop, plan_routes
+from tracking.reference import ArmPose, PlanLimits, Route, Stop, plan_routes
 from tracking.switching import Margins
 from vehicle.kinematics import wrap_angle
 from wire.mavlink import M
-from wire.mission import (INT_XY_SCALE_SPEC, MISSION, NVF_PROGRESS, NVF_WP_DIST, RESULT_NAMES, MissionItem,
-                          item_float_msg, item_from_msg, item_int_msg)
+from wire.mission import (ARMED_POSE_FRAME, INT_XY_SCALE_SPEC, MISSION, NVF_PROGRESS, NVF_WP_DIST, POSITION_FRAMES,
+                          RESULT_NAMES, MissionItem, frame_name, item_float_msg, item_from_msg, item_int_msg)
 
 log = logging.getLogger("rtd")
 SEV_NOTICE, SEV_WARNING, SEV_INFO = 5, 4, 6
@@ -103,6 +110,39 @@ class MissionError(ValueError):
         self.result = result
 
 
+NO_ARM_POSE = ("no arm pose yet: MAV_FRAME_LOCAL_FRD is relative to the vehicle's pose at arm (x forward, "
+               "y right, z down); arm first or use MAV_FRAME_LOCAL_NED")
+YAW_PARAM4 = (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_UNLIM)     # param4 is a yaw (rotated with the frame)
+
+
+def item_in_ned(it: MissionItem, pose: ArmPose | None) -> MissionItem:
+    """`it` with its point (and yaw) in MAV_FRAME_LOCAL_NED: an armed-pose item is p_0 + R_z(psi_0) p
+    (tracking.reference.ArmPose, Fossen 2.18), its yaw psi_0 + yaw; other items unchanged. ValueError for
+    an armed-pose item without a pose."""
+    if it.frame != ARMED_POSE_FRAME:
+        return it
+    if pose is None:
+        raise ValueError(f"item {it.seq}: {NO_ARM_POSE}")
+    if it.command == M.MAV_CMD_DO_CHANGE_SPEED:
+        return replace(it, frame=M.MAV_FRAME_LOCAL_NED)
+    x, y, z = pose.point_to_ned(it.point)
+    p4 = pose.yaw_to_ned(it.param4) if it.command in YAW_PARAM4 and not math.isnan(it.param4) else it.param4
+    return replace(it, frame=M.MAV_FRAME_LOCAL_NED, x=x, y=y, z=z, param4=p4)
+
+
+def items_in_ned(items: list[MissionItem], pose: ArmPose | None, cfg: "MissionConfig") -> list[MissionItem]:
+    """Every item in NED (`item_in_ned`); ValueError naming the item for a converted point beyond
+    `max_distance_m` (an armed-pose item in range from one arm pose can be out of it from another)."""
+    out = []
+    for it in items:
+        n = item_in_ned(it, pose)
+        if n is not it and it.is_nav and not all(abs(v) <= cfg.max_distance_m for v in n.point):
+            raise ValueError(f"item {it.seq}: NED point ({n.x:.2f}, {n.y:.2f}, {n.z:.2f}) from the arm pose is "
+                             f"beyond {cfg.max_distance_m} m")
+        out.append(n)
+    return out
+
+
 def routes_from(items: list[MissionItem], start: int, cfg: MissionConfig) -> list[Route]:
     """The routes of the mission flown from item `start`: the way to the first point is its own run (it
     starts from wherever the vehicle is), then points flown without stopping until a stop: a NAV_WAYPOINT
@@ -142,8 +182,9 @@ def routes_from(items: list[MissionItem], start: int, cfg: MissionConfig) -> lis
     return routes
 
 
-def validate_items(items: list[MissionItem], cfg: MissionConfig) -> None:
-    """The whole upload, before anything changes; raises MissionError(MAV_MISSION_RESULT, reason)."""
+def validate_items(items: list[MissionItem], cfg: MissionConfig, arm_pose: ArmPose | None = None) -> None:
+    """The whole upload, before anything changes; raises MissionError(MAV_MISSION_RESULT, reason). Items in
+    the armed-pose frame are judged converted to NED with `arm_pose` (refused without one)."""
     for it in items:
         w = f"item {it.seq}"
         if it.mission_type != MISSION:
@@ -152,14 +193,17 @@ def validate_items(items: list[MissionItem], cfg: MissionConfig) -> None:
             raise MissionError(M.MAV_MISSION_UNSUPPORTED, f"{w}: command {it.command} not supported "
                                f"(NAV_WAYPOINT, NAV_LOITER_TIME, NAV_LOITER_UNLIM, DO_CHANGE_SPEED)")
         if it.command == M.MAV_CMD_DO_CHANGE_SPEED:
-            if it.frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_MISSION):
-                raise MissionError(M.MAV_MISSION_UNSUPPORTED_FRAME, f"{w}: frame {it.frame}")
+            if it.frame not in (M.MAV_FRAME_LOCAL_NED, M.MAV_FRAME_MISSION, ARMED_POSE_FRAME):
+                raise MissionError(M.MAV_MISSION_UNSUPPORTED_FRAME, f"{w}: frame {frame_name(it.frame)}")
             if not (it.param2 == -1 or (math.isfinite(it.param2) and 0 < it.param2 <= cfg.max_speed_m_s * (1 + 1e-6))):
                 raise MissionError(M.MAV_MISSION_INVALID_PARAM2,
                                    f"{w}: speed {it.param2} not in (0, {cfg.max_speed_m_s}] m/s")
             continue
-        if it.frame != M.MAV_FRAME_LOCAL_NED:
-            raise MissionError(M.MAV_MISSION_UNSUPPORTED_FRAME, f"{w}: frame {it.frame} (only MAV_FRAME_LOCAL_NED)")
+        if it.frame not in POSITION_FRAMES:
+            raise MissionError(M.MAV_MISSION_UNSUPPORTED_FRAME, f"{w}: frame {frame_name(it.frame)} (only "
+                               f"MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD = armed pose)")
+        if it.frame == ARMED_POSE_FRAME and arm_pose is None:
+            raise MissionError(M.MAV_MISSION_UNSUPPORTED_FRAME, f"{w}: {NO_ARM_POSE}")
         for v, res, name in ((it.x, M.MAV_MISSION_INVALID_PARAM5_X, "x"), (it.y, M.MAV_MISSION_INVALID_PARAM6_Y, "y"),
                              (it.z, M.MAV_MISSION_INVALID_PARAM7, "z")):
             if not (math.isfinite(v) and abs(v) <= cfg.max_distance_m):
@@ -174,6 +218,15 @@ def validate_items(items: list[MissionItem], cfg: MissionConfig) -> None:
             raise MissionError(M.MAV_MISSION_INVALID_PARAM4, f"{w}: yaw {it.param4}")
     if not any(it.is_nav for it in items):
         raise MissionError(M.MAV_MISSION_INVALID, "no navigation item")
+    given = items
+    items = [item_in_ned(it, arm_pose) for it in items]          # judged where it would be flown now
+    for it, g in zip(items, given):
+        if g.frame == ARMED_POSE_FRAME and it.is_nav:
+            for v, res, name in ((it.x, M.MAV_MISSION_INVALID_PARAM5_X, "x"),
+                                 (it.y, M.MAV_MISSION_INVALID_PARAM6_Y, "y"), (it.z, M.MAV_MISSION_INVALID_PARAM7, "z")):
+                if not abs(v) <= cfg.max_distance_m:
+                    raise MissionError(res, f"item {it.seq}: NED {name} = {v:.2f} from the arm pose is beyond "
+                                       f"{cfg.max_distance_m} m")
     # a path the reference generator can fly: from the first point, at the speeds and the turn radius
     routes = routes_from(items, 0, cfg)
     R = cfg.turn_radius_m
@@ -231,7 +284,8 @@ class MissionManager:
         self.cfg = cfg
         self.ctrl, self.safety, self.odom, self.stats, self.links = ctrl, safety, odom, stats, links
         self.sys, self.comp = int(source_system), int(source_component)
-        self.items: list[MissionItem] = []      # the accepted mission
+        self.items: list[MissionItem] = []      # the accepted mission, in the frames it was uploaded in
+        self.arm_pose: ArmPose | None = None    # pose of the first law tick after the last arm (on_arm)
         self.intent: tuple = ("config",)        # ("config",) | ("mission", start) | ("guided", target) | ("hold", p)
         self.current = 0                        # MISSION_CURRENT seq
         self.upload: _Upload | None = None
@@ -315,6 +369,13 @@ class MissionManager:
                                  self._mission_builder(self.items, first))
         return True
 
+    def on_arm(self, eta) -> None:
+        """The pose of the first law tick after an arm: origin of the armed-pose frame from now on (called
+        by the loop before that tick's controller step, so a reference planned in it uses this pose)."""
+        self.arm_pose = ArmPose.from_eta(eta)
+        p = self.arm_pose
+        event(log, "arm_pose", x=round(p.x, 4), y=round(p.y, 4), z=round(p.z, 4), psi=round(p.psi, 5))
+
     def on_controller_reset(self) -> None:
         """The controller was reset (arm, recovery): re-plan the intent from where the vehicle is now."""
         kind = self.intent[0]
@@ -380,7 +441,7 @@ class MissionManager:
     def _finish_upload(self, up: _Upload):
         items = up.items
         try:
-            validate_items(items, self.cfg)
+            validate_items(items, self.cfg, self.arm_pose)
         except MissionError as e:
             self.counters["refused"] += 1
             self._last_ack = (up.peer, e.result, up.count)
@@ -436,8 +497,12 @@ class MissionManager:
     def _guided(self, peer: _Peer, m):
         why = ""
         mask = int(m.type_mask)
-        if m.coordinate_frame != M.MAV_FRAME_LOCAL_NED:
-            why = f"coordinate_frame {m.coordinate_frame} (only MAV_FRAME_LOCAL_NED)"
+        frame = int(m.coordinate_frame)
+        if frame not in POSITION_FRAMES:
+            why = (f"coordinate_frame {frame_name(frame)} (only MAV_FRAME_LOCAL_NED, MAV_FRAME_LOCAL_FRD = "
+                   f"armed pose)")
+        elif frame == ARMED_POSE_FRAME and self.arm_pose is None:
+            why = NO_ARM_POSE
         elif mask & MUST_IGNORE != MUST_IGNORE or mask & MUST_USE:
             why = (f"type_mask {mask:#06x}: only position (+ yaw) targets: velocity, acceleration and yaw rate "
                    f"must be ignored, position used, no force")
@@ -447,11 +512,14 @@ class MissionManager:
             if not all(math.isfinite(v) and abs(v) <= self.cfg.max_distance_m for v in p) or \
                     (yaw is not None and not math.isfinite(yaw)):
                 why = f"target {p} yaw {yaw}: not finite or beyond {self.cfg.max_distance_m} m"
+            elif frame == ARMED_POSE_FRAME and not all(abs(v) <= self.cfg.max_distance_m
+                                                       for v in self.arm_pose.point_to_ned(p)):
+                why = f"target {p} from the arm pose: NED point beyond {self.cfg.max_distance_m} m"
         if why:
             event(log, "guided", logging.WARNING, result="refused", reason=why)
             self._text(SEV_WARNING, "guided refused: " + why)
             return
-        target = (p, yaw)
+        target = (p, yaw, frame)
         if self.intent[0] == "guided" and self._same_target(self.intent[1], target):
             self._echo(peer, target)                       # a setpoint stream: the same target again
             return
@@ -459,34 +527,48 @@ class MissionManager:
 
     @staticmethod
     def _same_target(a, b) -> bool:
-        (pa, ya), (pb, yb) = a, b
-        if np.linalg.norm(np.subtract(pa, pb)) > 0.01:
+        (pa, ya, fa), (pb, yb, fb) = a, b
+        if fa != fb or np.linalg.norm(np.subtract(pa, pb)) > 0.01:
             return False
         return (ya is None and yb is None) or (ya is not None and yb is not None and abs(wrap_angle(ya - yb)) < 0.01)
 
     def _echo(self, peer, target):
-        (x, y, z), yaw = target
+        """POSITION_TARGET_LOCAL_NED: the target as it was given (its frame, its numbers)."""
+        (x, y, z), yaw, frame = target
         mask = MUST_IGNORE | (YAW_IGNORE if yaw is None else 0)
         self._send(peer.link, M.MAVLink_position_target_local_ned_message(
-            0, M.MAV_FRAME_LOCAL_NED, mask, x, y, z, 0, 0, 0, 0, 0, 0, 0.0 if yaw is None else yaw, 0.0))
+            0, frame, mask, x, y, z, 0, 0, 0, 0, 0, 0, 0.0 if yaw is None else yaw, 0.0))
+
+    def _target_in_ned(self, target) -> tuple:
+        """(p, yaw) of a guided target in NED: an armed-pose one from the pose of the last arm."""
+        p, yaw, frame = target
+        if frame != ARMED_POSE_FRAME:
+            return p, yaw
+        if self.arm_pose is None:
+            raise ValueError("guided target: " + NO_ARM_POSE)
+        q = self.arm_pose.point_to_ned(p)
+        if not all(abs(v) <= self.cfg.max_distance_m for v in q):
+            raise ValueError(f"guided target: NED point {q} from the arm pose is beyond {self.cfg.max_distance_m} m")
+        return q, None if yaw is None else self.arm_pose.yaw_to_ned(yaw)
 
     # ---- builders (run inside the controller's step at the switch time) -----------------------------------
     def _mission_builder(self, items, start):
+        """Planned at the switch: armed-pose items are converted with the arm pose of that moment."""
         cfg = self.cfg
-        routes = routes_from(items, start, cfg)
         lim = cfg.limits
 
         def build(t, eta, old):
+            routes = routes_from(items_in_ned(items, self.arm_pose, cfg), start, cfg)
             return plan_routes(eta[:3], float(eta[5]), t, routes, lim)
         return build
 
     def _guided_builder(self, target):
-        (p, yaw) = target
         cfg = self.cfg
-        route = Route((p,), (-1,), cfg.guided_speed_m_s, Stop(p, math.inf, yaw), path_yaw=False)
         lim = replace(cfg.limits, turn_radius=0.0)
 
         def build(t, eta, old):
+            p, yaw = self._target_in_ned(target)
+            route = Route((p,), (-1,), cfg.guided_speed_m_s, Stop(p, math.inf, yaw), path_yaw=False)
             return plan_routes(eta[:3], float(eta[5]), t, [route], lim)
         return build
 
@@ -625,10 +707,13 @@ class MissionManager:
     def target_point(self):
         """The point the vehicle is going to: the current item's, the guided target or the hold point."""
         kind = self.intent[0]
-        if kind == "mission" and 0 <= self.current < len(self.items):
-            return self.items[self.current].point
-        if kind == "guided":
-            return self.intent[1][0]
+        try:
+            if kind == "mission" and 0 <= self.current < len(self.items):
+                return item_in_ned(self.items[self.current], self.arm_pose).point
+            if kind == "guided":
+                return self._target_in_ned(self.intent[1])[0]
+        except ValueError:
+            return None
         ref = self.ctrl.reference
         if kind == "hold" and hasattr(ref, "phases"):
             return tuple(ref.phases[-1].ref.p)

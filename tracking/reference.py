@@ -220,6 +220,53 @@ class Waypoints:
 
 
 
+def yaw_rotation(psi: float) -> np.ndarray:
+    """R_z(psi): the rotation about the NED z axis by the heading psi (Fossen 2.18 with phi = theta = 0)."""
+    c, s = math.cos(psi), math.sin(psi)
+    return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+@dataclass(frozen=True)
+class ArmPose:
+    """The vehicle's pose at arm, origin of the armed-pose frame: position (NED, m) and heading psi_0 (rad).
+
+    A point given in that frame (x forward along the heading at arm, y right, z down; MAVLink's
+    MAV_FRAME_LOCAL_FRD with its origin and forward axis fixed at arm) is p_ned = p_0 + R_z(psi_0) p_rel
+    (Fossen 2.18 with phi = theta = 0: roll and pitch at arm are not used, depth stays vertical); a yaw
+    is psi_0 + psi_rel. Pure math."""
+    x: float
+    y: float
+    z: float
+    psi: float
+
+    @classmethod
+    def from_eta(cls, eta) -> "ArmPose":
+        e = np.asarray(eta, dtype=float)
+        if e.shape != (6,) or not np.all(np.isfinite(e)):
+            raise ValueError("armed_pose: the anchor pose must be 6 finite numbers")
+        return cls(float(e[0]), float(e[1]), float(e[2]), float(e[5]))
+
+    @property
+    def origin(self) -> np.ndarray:
+        return np.array([self.x, self.y, self.z])
+
+    def point_to_ned(self, p_rel) -> tuple[float, float, float]:
+        """p_0 + R_z(psi_0) p_rel (Fossen 2.18, phi = theta = 0)."""
+        q = self.origin + yaw_rotation(self.psi) @ np.asarray(p_rel, dtype=float)
+        return (float(q[0]), float(q[1]), float(q[2]))
+
+    def point_from_ned(self, p_ned) -> tuple[float, float, float]:
+        """R_z(psi_0)^T (p_ned - p_0): the inverse of `point_to_ned`."""
+        q = yaw_rotation(self.psi).T @ (np.asarray(p_ned, dtype=float) - self.origin)
+        return (float(q[0]), float(q[1]), float(q[2]))
+
+    def yaw_to_ned(self, yaw_rel: float) -> float:
+        return self.psi + yaw_rel
+
+    def yaw_from_ned(self, yaw_ned: float) -> float:
+        return yaw_ned - self.psi
+
+
 class AnchoredReference:
     """A reference given relative to the vehicle's pose at arm (``frame = "armed_pose"``).
 
@@ -241,13 +288,10 @@ class AnchoredReference:
         return self.origin is not None
 
     def anchor(self, eta) -> None:
-        e = np.asarray(eta, dtype=float)
-        if e.shape != (6,) or not np.all(np.isfinite(e)):
-            raise ValueError("armed_pose: the anchor pose must be 6 finite numbers")
-        self.origin = e[:3].copy()
-        self.psi0 = float(e[5])
-        c, s = math.cos(self.psi0), math.sin(self.psi0)
-        self._R = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+        pose = ArmPose.from_eta(eta)
+        self.origin = pose.origin
+        self.psi0 = pose.psi
+        self._R = yaw_rotation(self.psi0)
 
     def anchored_at(self, eta) -> "AnchoredReference":
         """A copy anchored at `eta` (this one unchanged): what the reference would be after an arm there."""

@@ -30,6 +30,26 @@ STATE_NAMES = {getattr(M, k): k.removeprefix("MISSION_STATE_").lower() for k in 
                if k.startswith("MISSION_STATE_") and k != "MISSION_STATE_ENUM_END"}
 NAV_COMMANDS = (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_LOITER_UNLIM)
 
+#: The armed-pose frame of rtd's missions and guided targets: MAV_FRAME_LOCAL_FRD, "FRD local tangent frame
+#: (x: Forward, y: Right, z: Down) with origin fixed relative to earth; the forward axis is aligned to the
+#: front of the vehicle in the horizontal plane". rtd fixes that origin and forward axis at the vehicle's
+#: pose at the last arm (docs/operating.md#missions-in-the-armed-pose-frame). Not LOCAL_OFFSET_NED (origin
+#: travels with the vehicle, axes north-east) nor BODY_FRD / BODY_OFFSET_NED (origin and axes travel with it).
+ARMED_POSE_FRAME = M.MAV_FRAME_LOCAL_FRD
+#: the frames of positional items and guided targets rtd accepts
+POSITION_FRAMES = (M.MAV_FRAME_LOCAL_NED, ARMED_POSE_FRAME)
+FRAME_NAMES = {M.MAV_FRAME_LOCAL_NED: "ned", ARMED_POSE_FRAME: "armed_pose", M.MAV_FRAME_MISSION: "mission"}
+#: rtctl's --frame names
+FRAME_BY_NAME = {"ned": M.MAV_FRAME_LOCAL_NED, "armed_pose": ARMED_POSE_FRAME}
+
+
+def frame_name(frame: int) -> str:
+    """'ned', 'armed_pose', 'mission', or the MAV_FRAME enum name of another frame."""
+    if frame in FRAME_NAMES:
+        return FRAME_NAMES[frame]
+    e = M.enums["MAV_FRAME"].get(frame)
+    return e.name if e is not None else str(frame)
+
 
 @dataclass(frozen=True)
 class MissionItem:
@@ -222,13 +242,14 @@ class MissionClient:
 
 
 def position_target(x: float, y: float, z: float, yaw: float | None, target_system: int = 1,
-                    target_component: int = 191, time_boot_ms: int = 0):
-    """SET_POSITION_TARGET_LOCAL_NED with position (and yaw, unless None) used, everything else ignored."""
+                    target_component: int = 191, time_boot_ms: int = 0, frame: int = M.MAV_FRAME_LOCAL_NED):
+    """SET_POSITION_TARGET_LOCAL_NED with position (and yaw, unless None) used, everything else ignored;
+    `frame` MAV_FRAME_LOCAL_NED or ARMED_POSE_FRAME (x forward, y right, z down from the pose at arm)."""
     mask = (M.POSITION_TARGET_TYPEMASK_VX_IGNORE | M.POSITION_TARGET_TYPEMASK_VY_IGNORE
             | M.POSITION_TARGET_TYPEMASK_VZ_IGNORE | M.POSITION_TARGET_TYPEMASK_AX_IGNORE
             | M.POSITION_TARGET_TYPEMASK_AY_IGNORE | M.POSITION_TARGET_TYPEMASK_AZ_IGNORE
             | M.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
             | (M.POSITION_TARGET_TYPEMASK_YAW_IGNORE if yaw is None else 0))
     return M.MAVLink_set_position_target_local_ned_message(
-        time_boot_ms, target_system, target_component, M.MAV_FRAME_LOCAL_NED, mask, x, y, z, 0, 0, 0, 0, 0, 0,
+        time_boot_ms, target_system, target_component, frame, mask, x, y, z, 0, 0, 0, 0, 0, 0,
         0.0 if yaw is None else yaw, 0.0)
