@@ -6,9 +6,9 @@
     rtctl disarm  [--connect URL] [--timeout S]
     rtctl plot DIR|LOG.npz|RUN.tlog                         figures of a run's log (same as rt-sitl plot), or
                                                             the funnel figures of rtd's telemetry in a .tlog
-    rtctl mission upload FILE [--connect URL]               QGC .plan or WPL 110 file, MAVLink mission protocol
+    rtctl mission upload FILE [--frame F] [--connect URL]   QGC .plan or WPL 110 file, MAVLink mission protocol
     rtctl mission show [--connect URL] [--save FILE]        the mission rtd holds (and its current item)
-    rtctl goto X Y Z [YAW] [--connect URL]                  guided target (NED m, yaw rad)
+    rtctl goto X Y Z [YAW] [--frame F] [--connect URL]      guided target (m, yaw rad; F ned or armed_pose)
     rtctl hold [--connect URL]                              hold where the vehicle is (NAV_LOITER_UNLIM)
 
 URL: --connect (alias --url), else --config RTD.toml (its [links] gcs), else $RTCTL_CONNECT, else
@@ -80,6 +80,10 @@ def _parser() -> argparse.ArgumentParser:
     q.add_argument("--int-xy-scale", type=float, default=None, metavar="K",
                    help="MISSION_ITEM_INT x/y per metre for local frames (default 1e4, the spec; rtd's "
                         "mission.int_xy_scale must match)")
+    q.add_argument("--frame", choices=("ned", "armed_pose"), default=None,
+                   help="fly the file's local items in this frame: ned (MAV_FRAME_LOCAL_NED) or armed_pose "
+                        "(MAV_FRAME_LOCAL_FRD: x forward, y right, z down from the pose at rtd's last arm); "
+                        "default: each item's frame as the file gives it")
     q.set_defaults(func=cmd_mission_upload)
     q = msub.add_parser("show", help="download and print the mission rtd holds")
     _add_link_args(q, 10.0)
@@ -91,6 +95,9 @@ def _parser() -> argparse.ArgumentParser:
     for k in ("x", "y", "z"):
         p.add_argument(k, type=float)
     p.add_argument("yaw", type=float, nargs="?", default=None, help="yaw in rad (default: keep the heading)")
+    p.add_argument("--frame", choices=("ned", "armed_pose"), default="ned",
+                   help="ned (default): x north, y east, z down, yaw from north; armed_pose (MAV_FRAME_LOCAL_FRD): "
+                        "x forward, y right, z down from the pose at rtd's last arm, yaw from the heading then")
     p.set_defaults(func=cmd_goto)
     p = sub.add_parser("hold", help="hold where the vehicle is (COMMAND_LONG MAV_CMD_NAV_LOITER_UNLIM)")
     _add_link_args(p)
@@ -181,11 +188,14 @@ def _say(texts):
 def cmd_mission_upload(args) -> int:
     from rtctl.client import upload_mission
     from wire.mission_file import MissionFileError, read_mission
+    from wire.mission import FRAME_BY_NAME, frame_name, in_frame
     try:
         items = read_mission(args.file)
     except MissionFileError as e:
         _err(f"mission upload: {e}")
         return 1
+    if args.frame is not None:
+        items = in_frame(items, FRAME_BY_NAME[args.frame])
     url = _url(args)
     try:
         if args.int_xy_scale is not None:
@@ -207,15 +217,16 @@ def cmd_mission_upload(args) -> int:
     if out.result is None:
         _err(f"mission upload: no MISSION_ACK from rtd at {url} within {args.timeout:g} s")
         return 2
-    print(f"mission upload: {len(items)} items from {args.file}: {out.result_name.removeprefix('MAV_MISSION_')} "
-          f"({out.elapsed_s * 1000:.0f} ms)")
+    frames = ", ".join(sorted({frame_name(it.frame) for it in items if it.is_nav}))
+    print(f"mission upload: {len(items)} items ({frames}) from {args.file}: "
+          f"{out.result_name.removeprefix('MAV_MISSION_')} ({out.elapsed_s * 1000:.0f} ms)")
     return 0 if out.result == 0 else 1
 
 
 def cmd_mission_show(args) -> int:
     from rtctl.client import download_mission
     from wire.mission_file import write_wpl
-    from wire.mission import STATE_NAMES
+    from wire.mission import STATE_NAMES, frame_name
     try:
         out, cur = download_mission(_url(args), args.timeout, **_target(args))
     except Unreachable as e:
@@ -226,13 +237,15 @@ def cmd_mission_show(args) -> int:
         return 2
     state = None if cur is None else STATE_NAMES.get(cur.mission_state, str(cur.mission_state))
     if args.json:
-        print(json.dumps({"items": [it.__dict__ for it in out.items], "current": None if cur is None else cur.seq,
-                          "state": state}, indent=2, default=_json_default))
+        print(json.dumps({"items": [dict(it.__dict__, frame_name=frame_name(it.frame)) for it in out.items],
+                          "current": None if cur is None else cur.seq, "state": state}, indent=2,
+                         default=_json_default))
     else:
         print(f"mission: {len(out.items)} items" + ("" if cur is None else f", current {cur.seq}, {state}"))
         for it in out.items:
             mark = ">" if cur is not None and it.seq == cur.seq else " "
-            print(f" {mark}{it.seq:3d}  cmd {it.command:3d}  frame {it.frame:2d}  x {it.x:9.3f}  y {it.y:9.3f}  "
+            print(f" {mark}{it.seq:3d}  cmd {it.command:3d}  frame {it.frame:2d} {frame_name(it.frame):10s}  "
+                  f"x {it.x:9.3f}  y {it.y:9.3f}  "
                   f"z {it.z:8.3f}  p1 {it.param1:g}  p2 {it.param2:g}  p4 {it.param4:g}")
     if args.save:
         args.save.write_text(write_wpl(out.items))
@@ -241,8 +254,10 @@ def cmd_mission_show(args) -> int:
 
 def cmd_goto(args) -> int:
     from rtctl.client import goto
+    from wire.mission import FRAME_BY_NAME
     try:
-        echo, texts = goto(_url(args), args.x, args.y, args.z, args.yaw, args.timeout, **_target(args))
+        echo, texts = goto(_url(args), args.x, args.y, args.z, args.yaw, args.timeout,
+                           frame=FRAME_BY_NAME[args.frame], **_target(args))
     except Unreachable as e:
         _err(f"goto: {e}")
         return 2
@@ -250,7 +265,8 @@ def cmd_goto(args) -> int:
     if echo is None:
         _err("goto: rtd did not take the target (no POSITION_TARGET_LOCAL_NED echo; see rtd's text above)")
         return 1
-    print(f"goto: target ({echo.x:.3f}, {echo.y:.3f}, {echo.z:.3f}) m NED"
+    where = "m NED" if args.frame == "ned" else "m from the arm pose (forward, right, down)"
+    print(f"goto: target ({echo.x:.3f}, {echo.y:.3f}, {echo.z:.3f}) {where}"
           + ("" if args.yaw is None else f", yaw {echo.yaw:.3f} rad") + " accepted by rtd")
     return 0
 

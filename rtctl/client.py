@@ -409,9 +409,10 @@ def download_mission(url: str, timeout: float = 10.0, **target) -> tuple[Transfe
 
 
 def goto(url: str, x: float, y: float, z: float, yaw: float | None, timeout: float = 3.0, retry_s: float = 1.0,
-         **target) -> tuple[object | None, list[str]]:
-    """SET_POSITION_TARGET_LOCAL_NED (position + yaw), resent every `retry_s` until rtd echoes the accepted
-    target (POSITION_TARGET_LOCAL_NED) or `timeout`. Returns (echo or None, rtd's STATUSTEXTs)."""
+         frame: int = M.MAV_FRAME_LOCAL_NED, **target) -> tuple[object | None, list[str]]:
+    """SET_POSITION_TARGET_LOCAL_NED (position + yaw in `frame`: MAV_FRAME_LOCAL_NED or the armed-pose
+    frame), resent every `retry_s` until rtd echoes the accepted target (POSITION_TARGET_LOCAL_NED, same
+    frame) or `timeout`. Returns (echo or None, rtd's STATUSTEXTs)."""
     with DaemonClient(url, **target) as c:
         c.pump(0.1)
         end = time.monotonic() + timeout
@@ -419,11 +420,11 @@ def goto(url: str, x: float, y: float, z: float, yaw: float | None, timeout: flo
         s = c.snap
         while time.monotonic() < end:
             if time.monotonic() >= nxt:
-                c.send(position_target(x, y, z, yaw, c.target_system, c.target_component))
+                c.send(position_target(x, y, z, yaw, c.target_system, c.target_component, frame=frame))
                 nxt = time.monotonic() + retry_s
             c.pump(0.05)
             for m in s.position_targets:
-                if abs(m.x - x) < 1e-3 and abs(m.y - y) < 1e-3 and abs(m.z - z) < 1e-3:
+                if m.coordinate_frame == frame and abs(m.x - x) < 1e-3 and abs(m.y - y) < 1e-3 and abs(m.z - z) < 1e-3:
                     return m, [t.text for t in s.statustexts]
         return None, [t.text for t in s.statustexts]
 

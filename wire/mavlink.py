@@ -705,17 +705,25 @@ class TcpLink(_StreamLink):
 
 
 class SerialLink(_StreamLink):
-    """``/dev/ttyX[,BAUD]``: pyserial, non-blocking (timeout=0, write_timeout=0)."""
+    """``/dev/ttyX[,BAUD]``: pyserial, non-blocking (timeout=0, write_timeout=0), opened with exclusive
+    access (``exclusive=True``: an advisory flock(LOCK_EX | LOCK_NB) on the port, held while it is open): a
+    port another program holds so (MAVProxy, QGC, a second pyserial client) is a LinkError naming it busy,
+    not two writers interleaving frames on one wire. Programs that open the port without flock are not
+    kept out (the lock is advisory)."""
 
     kind = "serial"
 
     def _open(self):
         try:
             import serial   # pyserial; only needed in the field
-            self._serial = serial.Serial(self.spec.device, self.spec.baud, timeout=0, write_timeout=0)
+            self._serial = serial.Serial(self.spec.device, self.spec.baud, timeout=0, write_timeout=0,
+                                         exclusive=True)
         except ImportError as e:
             raise LinkError(f"{self.url}: serial links need pyserial ({e})") from None
         except (OSError, ValueError) as e:
+            if getattr(e, "errno", None) in (errno.EAGAIN, errno.EWOULDBLOCK):      # flock LOCK_NB refused
+                raise LinkError(f"{self.url}: port busy: another program holds {self.spec.device} open with "
+                                f"exclusive access ({e})") from None
             raise self._fail(e) from None
 
     def _recv(self) -> bytes:

@@ -12,7 +12,7 @@ from __future__ import annotations
 import math
 import select
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from .mavlink import M
 
@@ -75,6 +75,13 @@ class MissionItem:
     @property
     def point(self) -> tuple[float, float, float]:
         return (self.x, self.y, self.z)
+
+
+def in_frame(items: list[MissionItem], frame: int) -> list[MissionItem]:
+    """`items` with every positional item in a local frame rtd flies (POSITION_FRAMES) given `frame`
+    instead, numbers unchanged (rtctl mission upload --frame: the same survey flown from the arm pose).
+    Items in other frames are left for rtd to judge."""
+    return [replace(it, frame=frame) if it.is_nav and it.frame in POSITION_FRAMES else it for it in items]
 
 
 def is_local(frame: int) -> bool:

@@ -1,8 +1,10 @@
 """Mission files for `rtctl mission upload`: QGroundControl's `.plan` (JSON) and the plain waypoint file
 MAVProxy writes (`QGC WPL 110`, tab separated: seq current frame command p1 p2 p3 p4 x y z autocontinue).
 
-Items keep their frame and command as written; rtd validates them (MAV_FRAME_LOCAL_NED, x/y/z in metres
-NED). Every line of a WPL file is an item, line 0 included (rtd is no ArduPilot: item 0 is not a home).
+Items keep their frame and command as written (.plan: each SimpleItem's "frame"; WPL: the third column),
+and `write_wpl` writes them back so: rtd validates them (x/y/z in metres; frame 1 MAV_FRAME_LOCAL_NED, or
+20 MAV_FRAME_LOCAL_FRD = rtd's armed-pose frame, x forward, y right, z down from the pose at arm). Every line
+of a WPL file is an item, line 0 included (rtd is no ArduPilot: item 0 is not a home).
 """
 from __future__ import annotations
 
