@@ -445,10 +445,11 @@ class MissionManager:
         except MissionError as e:
             self.counters["refused"] += 1
             self._last_ack = (up.peer, e.result, up.count)
-            self._ack(up.peer, e.result)
             name = RESULT_NAMES.get(e.result, str(e.result))
             event(log, "mission_upload", logging.WARNING, result=name, reason=str(e), count=up.count)
+            # the words first: a client that has the ACK (and stops listening) has the reason too
             self._text(SEV_WARNING, f"mission refused: {name.removeprefix('MAV_MISSION_')}: {e}")
+            self._ack(up.peer, e.result)
             return
         self._request_switch(_Waiter("", "mission", up.peer, items=items), self._mission_builder(items, 0))
 
@@ -606,14 +607,14 @@ class MissionManager:
             if ok or (res is None and not why):
                 self.counters["uploads"] += 1
                 self._last_ack = (w.peer, M.MAV_MISSION_ACCEPTED, len(w.items))
-                self._ack(w.peer, M.MAV_MISSION_ACCEPTED)
                 self._text(SEV_INFO, f"mission of {len(w.items)} items accepted" +
                            ("" if res is not None else " (flown from the next arm)"))
+                self._ack(w.peer, M.MAV_MISSION_ACCEPTED)
             else:
                 self.counters["refused"] += 1
                 self._last_ack = (w.peer, M.MAV_MISSION_DENIED, len(w.items))
-                self._ack(w.peer, M.MAV_MISSION_DENIED)
                 self._text(SEV_WARNING, f"mission refused: {why}")
+                self._ack(w.peer, M.MAV_MISSION_DENIED)
         elif w.kind in ("hold", "start"):
             result = M.MAV_RESULT_ACCEPTED if (ok or res is None and not why) else M.MAV_RESULT_DENIED
             if w.command:
