@@ -119,12 +119,10 @@ def item_in_ned(it: MissionItem, pose: ArmPose | None) -> MissionItem:
     """`it` with its point (and yaw) in MAV_FRAME_LOCAL_NED: an armed-pose item is p_0 + R_z(psi_0) p
     (tracking.reference.ArmPose, Fossen 2.18), its yaw psi_0 + yaw; other items unchanged. ValueError for
     an armed-pose item without a pose."""
-    if it.frame != ARMED_POSE_FRAME:
+    if it.frame != ARMED_POSE_FRAME or not it.is_nav:      # DO_CHANGE_SPEED: no point, nothing to convert
         return it
     if pose is None:
         raise ValueError(f"item {it.seq}: {NO_ARM_POSE}")
-    if it.command == M.MAV_CMD_DO_CHANGE_SPEED:
-        return replace(it, frame=M.MAV_FRAME_LOCAL_NED)
     x, y, z = pose.point_to_ned(it.point)
     p4 = pose.yaw_to_ned(it.param4) if it.command in YAW_PARAM4 and not math.isnan(it.param4) else it.param4
     return replace(it, frame=M.MAV_FRAME_LOCAL_NED, x=x, y=y, z=z, param4=p4)

@@ -6,6 +6,7 @@ with phi = theta = 0."""
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -45,7 +46,11 @@ def test_validation_needs_an_arm_pose_and_judges_the_ned_points():
     with pytest.raises(MissionError, match="no arm pose yet") as e:
         validate_items(SURVEY, cfg, None)
     assert e.value.result == M.MAV_MISSION_UNSUPPORTED_FRAME
+    speed = MissionItem(0, FRD, M.MAV_CMD_DO_CHANGE_SPEED, param2=0.3)         # no point: needs no pose
+    with pytest.raises(MissionError, match="item 1: no arm pose yet"):
+        validate_items([speed] + [replace(it, seq=it.seq + 1) for it in SURVEY], cfg, None)
     validate_items(SURVEY, cfg, ArmPose(1.0, 2.0, 3.0, 1.0))
+    validate_items([speed, replace(SURVEY[0], seq=1, frame=M.MAV_FRAME_LOCAL_NED)], cfg, None)
     with pytest.raises(MissionError, match="NED x = 201") as e:     # 2 m ahead of a pose 199 m north
         validate_items(SURVEY, cfg, ArmPose(199.0, 0.0, 3.0, 0.0))
     assert e.value.result == M.MAV_MISSION_INVALID_PARAM5_X
