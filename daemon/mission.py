@@ -220,8 +220,8 @@ def validate_items(items: list[MissionItem], cfg: MissionConfig, arm_pose: ArmPo
     items = [item_in_ned(it, arm_pose) for it in items]          # judged where it would be flown now
     for it, g in zip(items, given):
         if g.frame == ARMED_POSE_FRAME and it.is_nav:
-            for v, res, name in ((it.x, M.MAV_MISSION_INVALID_PARAM5_X, "x"),
-                                 (it.y, M.MAV_MISSION_INVALID_PARAM6_Y, "y"), (it.z, M.MAV_MISSION_INVALID_PARAM7, "z")):
+            for v, res, name in ((it.x, M.MAV_MISSION_INVALID_PARAM5_X, "x"), (it.y, M.MAV_MISSION_INVALID_PARAM6_Y, "y"),
+                                 (it.z, M.MAV_MISSION_INVALID_PARAM7, "z")):
                 if not abs(v) <= cfg.max_distance_m:
                     raise MissionError(res, f"item {it.seq}: NED {name} = {v:.2f} from the arm pose is beyond "
                                        f"{cfg.max_distance_m} m")

@@ -1,10 +1,10 @@
 """A mission in the armed-pose frame end to end, in real time: `rt-sitl serve` (the paper scenario without
-its current, which would carry the disarmed vehicle off at 0.5 m/s: the plant starts at (1, 1, 1.4) m NED with
-heading -0.35 rad; disturbances and 40 % model error kept) + `rtd` (wall clock, auto-arm off) + `rtctl`. The upload in MAV_FRAME_LOCAL_FRD is refused before the first arm; after
-`rtctl arm` rtd records the pose of its first law tick (event arm_pose) and the same upload is flown to
-p_0 + R_z(psi_0) p_item in NED; `rtctl mission show` returns the items in the frame they were given in. The
-per-tick log is judged: the reference stops exactly at the converted points, the vehicle follows inside
-both funnels."""
+its current, which would carry the disarmed vehicle off at 0.5 m/s: the plant starts at (1, 1, 1.4) m NED
+with heading -0.35 rad; disturbances and 40 % model error kept) + `rtd` (wall clock, auto-arm off) +
+`rtctl`. The upload in MAV_FRAME_LOCAL_FRD is refused before the first arm; after `rtctl arm` rtd records
+the pose of its first law tick (event arm_pose) and the same upload is flown to p_0 + R_z(psi_0) p_item in
+NED; `rtctl mission show` returns the items in the frame they were given in. The per-tick log is judged:
+the reference stops exactly at the converted points, the vehicle follows inside both funnels."""
 from __future__ import annotations
 
 import json

@@ -160,7 +160,8 @@ def test_armed_pose_mission_refused_before_arm_then_flown_from_each_arm_pose(con
         for it in SURVEY[:2]:
             assert np.allclose(pts[it.seq], pose1.point_to_ned(it.point), atol=1e-9), it.seq
         end = dm.ctrl.reference.sample(1e6)              # holding at the last item, its yaw from the arm heading
-        assert np.allclose(end.p, pose1.point_to_ned(SURVEY[2].point)) and abs(wrap_angle(end.psi - pose1.psi - 0.5)) < 1e-9
+        assert np.allclose(end.p, pose1.point_to_ned(SURVEY[2].point))
+        assert abs(wrap_angle(end.psi - pose1.psi - 0.5)) < 1e-9
         # the download is the mission as uploaded: frame and numbers relative to the arm pose
         dm.mission.on_message(lk, _rx(M.MAVLink_mission_request_list_message(1, 191, 0)), clock())
         for s in range(3):
