@@ -99,8 +99,8 @@ class Daemon:
             o.mode = lambda: self.safety.mode
         self.monitor = GuaranteeMonitor.from_config(cfg.safety)
         self.breach_policy = BreachPolicy[cfg.safety.breach_policy.upper()]
-        self.anchored = is_anchored(self.ctrl.reference)      # time since arm, also in lockstep
-        self._anchor_pending = True      # the pose of the first law tick after an arm is still to be taken
+        self.anchored = is_anchored(self.ctrl.reference)
+        self._anchor_pending = self.anchored
         self.safety.arm_check = self.arm_check
         self.stats = TickStats(self.period)
         self.feed = TelemetryFeed(cfg.telemetry, clock(), self.safety, self.odom, self.stats, links, self.outputs)
@@ -455,18 +455,19 @@ class Daemon:
                 self.monitor.reset()
                 self._reset_pending = False
                 self.mission.on_controller_reset()     # re-plans a run-time reference from the pose now
+            arm_tick = self._mission_start is None      # the first law tick after an arm: its pose is the arm pose
             if self._mission_start is None:
                 self._mission_start = t_ref
             t = t_ref if (self.lockstep and not self.anchored) else t_ref - self._mission_start
             try:
                 eta, nu = self.odom.state()
-                if self._anchor_pending:
-                    self._anchor_pending = False
+                if arm_tick:
                     self.mission.on_arm(eta)           # origin of missions / guided targets in the armed-pose frame
-                    if is_anchored(self.ctrl.reference):     # not once a mission replaced it
-                        self.ctrl.reference.anchor(eta)
-                        event(log, "reference_anchored", x=float(eta[0]), y=float(eta[1]), z=float(eta[2]),
-                              psi=float(eta[5]))
+                if self._anchor_pending and is_anchored(self.ctrl.reference):   # not once a mission replaced it
+                    self.ctrl.reference.anchor(eta)
+                    self._anchor_pending = False
+                    event(log, "reference_anchored", x=float(eta[0]), y=float(eta[1]), z=float(eta[2]),
+                          psi=float(eta[5]))
                 out = self.ctrl.step(t, eta, nu)
                 c = out.command
                 mx = float(np.abs(c).max())        # NaN propagates: one reduction checks and bounds
@@ -520,7 +521,7 @@ class Daemon:
                 self._reset_pending = True
                 if ev.kind == "armed":
                     self._mission_start = None
-                    self._anchor_pending = True
+                    self._anchor_pending = self.anchored
 
     # ---- arm conditions ----------------------------------------------------------------------------------
     def arm_check(self, now: float) -> str | None:
