@@ -457,12 +457,15 @@ class Daemon:
                 self.monitor.reset(arm=self._arm_reset)   # a recovery keeps the episode's outside time
                 self._reset_pending = self._arm_reset = False
                 self.mission.on_controller_reset()     # re-plans a run-time reference from the pose now
+            arm_tick = self._mission_start is None      # the first law tick after an arm: its pose is the arm pose
             if self._mission_start is None:
                 self._mission_start = t_ref
             t = t_ref if (self.lockstep and not self.anchored) else t_ref - self._mission_start
             try:
                 eta, nu = self.odom.state()
-                if self._anchor_pending:
+                if arm_tick:
+                    self.mission.on_arm(eta)           # origin of missions / guided targets in the armed-pose frame
+                if self._anchor_pending and is_anchored(self.ctrl.reference):   # not once a mission replaced it
                     self.ctrl.reference.anchor(eta)
                     self._anchor_pending = False
                     event(log, "reference_anchored", x=float(eta[0]), y=float(eta[1]), z=float(eta[2]),
@@ -542,10 +545,10 @@ class Daemon:
             return None
         eta, _ = self.odom.state()
         ref = self.ctrl.reference
-        if self.anchored:
+        if is_anchored(ref):
             ref, t = ref.anchored_at(eta), 0.0
         else:
-            t = self.odom.last_time_usec * 1e-6 if self.lockstep else 0.0
+            t = self.odom.last_time_usec * 1e-6 if (self.lockstep and not self.anchored) else 0.0
         rep = self.ctrl.report(t, eta, ref.sample(t))
         if not rep.distance < rep.r_outer:
             return (f"distance to the reference {rep.distance:.2f} m is outside the outer radius "
