@@ -539,8 +539,9 @@ class Daemon:
         return None
 
     def funnel_refusal(self) -> str | None:
-        """The vehicle's error at the start of the mission, if an arm now would put it outside the outer
-        radius or the yaw funnel (None: inside, or no odometry yet: the health check speaks then)."""
+        """The vehicle's error at the start of the mission, if an arm now would put it outside the shell (beyond
+        the outer radius or inside the inner sphere: the law's feasibility condition) or the yaw funnel
+        (None: inside, or no odometry yet: the health check speaks then)."""
         if self.odom.last is None:
             return None
         eta, _ = self.odom.state()
@@ -553,6 +554,11 @@ class Daemon:
         if not rep.distance < rep.r_outer:
             return (f"distance to the reference {rep.distance:.2f} m is outside the outer radius "
                     f"{rep.r_outer:.2f} m by {rep.distance - rep.r_outer:.2f} m")
+        if not rep.distance > rep.r_inner:
+            return (f"distance to the reference {rep.distance:.2f} m is inside the inner sphere {rep.r_inner:.2f} m "
+                    f"by {rep.r_inner - rep.distance:.2f} m: the law needs the error inside its shell at the start "
+                    f"(the barrier would demand full thrust outward); start the reference at least that far "
+                    f"away, e.g. its first point ahead of the vehicle")
         if not abs(rep.yaw_error) < rep.yaw_bound:
             return (f"yaw error {rep.yaw_error:+.3f} rad is outside the yaw funnel +-{rep.yaw_bound:.3f} rad "
                     f"by {abs(rep.yaw_error) - rep.yaw_bound:.3f} rad")

@@ -36,7 +36,7 @@ def ardusub_cfg(port: int, **sections) -> dict:
         "telemetry": {"rate_hz": 10.0, "heartbeat_hz": 5.0},
         "log": {"format": "kv"},
         "controller": {"type": "blf"},
-        "reference": {"type": "waypoints", "frame": "armed_pose", "points": [[0, 0, 0], [0.5, 0, 0]],
+        "reference": {"type": "waypoints", "frame": "armed_pose", "points": [[0.5, 0, 0], [1.0, 0, 0]],
                       "speed": 0.05, "yaw": 0.0},
     }
     for k, v in sections.items():

@@ -22,7 +22,8 @@ from daemon.outputs import RcOverrideOutput, pwm_curve_for
 from wire import telemetry
 from wire.telemetry import BreachState, Fault
 
-HOLD_REF = {"type": "waypoints", "frame": "armed_pose", "points": [[0, 0, 0], [0.01, 0, 0]], "speed": 0.001,
+# 0.5 m ahead of the pose at arm: inside the shell (0.3 .. 3 m), as an arm requires
+HOLD_REF = {"type": "waypoints", "frame": "armed_pose", "points": [[0.5, 0, 0], [0.51, 0, 0]], "speed": 0.001,
             "yaw": 0.0}
 
 
@@ -230,7 +231,18 @@ def test_armed_pose_reference_is_anchored_at_arm_and_checked():
         r = dm.ctrl.reference
         assert r.anchored and np.allclose(r.origin, ETA[:3], atol=1e-6) and r.psi0 == pytest.approx(ETA[5], abs=1e-6)
         o = dm.stats.last_out
-        assert o.distance < 1e-3 and abs(o.yaw_error) < 1e-5 and o.t == 0.0    # mission time since arm
+        assert abs(o.distance - 0.5) < 1e-3 and abs(o.yaw_error) < 1e-5 and o.t == 0.0   # 0.5 m ahead, t since arm
+    finally:
+        dm.close()
+    # a reference that starts at the vehicle: the error at arm (0 m) is inside the inner sphere: refused
+    dm, clock, cap = make_daemon(arming__auto_arm=False, arming__arm_healthy_s=0.0, arming__check_funnel=True,
+                                 reference=dict(HOLD_REF, points=[[0, 0, 0], [0.01, 0, 0]]))
+    try:
+        for k in range(3):
+            clock.t += 0.001
+            feed(dm, clock, k)
+        ok, ev = dm.safety.arm(dm.safety_now)
+        assert not ok and "inside the inner sphere 0.30 m by 0.30 m" in ev[0].text
     finally:
         dm.close()
 
@@ -326,7 +338,7 @@ def test_wrong_model_on_a_weak_plant_is_stopped_within_the_grace_time(capsys, rh
                                  boundaries__rho_01=rho_01, boundaries__rho_inf1=0.5, boundaries__lambda_1=0.5,
                                  boundaries__rho_02=rho_02,
                                  reference={"type": "waypoints", "frame": "armed_pose",
-                                            "points": [[0, 0, 0], [6, 0, 0]], "speed": 0.6, "yaw": 0.0})
+                                            "points": [[0.5, 0, 0], [6, 0, 0]], "speed": 0.6, "yaw": 0.0})
     rng = np.random.default_rng(0)
     plant = Plant(dm.cfg.vehicle, np.array([0.0, 0.0, 2.0, 0.0, 0.0, 0.0]), np.zeros(6),
                   Current(CurrentSpec(), rng), Disturbance(DisturbanceSpec(), rng), thrust_scale=0.05)
