@@ -33,11 +33,11 @@ BIN = Path(sys.executable).parent
 class MavProxy:
     """mavproxy.py with its stdin on a pipe: `cmd` sends a line, `expect` waits for an output line."""
 
-    def __init__(self, url: str, cwd: Path):
+    def __init__(self, url: str, cwd: Path, options: tuple = ("--no-state",)):
         exe = shutil.which("mavproxy.py", path=str(BIN)) or shutil.which("mavproxy.py")
         assert exe, "mavproxy.py not found (pip install -e .[dev])"
         self.p = subprocess.Popen([PY, exe, f"--master={url}", "--target-system=1", "--target-component=191",
-                                   "--source-system=255", "--no-state"],
+                                   "--source-system=255", *options],
                                   stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                                   cwd=str(cwd), env=env(), start_new_session=True)
         self.lines: list[str] = []

@@ -5,20 +5,13 @@ every frame (the spec: 1e4 for local frames), so the upload is made with `set wp
 (MISSION_ITEM, float metres); with its default the coordinates arrive 1000x too large and rtd refuses them."""
 from __future__ import annotations
 
-import queue
-import re
-import shutil
-import subprocess
-import sys
-import threading
 import time
-from pathlib import Path
 
 import pytest
 
 from runtime.events import parse_kv_line
 from tracking.record import load_log
-from procs import PY, env
+from test_mavproxy import MavProxy
 from test_rtctl import Collector, start_pair
 
 pytest.importorskip("MAVProxy")
@@ -30,58 +23,6 @@ WPL = """QGC WPL 110
 """
 
 
-class MavProxy:
-    def __init__(self, url: str, cwd: Path):
-        exe = shutil.which("mavproxy.py", path=str(Path(sys.executable).parent)) or shutil.which("mavproxy.py")
-        assert exe, "mavproxy.py not found (pip install -e .[dev])"
-        self.p = subprocess.Popen([PY, exe, f"--master={url}", "--target-system=1", "--target-component=191",
-                                   "--source-system=255", "--default-modules=wp", f"--state-basedir={cwd}"],
-                                  stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
-                                  cwd=str(cwd), env=env(), start_new_session=True)
-        self.lines: list[str] = []
-        self.q: queue.Queue = queue.Queue()
-        threading.Thread(target=self._pump, daemon=True).start()
-
-    def _pump(self):
-        for raw in self.p.stdout:
-            line = raw.decode(errors="replace").rstrip()
-            self.lines.append(line)
-            self.q.put(line)
-
-    def cmd(self, line: str):
-        self.lines.append(f">>> {line}")
-        self.p.stdin.write((line + "\n").encode())
-        self.p.stdin.flush()
-
-    def expect(self, pattern: str, timeout: float = 10.0):
-        rx = re.compile(pattern)
-        end = time.monotonic() + timeout
-        while time.monotonic() < end:
-            try:
-                line = self.q.get(timeout=0.1)
-            except queue.Empty:
-                if self.p.poll() is not None:
-                    return None
-                continue
-            m = rx.search(line)
-            if m:
-                return m
-        return None
-
-    def close(self):
-        try:
-            self.p.stdin.close()
-        except OSError:
-            pass
-        try:
-            self.p.wait(5)
-        except subprocess.TimeoutExpired:
-            import os
-            import signal
-            os.killpg(self.p.pid, signal.SIGKILL)
-            self.p.wait(5)
-
-
 def test_mavproxy_wp_load_and_list_against_rtd(procs, tmp_path):
     log_path = tmp_path / "rtd-log.npz"
     sitl, rtd, gport, _ = start_pair(procs, tmp_path, log_path=log_path)
@@ -91,7 +32,7 @@ def test_mavproxy_wp_load_and_list_against_rtd(procs, tmp_path):
         assert col.wait(lambda f: f["mode"] == 1 and f["law_ticks"] > 100, 20.0), "rtd never became active"
         wpl = tmp_path / "survey.waypoints"
         wpl.write_text(WPL)
-        mp = MavProxy(f"udpout:127.0.0.1:{gport}", tmp_path)
+        mp = MavProxy(f"udpout:127.0.0.1:{gport}", tmp_path, ("--default-modules=wp", f"--state-basedir={tmp_path}"))
         assert mp.expect(r"Detected vehicle 1:191", 20.0), "\n".join(mp.lines)
         mp.cmd("set wp_use_mission_int 0")
         mp.cmd(f"wp load {wpl}")

@@ -28,30 +28,9 @@ from wire.dronecan import (
     sanitize_commands,
 )
 
+from tests.unit.test_can import OUR_NODE, dronecan_decode, expected_cmd
+
 ROOT = Path(__file__).resolve().parents[2]
-OUR_NODE = 10
-
-
-def dronecan_decode(msgs):
-    """Reassemble + decode with dronecan's own machinery; raises on bad transfers."""
-    tm = dronecan.transport.TransferManager()
-    out = []
-    for m in msgs:
-        assert m.is_extended_id
-        assert 1 <= len(m.data) <= 8
-        frames = tm.receive_frame(dronecan.transport.Frame(m.arbitration_id, bytes(m.data)))
-        if frames:
-            t = dronecan.transport.Transfer()
-            t.from_frames(frames)
-            out.append(t)
-    assert not tm.active_transfers, "unterminated transfer"
-    return out
-
-
-def expected_cmd(u):
-    a = np.array(u, dtype=float)
-    a[~np.isfinite(a)] = 0.0
-    return [int(round(x * 8191)) for x in np.clip(a, -1, 1)]
 
 
 def crc16_ccitt(data: bytes, crc: int = 0xFFFF) -> int:
