@@ -164,17 +164,8 @@ class FastModel(Model):
     def __init__(self, p: VehicleParams):
         super().__init__(p)
         self._Mi = self.M_inv.tolist()
-        self._Io = self.I_o.tolist()
         self._ma = np.diag(self.MA).tolist()
-        self._dl_l = self._dl.tolist()
-        self._dq_l = self._dq.tolist()
-        self._rg = p.r_g.tolist()
-        W, B = float(p.weight), float(p.buoyancy)     # plain floats: numpy scalars are 10x slower here
-        self._WB = W - B
-        xg, yg, zg = p.r_g.tolist()
-        xb, yb, zb = p.r_b.tolist()
-        self._gx, self._gy, self._gz = xg * W - xb * B, yg * W - yb * B, zg * W - zb * B
-        self._mass = float(p.mass)
+        self._k = model_constants(p).tolist()   # plain floats: numpy scalars are 10x slower here
 
     def nu_dot_fast(self, eta, nu, tau, vc=(0.0, 0.0, 0.0), vc_dot=None):
         """eta, nu, tau: sequences of floats; vc: body-frame current (linear), vc_dot its derivative.
@@ -195,57 +186,10 @@ class FastModel(Model):
         return np.array(self.n_terms(eta.tolist(), nu.tolist()))
 
     def n_terms(self, eta, nu, vc=(0.0, 0.0, 0.0)) -> list:
-        """C_RB(nu) nu + C_A(nu_r) nu_r + D(nu_r) nu_r + g(eta) as a list of floats."""
-        m = self._mass
+        """C_RB(nu) nu + C_A(nu_r) nu_r + D(nu_r) nu_r + g(eta) as a list of floats (Fossen 3.60, 6.43,
+        6.59-6.61, 4.6), vc the body-frame current: `n_terms_f` on this vehicle's constants."""
         u, v, w, p, q, r = nu
-        xg, yg, zg = self._rg
-        # C_RB(nu) nu = [m (w x v - w x (r_g x w)); m r_g x (w x v) + w x I_o w]   (Fossen 3.60)
-        c0 = q * w - r * v
-        c1 = r * u - p * w
-        c2 = p * v - q * u
-        gw0 = yg * r - zg * q
-        gw1 = zg * p - xg * r
-        gw2 = xg * q - yg * p
-        t0 = m * (c0 - (q * gw2 - r * gw1))
-        t1 = m * (c1 - (r * gw0 - p * gw2))
-        t2 = m * (c2 - (p * gw1 - q * gw0))
-        Io = self._Io
-        h0 = Io[0][0] * p + Io[0][1] * q + Io[0][2] * r
-        h1 = Io[1][0] * p + Io[1][1] * q + Io[1][2] * r
-        h2 = Io[2][0] * p + Io[2][1] * q + Io[2][2] * r
-        t3 = m * (yg * c2 - zg * c1) + (q * h2 - r * h1)
-        t4 = m * (zg * c0 - xg * c2) + (r * h0 - p * h2)
-        t5 = m * (xg * c1 - yg * c0) + (p * h1 - q * h0)
-        # relative velocity
-        ur, vr, wr = u - vc[0], v - vc[1], w - vc[2]
-        ma = self._ma
-        a0, a1, a2 = ma[0] * ur, ma[1] * vr, ma[2] * wr
-        b0, b1, b2 = ma[3] * p, ma[4] * q, ma[5] * r
-        # C_A(nu_r) nu_r = [w x a1; v_r x a1 + w x a2]   (Fossen 6.43)
-        t0 += q * a2 - r * a1
-        t1 += r * a0 - p * a2
-        t2 += p * a1 - q * a0
-        t3 += (vr * a2 - wr * a1) + (q * b2 - r * b1)
-        t4 += (wr * a0 - ur * a2) + (r * b0 - p * b2)
-        t5 += (ur * a1 - vr * a0) + (p * b1 - q * b0)
-        # D(nu_r) nu_r   (Fossen 6.59-6.61)
-        dl, dq = self._dl_l, self._dq_l
-        nr = (ur, vr, wr, p, q, r)
-        ts = [t0, t1, t2, t3, t4, t5]
-        for i in range(6):
-            x = nr[i]
-            ts[i] += (dl[i] + dq[i] * abs(x)) * x
-        # g(eta)   (Fossen 4.6)
-        sph, cph = math.sin(eta[3]), math.cos(eta[3])
-        sth, cth = math.sin(eta[4]), math.cos(eta[4])
-        WB, gx, gy, gz = self._WB, self._gx, self._gy, self._gz
-        ts[0] += WB * sth
-        ts[1] += -WB * cth * sph
-        ts[2] += -WB * cth * cph
-        ts[3] += -gy * cth * cph + gz * cth * sph
-        ts[4] += gz * sth + gx * cth * cph
-        ts[5] += -gx * cth * sph - gy * sth
-        return ts
+        return list(n_terms_f(self._k, eta[3], eta[4], u, v, w, p, q, r, vc[0], vc[1], vc[2]))
 
 
 # ---- the same equations as float functions (numba subset) ---------------------------------------------
