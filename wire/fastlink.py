@@ -5,6 +5,8 @@
 * HIL_ACTUATOR_CONTROLS (#93): encode `encode_actuator_controls(...)`, `pack_actuator_controls(mav, ...)`
   (rtd), decode `decode_actuator_controls(frame) -> ActuatorControls | None` (rt-sitl serve)
 * encode RC_CHANNELS_OVERRIDE (#70): `encode_rc_channels_override(...)`
+* encode ATTITUDE_QUATERNION (#31): `encode_attitude_quaternion(...)`, `pack_attitude_quaternion(mav, ...)`
+  (rt-sitl serve's attitude stream of the split-stream odometry)
 * `decode(frame)`: the decoder of the frame's message id (ODOMETRY, HIL_ACTUATOR_CONTROLS), else None
 * `skim_decoder(crc_extra, parse_ids)`: a `decode` that also takes any other message with a known CRC_EXTRA
   as a `Frame` (header fields only, CRC checked, payload not unpacked): what a reader that does not look at
@@ -34,8 +36,10 @@ IFLAG_SIGNED = 0x01
 ODOMETRY_ID = 331
 HIL_ACTUATOR_CONTROLS_ID = 93
 RC_CHANNELS_OVERRIDE_ID = 70
+ATTITUDE_QUATERNION_ID = 31
 #: CRC_EXTRA of each message (the seed MAVLink derives from the message's definition in common.xml)
-CRC_EXTRA = {ODOMETRY_ID: 91, HIL_ACTUATOR_CONTROLS_ID: 47, RC_CHANNELS_OVERRIDE_ID: 124}
+CRC_EXTRA = {ODOMETRY_ID: 91, HIL_ACTUATOR_CONTROLS_ID: 47, RC_CHANNELS_OVERRIDE_ID: 124,
+             ATTITUDE_QUATERNION_ID: 246}
 
 _HEADER = struct.Struct("<BBBBBBBHB")
 # ODOMETRY in wire order: time_usec, x, y, z, q[4], vx, vy, vz, rollspeed, pitchspeed, yawspeed,
@@ -52,6 +56,9 @@ _HIL_ACTUATOR_CONTROLS = struct.Struct("<QQ16fB")
 HIL_ACTUATOR_CONTROLS_LEN = _HIL_ACTUATOR_CONTROLS.size     # 81
 # RC_CHANNELS_OVERRIDE in wire order: chan1..8_raw, target_system, target_component, chan9..18_raw
 _RC_CHANNELS_OVERRIDE = struct.Struct("<8HBB10H")
+# ATTITUDE_QUATERNION in wire order: time_boot_ms, q1..q4, rollspeed, pitchspeed, yawspeed, then the MAVLink 2
+# extension repr_offset_q[4] (zeros: no offset; cut with the other trailing zeros)
+_ATTITUDE_QUATERNION = struct.Struct("<I7f4f")
 _MAV_MODE_FLAG_SAFETY_ARMED = 128
 _ZERO16 = (0.0,) * 16
 #: ODOMETRY covariance "unknown" (first element NaN, wire.mavlink.NAN21), both covariances, packed once
@@ -281,6 +288,24 @@ def pack_odometry(mav, time_usec: int, eta, nu, frame_id: int, child_frame_id: i
                + _UNKNOWN_COVARIANCES
                + _ODOMETRY_TAIL.pack(frame_id, child_frame_id, 0, _MAV_ESTIMATOR_TYPE_NAIVE, 0))
     return encode_frame(ODOMETRY_ID, payload, mav.seq, mav.srcSystem, mav.srcComponent)
+
+
+def encode_attitude_quaternion(seq: int, src_system: int, src_component: int, time_boot_ms: int, q, rates,
+                               repr_offset_q=(0.0, 0.0, 0.0, 0.0)) -> bytes:
+    """ATTITUDE_QUATERNION (#31): time_boot_ms (uint32), q = (q1..q4) = (w, x, y, z), rates = (rollspeed,
+    pitchspeed, yawspeed) rad/s, repr_offset_q (the extension, default no offset)."""
+    payload = _ATTITUDE_QUATERNION.pack(int(time_boot_ms), q[0], q[1], q[2], q[3], rates[0], rates[1], rates[2],
+                                        *repr_offset_q)
+    return encode_frame(ATTITUDE_QUATERNION_ID, payload, seq, src_system, src_component)
+
+
+def pack_attitude_quaternion(mav, time_boot_ms: int, q, rates) -> bytes:
+    """The frame of pymavlink's MAVLink_attitude_quaternion_message(time_boot_ms, *q, *rates).pack(mav), with
+    mav's seq and ids (mav.seq not advanced, as with pymavlink's pack); pymavlink packs it when mav signs."""
+    if mav.signing.sign_outgoing:
+        from .mavlink import M
+        return M.MAVLink_attitude_quaternion_message(int(time_boot_ms), *q, *rates).pack(mav)
+    return encode_attitude_quaternion(mav.seq, mav.srcSystem, mav.srcComponent, time_boot_ms, q, rates)
 
 
 class Frame(NamedTuple):

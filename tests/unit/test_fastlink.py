@@ -34,7 +34,8 @@ def _same(a, b):
 
 def test_crc_extra_is_pymavlinks():
     assert fl.CRC_EXTRA == {cls.id: cls.crc_extra for cls in (
-        M.MAVLink_odometry_message, M.MAVLink_hil_actuator_controls_message, M.MAVLink_rc_channels_override_message)}
+        M.MAVLink_odometry_message, M.MAVLink_hil_actuator_controls_message, M.MAVLink_rc_channels_override_message,
+        M.MAVLink_attitude_quaternion_message)}
 
 
 @SETTINGS
@@ -236,6 +237,35 @@ def test_pack_odometry_signs_with_pymavlink():
     rx.signing.secret_key = bytes(range(32))
     m = rx.parse_buffer(buf)[0]
     assert m.get_type() == "ODOMETRY" and m._signed and m.time_usec == 1000
+
+
+# ---- the SITL's attitude stream (split-stream odometry): ATTITUDE_QUATERNION encoded ---------------------------
+
+@SETTINGS
+@given(u8, u8, u8, st.integers(0, 2 ** 32 - 1), st.lists(f32, min_size=4, max_size=4),
+       st.lists(f32, min_size=3, max_size=3), st.lists(f32, min_size=4, max_size=4))
+def test_attitude_quaternion_frame_is_pymavlinks(seq, sysid, compid, time_boot_ms, q, rates, offset):
+    want = M.MAVLink_attitude_quaternion_message(time_boot_ms, *q, *rates, offset).pack(_mav(seq, sysid, compid))
+    assert fl.encode_attitude_quaternion(seq, sysid, compid, time_boot_ms, q, rates, offset) == want
+    mav = _mav(seq, sysid, compid)
+    want0 = M.MAVLink_attitude_quaternion_message(time_boot_ms, *q, *rates).pack(_mav(seq, sysid, compid))
+    assert fl.pack_attitude_quaternion(mav, time_boot_ms, q, rates) == want0
+    assert mav.seq == seq                        # as pymavlink's pack: the caller advances seq
+    m = new_mav(1, 191).parse_buffer(want0)[0]   # and pymavlink reads it back (truncated extension included)
+    assert m.get_type() == "ATTITUDE_QUATERNION" and m.time_boot_ms == time_boot_ms
+    assert all(_same(a, float(np.float32(b))) for a, b in zip((m.q1, m.q2, m.q3, m.q4), q))
+
+
+def test_pack_attitude_quaternion_signs_with_pymavlink():
+    mav = _mav(7, 1, 197)
+    mav.signing.secret_key = bytes(range(32))
+    mav.signing.sign_outgoing = True
+    buf = fl.pack_attitude_quaternion(mav, 1234, (1.0, 0.0, 0.0, 0.0), (0.1, 0.2, 0.3))
+    assert buf[2] & fl.IFLAG_SIGNED
+    rx = new_mav(1, 191)
+    rx.signing.secret_key = bytes(range(32))
+    m = rx.parse_buffer(buf)[0]
+    assert m.get_type() == "ATTITUDE_QUATERNION" and m._signed and m.time_boot_ms == 1234
 
 
 @SETTINGS
