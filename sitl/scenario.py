@@ -42,9 +42,10 @@ BETWEEN_SAMPLES = ("hold", "repeat", "predict")
 
 @dataclass(frozen=True)
 class SensorSpec:
-    """Odometry imperfections. Applied by `rt-sitl serve` over MAVLink (white noise and drop-outs only:
-    it refuses the other keys) and by the in-process `rt-sitl run` (all of them, sitl.environment.
-    SensorModel; noise and drop-outs drawn from the same stream in the same order as over MAVLink).
+    """Odometry imperfections. Applied by the in-process `rt-sitl run` (sitl.environment.SensorModel) and
+    by `rt-sitl serve` over MAVLink (sitl.serve.SensorStreams: the same draws from the same stream in the
+    same order; between_samples is the in-process controller's, over MAVLink rtd decides; in lockstep a
+    stream rtd ticks on must come every step: `udp_unsupported`).
 
     White noise (standard deviations) and constant biases on position (NED, m), attitude (rad), body
     velocity (m/s) and body rates (rad/s); random drop-outs per odometry message; outage windows
@@ -97,12 +98,18 @@ class SensorSpec:
         return np.array(self.position_bias_m + self.attitude_bias_rad + self.velocity_bias_m_s
                         + self.rate_bias_rad_s, dtype=float)
 
-    def udp_unsupported(self) -> list:
-        """The keys set away from their defaults that `rt-sitl serve` cannot apply over MAVLink."""
-        d = SensorSpec()
-        return [k for k in ("position_bias_m", "attitude_bias_rad", "velocity_bias_m_s", "rate_bias_rad_s",
-                            "outages", "latency_s", "odometry_rate_hz", "between_samples")
-                if getattr(self, k) != getattr(d, k)]
+    def udp_unsupported(self, lockstep: bool = True, step_rate_hz: float = 0.0) -> list:
+        """The keys `rt-sitl serve` cannot apply over MAVLink at this pacing (step rate: the SITL's control
+        rate). In lockstep rtd ticks on every message of the stream it ticks on (ODOMETRY; with
+        attitude_rate_hz > 0 the ATTITUDE_QUATERNION of the split streams), one a step: a stream slower
+        than the steps cannot tick it every control step, so that rate is refused (the way out:
+        attitude_rate_hz >= the control rate, or the wall clock). Realtime pacing applies every key.
+        between_samples is never refused: over MAVLink rtd decides what happens between samples."""
+        if not lockstep:
+            return []
+        if self.attitude_rate_hz > 0:
+            return ["attitude_rate_hz"] if self.attitude_rate_hz < step_rate_hz - 1e-9 else []
+        return ["odometry_rate_hz"] if 0 < self.odometry_rate_hz < step_rate_hz - 1e-9 else []
 
 
 @dataclass

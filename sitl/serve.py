@@ -81,11 +81,124 @@ def skim_decoder():
 #: the link's counters in the statistics (DONE, the record's meta): what arrived, what the lean codec took
 LINK_COUNTERS = ("rx_datagrams", "rx_msgs", "rx_lean", "tx_msgs", "tx_errors")
 
+#: ODOMETRY q of the split streams' position message: q[0] NaN = no attitude in this message
+NO_ATTITUDE = (math.nan, 0.0, 0.0, 0.0)
+
 # the status codes as plain ints: an IntEnum written into (or compared with) a numpy array costs numpy's
 # attribute probes of the enum object (~5 us per step)
 ST_OK, ST_MISSING, ST_DROPPED, ST_HELD, ST_IDLE = (int(StepStatus.OK), int(StepStatus.MISSING),
                                                    int(StepStatus.DROPPED), int(StepStatus.HELD),
                                                    int(StepStatus.IDLE))
+
+
+#: what became of the sample a step delivers (`SensorStreams`): sent, lost to a drop-out, lost in an outage
+SENT, DROPPED_SAMPLE, LOST_SAMPLE = 0, 1, 2
+
+
+class SensorStreams:
+    """The scenario's [sensors] over MAVLink (`rt-sitl serve`): what the in-process model
+    (sitl.environment.SensorModel) delivers, as messages, on the same draws.
+
+    Per step k (plant time t = k dt), in SensorModel.measure's order and with its draws from the same
+    generator (stream 4): when an odometry sample is due (every step, or the first step at or after each
+    multiple of 1/odometry_rate_hz) a drop-out draw rng.random() when dropout_probability > 0; then, if not
+    dropped, (x + rng.standard_normal(12) * noise) + bias; a sample taken in an outage window is lost. With
+    attitude_rate_hz > 0 the attitude stream then draws the same way on its own grid (drop-out, then
+    rng.standard_normal(6) on attitude and rates); the outages are the position stream's (the DVL's).
+    A sample measured at t is delivered at the first step at or after t + latency_s, stamped with its
+    measurement time (its step's time_usec); drop-outs and outage losses are delivered as markers, so a
+    step knows why it has nothing to send. Pure: no I/O.
+
+    `step(k, t, x)` -> (odometry, attitude): the samples delivered at step k, each (kind, k_sample,
+    values) with kind SENT (values: 12 floats eta | nu, or 6: attitude | rates), DROPPED_SAMPLE or
+    LOST_SAMPLE (values None), in measurement order."""
+
+    def __init__(self, spec, rng: np.random.Generator, dt: float):
+        self.rng = rng
+        self.dt = float(dt)
+        self.noise = spec.noise
+        self.any_noise = bool(np.any(self.noise))
+        self.bias = spec.bias
+        self.noise6 = np.concatenate((self.noise[3:6], self.noise[9:]))
+        self.bias6 = np.concatenate((self.bias[3:6], self.bias[9:]))
+        self.p_drop = float(spec.dropout_probability)
+        self.latency = float(spec.latency_s)
+        self.rate = float(spec.odometry_rate_hz)
+        self.att_rate = float(spec.attitude_rate_hz)
+        self.split = self.att_rate > 0
+        self.outages = tuple(tuple(w) for w in spec.outages)
+        self._next = 0.0
+        self._next_att = 0.0
+        self._queue: list = []          # (deliver_at, kind, k_sample, values), in measurement order
+        self._att_queue: list = []
+        self.samples = self.dropped = self.lost_in_outage = 0
+        self.attitude_samples = self.attitude_dropped = 0
+
+    def in_outage(self, t: float) -> bool:
+        return any(a <= t < b for a, b in self.outages)
+
+    @staticmethod
+    def _grid_due(t: float, rate: float, nxt: float):
+        """(due, next grid time) of a stream at `rate` (0: every step), as SensorModel's grid."""
+        if rate <= 0:
+            return True, nxt
+        if t + 1e-9 >= nxt:
+            period = 1.0 / rate
+            return True, (math.floor((t + 1e-9) / period) + 1) * period
+        return False, nxt
+
+    @staticmethod
+    def _deliver(queue: list, t: float) -> list:
+        out = []
+        while queue and queue[0][0] <= t + 1e-9:
+            out.append(queue.pop(0)[1:])
+        return out
+
+    def step(self, k: int, t: float, x) -> tuple[list, list]:
+        rng = self.rng
+        due, self._next = self._grid_due(t, self.rate, self._next)
+        if due:
+            self.samples += 1
+            if self.p_drop > 0 and rng.random() < self.p_drop:
+                self.dropped += 1
+                self._queue.append((t + self.latency, DROPPED_SAMPLE, k, None))
+            else:
+                v = x + rng.standard_normal(12) * self.noise if self.any_noise else x
+                v = v + self.bias
+                if self.in_outage(t):
+                    self.lost_in_outage += 1
+                    self._queue.append((t + self.latency, LOST_SAMPLE, k, None))
+                else:
+                    self._queue.append((t + self.latency, SENT, k, v.tolist()))
+        odo = self._deliver(self._queue, t)
+        if not self.split:
+            return odo, []
+        due, self._next_att = self._grid_due(t, self.att_rate, self._next_att)
+        if due:
+            self.attitude_samples += 1
+            if self.p_drop > 0 and rng.random() < self.p_drop:
+                self.attitude_dropped += 1
+                self._att_queue.append((t + self.latency, DROPPED_SAMPLE, k, None))
+            else:
+                a = np.concatenate((x[3:6], x[9:]))
+                if self.any_noise:
+                    a = a + rng.standard_normal(6) * self.noise6
+                a = a + self.bias6
+                self._att_queue.append((t + self.latency, SENT, k, a.tolist()))
+        return odo, self._deliver(self._att_queue, t)
+
+    def stats(self) -> dict:
+        return {"samples": self.samples, "dropped": self.dropped, "lost_in_outage": self.lost_in_outage,
+                "attitude_samples": self.attitude_samples, "attitude_dropped": self.attitude_dropped,
+                "latency_s": self.latency, "odometry_rate_hz": self.rate, "attitude_rate_hz": self.att_rate,
+                "split": self.split}
+
+
+def needs_streams(spec) -> bool:
+    """Does the [sensors] table need `SensorStreams` (anything beyond white noise and drop-outs, which the
+    step loop's own draw applies: the default path, byte for byte as before)?"""
+    return bool(np.any(spec.bias) or spec.outages or spec.latency_s > 0 or spec.odometry_rate_hz > 0
+                or spec.attitude_rate_hz > 0)
 
 
 class SitlServer:
@@ -111,11 +224,16 @@ class SitlServer:
         if not (self.rate > 0 and math.isfinite(self.rate)):
             raise ConfigError("rate: must be > 0")
         self.dt = 1.0 / self.rate
-        unsupported = sc.sensors.udp_unsupported() if sensor_errors else []
+        unsupported = sc.sensors.udp_unsupported(mode == "lockstep", self.rate) if sensor_errors else []
         if unsupported:
-            what = [f"sensors.{k}" for k in unsupported]
-            raise ConfigError(f"{what[0]}: not applied over MAVLink by rt-sitl serve (use rt-sitl run; "
-                              f"all: {', '.join(what)})")
+            key = f"sensors.{unsupported[0]}"
+            one = unsupported[0] == "odometry_rate_hz"
+            raise ConfigError(
+                f"{key}: {getattr(sc.sensors, unsupported[0]):g} Hz is slower than the {self.rate:g} Hz control "
+                f"rate: in lockstep rtd ticks on each {'ODOMETRY' if one else 'ATTITUDE_QUATERNION'} the SITL "
+                f"sends, so it could not tick every control step. Set sensors.attitude_rate_hz >= {self.rate:g} "
+                f"(an AHRS stream rtd ticks on, the position at sensors.odometry_rate_hz; rtd odometry.streams "
+                f"= \"split\") or run on the wall clock (--mode realtime; rt-sitl demo --realtime)")
         self.timeout_s = float(timeout_s)
         self.connect_timeout_s = float(connect_timeout_s)
         self.frame_id = M.MAV_FRAME_LOCAL_NED if frame == "ned" else M.MAV_FRAME_LOCAL_FRD
@@ -129,6 +247,12 @@ class SitlServer:
                               + [s.velocity_noise_m_s] * 3 + [s.rate_noise_rad_s] * 3) if sensor_errors \
             else np.zeros(12)
         self.p_drop = s.dropout_probability if sensor_errors else 0.0
+        # bias, latency, rates, outages, split streams: the sensor pipeline (None: the default path's own draw)
+        self.streams = SensorStreams(s, self.rng, self.dt) if sensor_errors and needs_streams(s) else None
+        if self.streams is not None and autopilot is not None:
+            raise ConfigError("sensors: bias, latency_s, odometry_rate_hz, attitude_rate_hz and outages are not "
+                              "applied with --autopilot ardusub (its own streams); use --no-sensor-errors")
+        self.odometry_sent = self.attitude_sent = 0
         self.steps = int(round(sc.duration_s / self.dt))
         n = self.steps
         self.rec_t = np.zeros(n)
@@ -254,7 +378,11 @@ class SitlServer:
 
     def _send_odometry(self, t_us: int, x) -> float:
         """Step k's ODOMETRY of the true state x (eta | nu) plus noise; returns the wall time it was sent."""
-        v = self._measured(x)
+        return self._send_measured(t_us, self._measured(x))
+
+    def _send_measured(self, t_us: int, v) -> float:
+        """The ODOMETRY of the measured state v (12 floats, eta | nu) stamped t_us; returns the wall time it
+        was sent."""
         quat = euler_to_quaternion(v[3], v[4], v[5])
         link = self.link
         if self.lean:
@@ -263,6 +391,40 @@ class SitlServer:
             link.send_frame(buf)
             return t_sent
         buf = link.pack(odometry(t_us, v[:6], v[6:], self.frame_id, M.MAV_FRAME_BODY_FRD, quat))
+        t_sent = self.clock()
+        link.write(buf)
+        return t_sent
+
+    def _send_position(self, t_us: int, v) -> float:
+        """The split streams' position ODOMETRY of the measured state v (12 floats; only x, y, z and vx, vy,
+        vz are sent): q[0] and the body rates NaN (no attitude in this message); returns the wall time."""
+        nu = (v[6], v[7], v[8], math.nan, math.nan, math.nan)
+        link = self.link
+        self.odometry_sent += 1
+        if self.lean:
+            buf = fastlink.pack_odometry(link.mav, t_us, v, nu, self.frame_id, M.MAV_FRAME_BODY_FRD, NO_ATTITUDE)
+            t_sent = self.clock()
+            link.send_frame(buf)
+            return t_sent
+        buf = link.pack(odometry(t_us, v[:6], nu, self.frame_id, M.MAV_FRAME_BODY_FRD, NO_ATTITUDE))
+        t_sent = self.clock()
+        link.write(buf)
+        return t_sent
+
+    def _send_attitude(self, time_boot_ms: int, a) -> float:
+        """The split streams' ATTITUDE_QUATERNION of the measured attitude and rates a (6 floats: phi, theta,
+        psi, p, q, r): q1..q4 the body-to-NED quaternion (w, x, y, z), as rtd's ArduPilot source reads it;
+        returns the wall time it was sent."""
+        quat = euler_to_quaternion(a[0], a[1], a[2])
+        link = self.link
+        self.attitude_sent += 1
+        if self.lean:
+            buf = fastlink.pack_attitude_quaternion(link.mav, time_boot_ms, quat, a[3:])
+            t_sent = self.clock()
+            link.send_frame(buf)
+            return t_sent
+        buf = link.pack(M.MAVLink_attitude_quaternion_message(int(time_boot_ms), *map(float, quat),
+                                                              *map(float, a[3:])))
         t_sent = self.clock()
         link.write(buf)
         return t_sent
@@ -317,6 +479,8 @@ class SitlServer:
         t_us = self.t_usec(k)
         x = self.rec_x[k]                                 # eta | nu, written straight into the record
         self.plant.x_into(x)
+        if self.streams is not None:
+            return self._begin_step_streams(k, t_us, x)
         drop = self.p_drop > 0 and self.rng.random() < self.p_drop
         if self.autopilot is not None:
             if self._noisy:
@@ -338,6 +502,39 @@ class SitlServer:
         t_sent = self._send_odometry(t_us, x)
         self._record(k, t_us * 1e-6, ST_OK)               # while the daemon computes
         return t_us, t_sent, ST_OK
+
+    def _begin_step_streams(self, k: int, t_us: int, x):
+        """Step k through the sensor pipeline (`SensorStreams`): send what it delivers at this step, stamped
+        with each sample's measurement time. One stream: the ODOMETRY is the question (rtd ticks on it).
+        Split streams, in the contract's order: the position ODOMETRY first (if one is delivered), then the
+        ATTITUDE_QUATERNION, the question (rtd ticks on it and answers time_usec = its time_boot_ms * 1000).
+        A step without a question is `dropped` when its sample was lost (drop-out or outage), else `idle`
+        (none due: the odometry rate, the first latency_s); the plant then advances on the held command."""
+        odo, att = self.streams.step(k, k * self.dt, x)
+        split = self.streams.split
+        question = t_sent = None
+        status = ST_IDLE
+        for kind, ks, v in odo:
+            if kind != SENT:
+                status = status if split else ST_DROPPED
+            elif split:
+                self._send_position(self.t_usec(ks), v)
+            else:
+                question = self.t_usec(ks)
+                t_sent = self._send_measured(question, v)
+                self.odometry_sent += 1
+        for kind, ks, a in att:
+            if kind != SENT:
+                status = ST_DROPPED
+            else:
+                ms = int(round(self.t_usec(ks) * 1e-3))
+                question = ms * 1000
+                t_sent = self._send_attitude(ms, a)
+        if question is None:
+            self._record(k, t_us * 1e-6, status)
+            return t_us, None, status
+        self._record(k, t_us * 1e-6, ST_OK)
+        return question, t_sent, ST_OK
 
     def _push_if_due(self, k: int):
         """The scenario's [[pushes]] due by step k's time, into the plant (as `rt-sitl run` applies them)."""
@@ -404,7 +601,9 @@ class SitlServer:
             "mode": self.mode, "codec": self.codec, "lean": self.lean, "steps": self.k, "sim_s": round(sim, 6),
             "wall_s": round(self.wall_s, 4),
             "rtf": round(sim / self.wall_s, 3) if self.wall_s > 0 else math.nan,
-            "late_commands": self.late, "missing_commands": self.missing, "dropped_odometry": self.dropped,
+            "late_commands": self.late, "missing_commands": self.missing,
+            "dropped_odometry": self.dropped if self.streams is None else (self.streams.dropped
+                                                                           + self.streams.attitude_dropped),
             "bad_commands": self.bad_commands, "commands_rx": self.commands_rx, "overruns": self.overruns,
             "caught_up_steps": self.caught_up,
             "latency_us_p50": round(float(np.percentile(lat, 50)), 1) if lat.size else math.nan,
@@ -417,6 +616,8 @@ class SitlServer:
             "can": self.source.stats() if self.can is not None else {},
             "autopilot": self.autopilot.stats() if self.autopilot is not None else {},
             "statustexts": self.statustexts[-20:],
+            "sensors": {} if self.streams is None else {**self.streams.stats(), "odometry_sent": self.odometry_sent,
+                                                        "attitude_sent": self.attitude_sent},
         }
 
     def save(self, path: Path, extra: dict | None = None):
