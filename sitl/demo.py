@@ -52,6 +52,7 @@ import numpy as np
 from runtime.events import parse_kv_line
 from runtime.procs import ChildProcess, child_env
 from tracking.record import columns, load_log
+from tracking.estimator import EstimatorSpec
 from vehicle.params import BUILTIN_VEHICLES, ConfigError, pwm_curve_to_table
 
 from sitl.scenario import BUILTIN, load_scenario
@@ -163,16 +164,40 @@ def plausible_rate_limit(vehicle, margin: float = 1.5) -> float:
     return round(max(3.0, margin * float(np.max(np.sqrt(moment / dq)))), 1)
 
 
+#: rtd's safety.freshness_timeout_s in the demo: its default, or FRESHNESS_PERIODS sample intervals of a slower
+#: stream it ticks on (`freshness_timeout_for`)
+FRESHNESS_TIMEOUT_S = 0.2
+FRESHNESS_PERIODS = 3
+
+
+def freshness_timeout_for(sensors, control_rate_hz: float) -> float:
+    """rtd's safety.freshness_timeout_s for the scenario's [sensors]: max(0.2 s, 3 T), T the sample interval
+    of the stream the timeout judges: the AHRS's (attitude_rate_hz) with split streams (rtd judges the DVL's
+    position by the estimator's uncertainty instead), else the odometry's (odometry_rate_hz); a rate of 0 or
+    above the control rate samples every control period. Three intervals: two samples lost in a row (drop-outs)
+    pass, the third trips the fail-safe (at 100 Hz the 0.2 s default already allows 19). A constant latency_s
+    does not enter: rtd's clock baseline takes it in (docs/daemon.md "Clocks and the tick")."""
+    rate = sensors.attitude_rate_hz if sensors.attitude_rate_hz > 0 else sensors.odometry_rate_hz
+    period = 1.0 / min(rate, control_rate_hz) if rate > 0 else 1.0 / control_rate_hz
+    return round(max(FRESHNESS_TIMEOUT_S, FRESHNESS_PERIODS * period), 6)
+
+
 def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int, gcs_port: int,
                       log_path: Path, realtime: bool, output: str = "mavlink", can_url: str = "",
-                      autopilot: str = "none") -> dict:
+                      autopilot: str = "none", sensor_errors: bool = True) -> dict:
+    """rtd's configuration for a run against `rt-sitl serve` of scenario `sc`. From the scenario: the vehicle,
+    reference, boundaries, gains and control rate; its [estimator] table (when it sets one: the law on the
+    estimate in rtd as in process); with `sensor_errors` (the SITL applies [sensors]) the freshness timeout
+    of its odometry rate (`freshness_timeout_for`) and, with sensors.attitude_rate_hz > 0, odometry.streams =
+    "split" (the SITL sends ATTITUDE_QUATERNION + position-only ODOMETRY)."""
     tables = {k: dict(v) for k, v in sc.controller_tables.items()}
+    fresh = freshness_timeout_for(sc.sensors, sc.control_rate_hz) if sensor_errors else FRESHNESS_TIMEOUT_S
     cfg = {
         "vehicle": scenario_vehicle_file(scenario_arg),
         "output": output,
         "links": {"vehicle": f"udpout:127.0.0.1:{vehicle_port}", "gcs": f"udpin:127.0.0.1:{gcs_port}"},
         "loop": {"rate_hz": float(sc.control_rate_hz), "clock": "wall" if realtime else "lockstep"},
-        "safety": {"freshness_timeout_s": 0.2, "recovery_s": 1.0},
+        "safety": {"freshness_timeout_s": fresh, "recovery_s": 1.0},
         "arming": {"auto_arm": True, "arm_healthy_s": 0.0},
         # telemetry also on the vehicle link, so the .tlog (next to the per-tick log) holds the funnel
         # telemetry even when no ground station is connected (`rtctl plot DIR/daemon-log.tlog`)
@@ -182,6 +207,11 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
         "boundaries": dataclasses.asdict(sc.boundaries),
         "reference": dict(sc.reference_table),
     }
+    if sc.estimator != EstimatorSpec():        # the scenario's [estimator]: rtd runs the law on the same estimate
+        cfg["estimator"] = dataclasses.asdict(sc.estimator)
+    if sensor_errors and sc.sensors.attitude_rate_hz > 0:
+        # the AHRS and the DVL as two streams (the split-stream contract, docs/daemon.md "rt-sitl serve")
+        cfg["odometry"] = {"streams": "split"}
     if autopilot == "ardusub":
         # ArduSub: odometry from ATTITUDE_QUATERNION + LOCAL_POSITION_NED, thrusters by RC_CHANNELS_OVERRIDE
         # to the RCIN9..16 passthrough of SERVO1..n, sent as the GCS system id ArduSub accepts
@@ -383,6 +413,11 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
     if autopilot not in AUTOPILOTS:
         raise ConfigError(f"autopilot: expected one of {', '.join(AUTOPILOTS)}, got {autopilot!r}")
     ardusub = autopilot == "ardusub"
+    if sensor_errors and not realtime and not ardusub:
+        from sitl.serve import lockstep_refusal
+        refusal = lockstep_refusal(sc.sensors, sc.control_rate_hz)   # before any process is started
+        if refusal:
+            raise ConfigError(refusal)
     if ardusub:
         if output != "mavlink":
             raise ConfigError("autopilot: with --autopilot ardusub the thrusters are driven by RC override "
@@ -433,7 +468,7 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
         port = int(ready_info["local"].rsplit(":", 1)[1])
         gport, port_note = choose_gcs_port(gcs_port)
         cfg = daemon_config_for(sc, scenario, controller, port, gport, dlog_path, realtime, output,
-                                ready_info.get("can_url", ""), autopilot)
+                                ready_info.get("can_url", ""), autopilot, sensor_errors)
         if rtd_loop:
             cfg["loop"].update(rtd_loop)
         if rtd_vehicle:                        # rtd's nominal model differs from the plant (e.g. odin on a BlueROV2)

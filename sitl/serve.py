@@ -194,6 +194,22 @@ class SensorStreams:
                 "split": self.split}
 
 
+def lockstep_refusal(spec, rate_hz: float) -> str | None:
+    """Why `rt-sitl serve` cannot run these [sensors] in lockstep at `rate_hz` steps per second (None: it
+    can): rtd ticks on each message of the stream it ticks on (`SensorSpec.udp_unsupported`), so a stream
+    slower than the control rate could not tick it every control step. The message names the key and the
+    ways out."""
+    bad = spec.udp_unsupported(True, rate_hz)
+    if not bad:
+        return None
+    one = bad[0] == "odometry_rate_hz"
+    return (f"sensors.{bad[0]}: {getattr(spec, bad[0]):g} Hz is slower than the {rate_hz:g} Hz control rate: in "
+            f"lockstep rtd ticks on each {'ODOMETRY' if one else 'ATTITUDE_QUATERNION'} the SITL sends, so it "
+            f"could not tick every control step. Set sensors.attitude_rate_hz >= {rate_hz:g} (an AHRS stream rtd "
+            f"ticks on, the position at sensors.odometry_rate_hz; rtd odometry.streams = \"split\") or run on "
+            f"the wall clock (rt-sitl serve --mode realtime; rt-sitl demo --realtime)")
+
+
 def needs_streams(spec) -> bool:
     """Does the [sensors] table need `SensorStreams` (anything beyond white noise and drop-outs, which the
     step loop's own draw applies: the default path, byte for byte as before)?"""
@@ -224,16 +240,9 @@ class SitlServer:
         if not (self.rate > 0 and math.isfinite(self.rate)):
             raise ConfigError("rate: must be > 0")
         self.dt = 1.0 / self.rate
-        unsupported = sc.sensors.udp_unsupported(mode == "lockstep", self.rate) if sensor_errors else []
-        if unsupported:
-            key = f"sensors.{unsupported[0]}"
-            one = unsupported[0] == "odometry_rate_hz"
-            raise ConfigError(
-                f"{key}: {getattr(sc.sensors, unsupported[0]):g} Hz is slower than the {self.rate:g} Hz control "
-                f"rate: in lockstep rtd ticks on each {'ODOMETRY' if one else 'ATTITUDE_QUATERNION'} the SITL "
-                f"sends, so it could not tick every control step. Set sensors.attitude_rate_hz >= {self.rate:g} "
-                f"(an AHRS stream rtd ticks on, the position at sensors.odometry_rate_hz; rtd odometry.streams "
-                f"= \"split\") or run on the wall clock (--mode realtime; rt-sitl demo --realtime)")
+        refusal = lockstep_refusal(sc.sensors, self.rate) if sensor_errors and mode == "lockstep" else None
+        if refusal:
+            raise ConfigError(refusal)
         self.timeout_s = float(timeout_s)
         self.connect_timeout_s = float(connect_timeout_s)
         self.frame_id = M.MAV_FRAME_LOCAL_NED if frame == "ned" else M.MAV_FRAME_LOCAL_FRD

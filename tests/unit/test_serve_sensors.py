@@ -9,6 +9,7 @@ import dataclasses
 import math
 import socket
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +24,7 @@ from wire.fastlink import encode_actuator_controls
 from wire.mavlink import M, MAV_COMP_ID_VIO, Link, new_mav
 
 DT = 0.01
+ROOT_SCENARIOS = Path(__file__).resolve().parents[2] / "sitl" / "scenarios"
 ATT, ODO = M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, M.MAVLINK_MSG_ID_ODOMETRY
 
 
@@ -233,3 +235,43 @@ def test_lockstep_refuses_a_stream_slower_than_the_control_rate_naming_the_way_o
                           sensor_errors=False).streams is None
     finally:
         link.close()
+
+
+# ---- rt-sitl demo: rtd's configuration from the scenario ------------------------------------------------------
+
+def test_the_demo_hands_rtd_the_scenarios_estimator_split_streams_and_a_freshness_of_its_rate(tmp_path):
+    from daemon.config import config_from_dict
+    from sitl.demo import daemon_config_for, freshness_timeout_for, toml_dumps
+    from tracking.estimator import EstimatorSpec
+    import tomllib
+
+    sc = load_scenario(str(ROOT_SCENARIOS / "field-noise-ins.toml"))
+    cfg = daemon_config_for(sc, str(ROOT_SCENARIOS / "field-noise-ins.toml"), "blf", 1, 2, tmp_path / "l.npz", False)
+    assert cfg["estimator"] == dataclasses.asdict(sc.estimator) and cfg["estimator"]["enabled"]
+    assert "odometry" not in cfg and cfg["safety"]["freshness_timeout_s"] == 0.2
+    rtd = config_from_dict(tomllib.loads(toml_dumps(cfg)))       # rtd reads it back: the same estimator
+    assert rtd.estimator == sc.estimator
+    assert "estimator" not in daemon_config_for(load_scenario("paper"), "paper", "blf", 1, 2, tmp_path, False)
+    # the AHRS/DVL scenario: split streams (rtd's odometry.streams), the timeout of the AHRS's rate
+    ahrs = load_scenario(str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"))
+    cfg = daemon_config_for(ahrs, str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"), "blf", 1, 2, tmp_path, False)
+    assert cfg["odometry"] == {"streams": "split"} and cfg["estimator"]["enabled"]
+    assert cfg["safety"]["freshness_timeout_s"] == 0.2
+    off = daemon_config_for(ahrs, str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"), "blf", 1, 2, tmp_path, False,
+                            sensor_errors=False)            # --no-sensor-errors: one stream, every step
+    assert "odometry" not in off and off["safety"]["freshness_timeout_s"] == 0.2
+    # one stream on the wall clock: three sample intervals of its rate
+    assert freshness_timeout_for(SensorSpec(odometry_rate_hz=10.0), 100.0) == pytest.approx(0.3)
+    assert freshness_timeout_for(SensorSpec(odometry_rate_hz=5.0, latency_s=0.05), 50.0) == pytest.approx(0.6)
+    assert freshness_timeout_for(SensorSpec(odometry_rate_hz=5.0, attitude_rate_hz=20.0), 50.0) == pytest.approx(0.2)
+    assert freshness_timeout_for(SensorSpec(odometry_rate_hz=5.0, attitude_rate_hz=10.0), 50.0) == pytest.approx(0.3)
+    assert EstimatorSpec() == load_scenario("paper").estimator
+
+
+def test_the_demo_refuses_a_lockstep_it_cannot_tick_before_starting_anything(tmp_path):
+    from sitl.demo import run_demo
+    path = tmp_path / "slow.toml"
+    path.write_text((ROOT_SCENARIOS / "paper.toml").read_text() + "\n[sensors]\nodometry_rate_hz = 10.0\n")
+    with pytest.raises(ConfigError, match=r"sensors\.odometry_rate_hz.*--realtime"):
+        run_demo(tmp_path / "out", str(path), duration=1.0, plot=False)
+    assert not (tmp_path / "out").exists()

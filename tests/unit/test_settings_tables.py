@@ -361,6 +361,7 @@ def test_range_parsing():
 
 
 @pytest.mark.parametrize("scenario, kw", [("paper", {}), ("sitl/scenarios/pipeline.toml", {}),
+                                          ("sitl/scenarios/field-noise-ins.toml", {}),     # its [estimator]
                                           ("bluerov2", {"autopilot": "ardusub"}),
                                           ("paper", {"output": "both", "can_url": "socket://127.0.0.1:5"})])
 def test_configs_rt_sitl_writes_for_rtd_use_declared_keys(scenario, kw):
