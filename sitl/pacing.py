@@ -36,7 +36,7 @@ class StepStatus(enum.IntEnum):
     MISSING = 1      # lockstep: ODOMETRY sent, no answer within the timeout; the last command held
     DROPPED = 2      # the scenario's [sensors] dropout: no ODOMETRY sent; the last command held
     HELD = 3         # realtime: ODOMETRY sent, no answer in the period; the newest command held
-    IDLE = 4         # --autopilot: the step sent no odometry pair (none requested / no EKF origin yet)
+    IDLE = 4         # no odometry due this step (--autopilot: none requested / no EKF origin; [sensors] rate, latency)
 
 
 class Lockstep:

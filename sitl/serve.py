@@ -29,7 +29,10 @@ publish esc.Status (default 20 Hz each, on the wall clock) with the plant's actu
 
 Sensor noise and odometry drop-outs come from the scenario's [sensors] table (stream 4 of its seed;
 --no-sensor-errors turns them off). A dropped ODOMETRY is not sent and the plant advances on the held
-command without waiting. The true state of every step is recorded (--record) for the demo's summary.
+command without waiting. Bias, latency_s, odometry_rate_hz, outages and attitude_rate_hz (split AHRS/DVL
+streams: ATTITUDE_QUATERNION + position-only ODOMETRY) go through `SensorStreams`, on the in-process model's
+draws; in lockstep a stream rtd ticks on must come every step (`lockstep_refusal`). docs/daemon.md
+"Sensors over MAVLink". The true state of every step is recorded (--record) for the demo's summary.
 The scenario's [[pushes]] act on the plant at their step, as in `rt-sitl run`.
 
 --jit auto (default) compiles the plant with numba when it is importable (on: required, off: plain Python);
