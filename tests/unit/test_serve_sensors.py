@@ -275,3 +275,24 @@ def test_the_demo_refuses_a_lockstep_it_cannot_tick_before_starting_anything(tmp
     with pytest.raises(ConfigError, match=r"sensors\.odometry_rate_hz.*--realtime"):
         run_demo(tmp_path / "out", str(path), duration=1.0, plot=False)
     assert not (tmp_path / "out").exists()
+
+
+def test_the_emulated_ardusub_refuses_what_only_the_sensor_pipeline_applies():
+    sc = load_scenario("bluerov2").with_overrides(duration_s=0.1)
+    link = Link("udpin:127.0.0.1:0", "sitl", 1, MAV_COMP_ID_VIO)
+    try:
+        with pytest.raises(ConfigError, match=r"^sensors: .*--autopilot ardusub"):
+            SitlServer(dataclasses.replace(sc, sensors=SensorSpec(latency_s=0.05)), link, "realtime",
+                       autopilot={})
+    finally:
+        link.close()
+
+
+def test_split_streams_on_the_wall_clock_send_each_sample_once():
+    spec = SensorSpec(odometry_rate_hz=5.0, attitude_rate_hz=50.0)
+    srv, msgs = _serve(spec, duration_s=0.6, mode="realtime")
+    odo = [m.time_usec for _, m in msgs if m.get_msgId() == ODO]
+    att = [m.time_boot_ms for _, m in msgs if m.get_msgId() == ATT]
+    # 5 Hz DVL and 50 Hz AHRS on their grids (a step caught up after an overrun takes no sample)
+    assert odo == sorted(set(odo)) and set(odo) <= {0, 200000, 400000} and len(odo) >= 2
+    assert att == sorted(set(att)) and all(t % 20 == 0 for t in att) and len(att) >= 30 - srv.caught_up
