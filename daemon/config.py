@@ -35,6 +35,8 @@ CODECS = ("lean", "pymavlink")
 #: loop.law_impl: the BLF law as plain floats (tracking/blf_float.py) or the numpy reference (tracking/blf.py)
 LAW_IMPLS = ("float", "reference")
 SOURCES = ("odometry", "ardupilot")
+#: odometry.streams: one ODOMETRY per sample ("joined") or attitude and position as streams of their own ("split")
+STREAMS = ("joined", "split")
 BREACH_POLICIES = ("neutral", "hold", "disarm")
 TOP_KEYS = ("vehicle", "output", "links", "loop", "safety", "arming", "telemetry", "log", "controller",
             "boundaries", "reference", "can", "params", "odometry", "rc_override",
@@ -213,16 +215,35 @@ class OdometryConfig:
     join_tolerance_ms: int = 5                  # ardupilot: pair samples whose time_boot_ms differ by <= this
     stream_rate_hz: float = 0.0                 # ardupilot: rate requested for #31/#32; 0 = loop.rate_hz (<= 200)
     restream_after_s: float = 0.5               # ardupilot: a stream silent this long is requested again
+    streams: str = "joined"                     # "joined" (one ODOMETRY) | "split" (ATTITUDE_QUATERNION + ODOMETRY)
+    rate_hz: float = 0.0                        # the rate position samples come at; 0 = unknown (loop.rate_hz)
 
     def validate(self):
         if self.source not in SOURCES:
             raise ValueError(f"source: expected one of {', '.join(SOURCES)}, got {self.source!r}")
+        if self.streams not in STREAMS:
+            raise ValueError(f"streams: expected one of {', '.join(STREAMS)}, got {self.streams!r}")
+        if not (math.isfinite(self.rate_hz) and 0 <= self.rate_hz <= 1000):
+            raise ValueError("rate_hz: must be in [0, 1000] Hz (0 = unknown: loop.rate_hz)")
         if not 0 <= self.join_tolerance_ms <= 100:
             raise ValueError("join_tolerance_ms: must be in [0, 100]")
         if not (math.isfinite(self.stream_rate_hz) and 0 <= self.stream_rate_hz <= 200):
             raise ValueError("stream_rate_hz: must be in [0, 200] (0 = loop.rate_hz; ArduPilot caps at 200)")
         if not (math.isfinite(self.restream_after_s) and 0.05 <= self.restream_after_s <= 10):
             raise ValueError("restream_after_s: must be in [0.05, 10] s")
+
+
+@dataclass(frozen=True)
+class RtdEstimatorSpec(EstimatorSpec):
+    """rtd's [estimator]: the estimator's figures (tracking.estimator.EstimatorSpec, shared with the scenarios)
+    plus the position-outage limit, which only rtd enforces (docs/daemon.md, *Position outage*)."""
+    max_position_uncertainty_m: float = 0.0     # 3 sqrt(P_00) above -> position lost; 0 = the shell's margin
+
+    def validate(self):
+        super().validate()
+        v = self.max_position_uncertainty_m
+        if not (math.isfinite(v) and v >= 0):
+            raise ValueError("max_position_uncertainty_m: must be >= 0 m (0 = the final shell's margin)")
 
 
 @dataclass(frozen=True)
@@ -368,7 +389,7 @@ class DaemonConfig:
     mission: MissionConfig = field(default_factory=MissionConfig)   # [mission]: run-time references
     reference_limits: "VehicleLimits | None" = None   # what the vehicle can fly (tracking.feasibility)
     reference_note: str = ""                    # what the load did to [reference] (re-timed: by how much)
-    estimator: EstimatorSpec = field(default_factory=EstimatorSpec)  # [estimator]: the law on a state estimate
+    estimator: RtdEstimatorSpec = field(default_factory=RtdEstimatorSpec)  # [estimator]: the law on a state estimate
 
     @property
     def period_s(self) -> float:
@@ -386,6 +407,37 @@ class DaemonConfig:
     @property
     def stream_rate_hz(self) -> float:
         return self.odometry.stream_rate_hz or min(self.loop.rate_hz, 200.0)
+
+    @property
+    def split(self) -> bool:
+        """odometry.streams = "split": attitude (ATTITUDE_QUATERNION) and position (ODOMETRY) streams."""
+        return self.odometry.streams == "split"
+
+    @property
+    def position_rate_hz(self) -> float:
+        """The rate position samples come at: odometry.rate_hz, else (0, unknown) the ArduPilot stream rate
+        or one per control period."""
+        if self.odometry.rate_hz > 0:
+            return self.odometry.rate_hz
+        return self.stream_rate_hz if self.odometry.source == "ardupilot" else self.loop.rate_hz
+
+    @property
+    def position_limit_m(self) -> float:
+        """estimator.max_position_uncertainty_m, its 0 the final shell's margin (tracking.estimator.shell_margin)."""
+        from tracking.estimator import shell_margin
+        return self.estimator.max_position_uncertainty_m or shell_margin(self.boundaries.rho_inf1,
+                                                                         self.boundaries.eps_1b)
+
+    @property
+    def outage_rule(self) -> bool:
+        """The position-outage rule runs: [estimator] on (split or joined streams)."""
+        return self.estimator.enabled
+
+    def outage_allowance_s(self) -> float:
+        """The position outage the limit allows from the steady state at position_rate_hz
+        (tracking.estimator.outage_allowance)."""
+        from tracking.estimator import outage_allowance
+        return outage_allowance(self.estimator, self.position_rate_hz, self.position_limit_m)
 
     def reference(self):
         return reference_from_table(self.reference_table, "reference", self.reference_limits)
@@ -509,7 +561,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         rc_override=dataclass_from_table(RcOverrideConfig, _table(d, "rc_override"), "rc_override"),
         mission=dataclass_from_table(MissionConfig, _table(d, "mission"), "mission"),
         reference_limits=limits,
-        estimator=dataclass_from_table(EstimatorSpec, _table(d, "estimator"), "estimator"),
+        estimator=dataclass_from_table(RtdEstimatorSpec, _table(d, "estimator"), "estimator"),
     )
     cfg.signing = _signing(d, base_dir)
     if cfg.signing.enabled:
@@ -547,6 +599,20 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
                           f"({500.0 / cfg.stream_rate_hz:g} ms at {cfg.stream_rate_hz:g} Hz), or samples pair wrongly")
     if cfg.odometry.source == "ardupilot" and cfg.lockstep:
         raise ConfigError("odometry.source: \"ardupilot\" needs loop.clock = \"wall\" (the autopilot streams in real time)")
+    if cfg.split and not cfg.estimator.enabled:
+        raise ConfigError("odometry.streams: \"split\" needs estimator.enabled = true (the estimator puts the "
+                          "attitude and position samples, each at its own time, into one state)")
+    if cfg.split and cfg.odometry.source == "ardupilot":
+        raise ConfigError("odometry.streams: \"split\" reads ATTITUDE_QUATERNION + ODOMETRY; with odometry.source "
+                          "= \"ardupilot\" (LOCAL_POSITION_NED) it is not supported: use \"joined\"")
+    if cfg.outage_rule:
+        allow, rate = cfg.outage_allowance_s(), cfg.position_rate_hz
+        if allow < 2.0 / rate:
+            raise ConfigError(
+                f"estimator.max_position_uncertainty_m: {cfg.position_limit_m:.3g} m allows a position outage of "
+                f"{allow:.3g} s from the steady state at {rate:g} Hz (odometry.rate_hz), less than two position "
+                f"samples ({2.0 / rate:.3g} s): raise estimator.max_position_uncertainty_m, lower "
+                f"estimator.acceleration_noise_m_s2 / estimator.disturbance_rate_m_s3, or raise odometry.rate_hz")
     if "mavlink" in kinds and "rc_override" in kinds:
         raise ConfigError("output: mavlink (HIL_ACTUATOR_CONTROLS) and rc_override both on the vehicle link: pick one")
     if "can" in kinds:
@@ -720,6 +786,8 @@ RTD_SETTINGS = SettingsTable("rtd", [
     S("odometry.source", "string", "odometry", SOURCES, "`\"odometry\"`: ODOMETRY (#331) as sent (PX4, bridges, the SITL); `\"ardupilot\"`: ATTITUDE_QUATERNION (#31) + LOCAL_POSITION_NED (#32) requested from the autopilot and joined (needs `loop.clock = \"wall\"`; see *ArduPilot*)"),
     S("odometry.join_tolerance_ms", "integer", 5, "0..100, at most half the stream period", "ardupilot: a #31 and a #32 sample pair when their `time_boot_ms` differ by at most this"),
     S("odometry.stream_rate_hz", "number", 0.0, "[0, 200]", "ardupilot: rate asked with MAV_CMD_SET_MESSAGE_INTERVAL; 0 = `loop.rate_hz` capped at 200 (ArduPilot's cap)"),
+    S("odometry.streams", "string", "joined", STREAMS, "`\"joined\"`: one ODOMETRY (#331) per sample (or the ArduPilot pair); `\"split\"`: attitude and rates from ATTITUDE_QUATERNION (#31, the tick's stream), position and body velocity from ODOMETRY with `q[0]` = NaN, each judged and fresh on its own (needs `estimator.enabled`, `odometry.source = \"odometry\"`; see *Split streams*)"),
+    S("odometry.rate_hz", "number", 0.0, "[0, 1000] Hz", "the rate position samples come at (split: the position stream's; joined: the one stream's), for the position-outage allowance (see *Position outage*); 0 = unknown: `odometry.stream_rate_hz` with the ardupilot source, else `loop.rate_hz`"),
     S("odometry.restream_after_s", "number", 0.5, "[0.05, 10] s", "ardupilot: a stream silent this long is requested again (at most once a second)"),
     S("rc_override", "table", {}, "", "the RC-override output (only with `output` containing `rc_override`; needs `loop.clock = \"wall\"`)"),
     S("rc_override.channels", "integer[]", REQUIRED, "1..16 each, distinct, one per thruster", "RC channel of each thruster, e.g. `[9, 10, 11, 12, 13, 14, 15, 16]`"),
@@ -755,6 +823,7 @@ RTD_SETTINGS = SettingsTable("rtd", [
     *rows_under("boundaries", BOUNDARY_ROWS),
     S("estimator", "table", {}, "", "the odometry estimate the law runs on (docs/control-law.md, \"Noisy and slow odometry\"); off by default"),
     *rows_under("estimator", ESTIMATOR_ROWS),
+    S("estimator.max_position_uncertainty_m", "number", 0.0, ">= 0", "rtd only: with the estimator on, the position is lost (fail-safe, `fault` 2) when the 3-sigma uncertainty `3 sqrt(P_00)` of the estimate, grown since the last position sample, exceeds this, m; cleared by the next sample. `0` = the final shell's margin `rho_inf1 - sqrt((rho_inf1^2 + eps_1b)/2)` (0.088 m with Table I). Refused when it allows less than two position-sample intervals (see *Position outage*)"),
     S("reference", "table", REQUIRED, "", "the reference, the same table as a scenario's `[reference]`"),
     *rows_under("reference", REFERENCE_ROWS),
     S("can", "table", {}, "only with output `\"can\"` / `\"both\"`", "the CAN output (see *Outputs*, docs/can.md)"),
@@ -795,7 +864,7 @@ RTD_SETTINGS = SettingsTable("rtd", [
       "re-time by default: a ground station's planner does not know the vehicle"),
 ], sections={"links": LinksConfig, "loop": LoopConfig, "safety": SafetyConfig, "arming": ArmingConfig,
     "telemetry": TelemetryConfig, "log": LogConfig, "params": ParamsConfig, "signing": SigningConfig,
-    "odometry": OdometryConfig, "rc_override": RcOverrideConfig, "boundaries": Boundaries, "estimator": EstimatorSpec,
+    "odometry": OdometryConfig, "rc_override": RcOverrideConfig, "boundaries": Boundaries, "estimator": RtdEstimatorSpec,
     "mission": MissionConfig}, doc="docs/daemon.md")
 
 

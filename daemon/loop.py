@@ -89,6 +89,8 @@ class Daemon:
         self._float_law = isinstance(self.ctrl, BlfFloatController)
         self._estimating = isinstance(self.ctrl, EstimatingController)   # [estimator]: the law on an estimate
         self._est_rx = -1                       # odom.rx at the estimator's last sample
+        self._split = cfg.split                 # odometry.streams = "split": attitude and position streams
+        self._est_rx_a = -1                     # split: the attitude stream's rx at the estimator's last sample
         self.safety = SafetyMachine.from_config(cfg.safety, cfg.arming)
         self.odom = OdometryInput.from_config(cfg)
         self.links = links
@@ -387,16 +389,22 @@ class Daemon:
         accepted, insane = self.odom.on_message(m, rx, backlog)
         if self.odom.take_reset_request():
             self._reset_pending = True
+        if tick and self._split:
+            if not self.odom.last_is_tick:   # split: a position sample; the tick comes with the attitude's
+                return accepted, insane
+            usec = int(m.time_boot_ms) * 1000  # ATTITUDE_QUATERNION: its time on the source clock
+        else:
+            usec = m.time_usec if tick else 0
         if tick and accepted:
-            self.safety_now = m.time_usec * 1e-6
-            self._tick(self.safety_now, self.safety_now, m.time_usec)
+            self.safety_now = usec * 1e-6
+            self._tick(self.safety_now, self.safety_now, usec)
             self.stats.answered(rx if read_t0 is None else read_t0, self._sent_at)
         elif tick and insane:
-            self._tick(self.safety_now, None, m.time_usec)
+            self._tick(self.safety_now, None, usec)
             self.stats.answered(rx if read_t0 is None else read_t0, self._sent_at)
         elif tick and self.odom.last_rejected == REJ_TIME:
             self.time_rejected_answers += 1
-            self._safe(self._send, self.neutral, m.time_usec, False)
+            self._safe(self._send, self.neutral, usec, False)
         return accepted, insane
 
     def on_command(self, lk, m, peer=None):
@@ -493,7 +501,9 @@ class Daemon:
                     self._anchor_pending = False
                     event(log, "reference_anchored", x=float(eta[0]), y=float(eta[1]), z=float(eta[2]),
                           psi=float(eta[5]))
-                if self._estimating:
+                if self._split:
+                    out = self._step_split(t, c0, eta, nu)
+                elif self._estimating:
                     # a sample is new when an ODOMETRY was accepted since the last tick (not when its values
                     # differ: a vehicle at rest repeats them); it was taken its age ago (wall clock) or at t
                     # (lockstep: the tick is the sample's), so the estimator corrects it at its own time
@@ -540,6 +550,22 @@ class Daemon:
             if self.ticklog is not None:
                 self.ticklog.append(out, *self.odom.state_f())
         st.timed(c0, c1)
+
+    def _step_split(self, t: float, c0: float, eta, nu):
+        """The law's step on split streams (the estimator is on): each stream's newest sample, if new since
+        the last tick, corrects its axes at its own time (PARTS_ROTATION / PARTS_TRANSLATION): in lockstep
+        the attitude's is the tick's t and the position's t minus their source-time gap; on the wall
+        clock each is t minus its age."""
+        att, pos = self.odom.att, self.odom.pos
+        fresh_a, fresh = att.rx != self._est_rx_a, pos.rx != self._est_rx
+        self._est_rx_a, self._est_rx = att.rx, pos.rx
+        if self.lockstep:
+            t_a = t
+            t_s = t - max(0.0, (att.last_time_usec - pos.last_time_usec) * 1e-6)
+        else:
+            t_a = t - max(0.0, c0 - att.last_rx)
+            t_s = t - max(0.0, c0 - pos.last_rx)
+        return self.ctrl.step_sample(t, fresh, t_s, eta, nu, (fresh_a, t_a))
 
     def _send(self, cmd, answer_usec: int, live: bool):
         self.feed.last_cmd = cmd
@@ -670,8 +696,7 @@ class Daemon:
         self._reset_pending = True
         self.period = self.stats.period = cfg.period_s
         self.safety.recovery_s = cfg.safety.recovery_s
-        self.odom.limits = OdometryInput.from_config(cfg).limits
-        self.odom.timeout = cfg.safety.freshness_timeout_s
+        self.odom.reconfigure(cfg)
         s = self.sched
         if s is not None and s.period != self.period:      # continue from the current deadline, new grid
             s.t0, s.k, s.period = s.deadline, 0, self.period

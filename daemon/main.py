@@ -83,6 +83,7 @@ def check_report(cfg) -> list[str]:
         lines.append(f"  requests ATTITUDE_QUATERNION (31) + LOCAL_POSITION_NED (32) at {cfg.stream_rate_hz:g} Hz "
                      "(MAV_CMD_SET_MESSAGE_INTERVAL), joined by time_boot_ms "
                      f"(+-{cfg.odometry.join_tolerance_ms} ms); ArduPilot dialect on the vehicle link")
+    lines.extend(position_report(cfg))
     lines.append(f"output: {cfg.output}")
     n = cfg.vehicle.thrusters.count
     if "rc_override" in cfg.outputs:
@@ -105,6 +106,30 @@ def check_report(cfg) -> list[str]:
     lines.append(f"breach policy: {s.breach_policy} after {s.breach_grace_s:g} s outside; divergence guard "
                  f"{s.divergence_window_s:g} s, {100 * s.divergence_saturation:g} % saturated, +{s.divergence_growth_m:g} m")
     return lines
+
+
+def position_report(cfg) -> list[str]:
+    """`--check`'s lines on the streams and the position-outage rule (docs/daemon.md, *Position outage*)."""
+    s = cfg.safety
+    out = []
+    if cfg.split:
+        out.append(f"  split streams: attitude + rates from ATTITUDE_QUATERNION (31), the tick's stream, stale after "
+                   f"safety.freshness_timeout_s = {s.freshness_timeout_s:g} s; position + velocity from ODOMETRY "
+                   f"(331, q[0] = NaN)")
+    if not cfg.outage_rule:
+        return out
+    e, rate = cfg.estimator, cfg.position_rate_hz
+    limit = (f"{cfg.position_limit_m:.3f} m (estimator.max_position_uncertainty_m"
+             + (" = 0: the final shell's margin)" if e.max_position_uncertainty_m == 0 else ")"))
+    src = "odometry.rate_hz" if cfg.odometry.rate_hz > 0 else "odometry.rate_hz = 0: assumed " + (
+        "odometry.stream_rate_hz" if cfg.odometry.source == "ardupilot" else "loop.rate_hz")
+    out.append(f"position outage: lost (fail-safe) when the estimate's 3 sqrt(P_00) exceeds {limit}; from the "
+               f"steady state at {rate:g} Hz ({src}) that allows {cfg.outage_allowance_s():.2f} s without a "
+               f"position sample")
+    if not cfg.split:
+        out.append(f"  joined stream: a message older than safety.freshness_timeout_s = {s.freshness_timeout_s:g} s "
+                   f"is stale too (it carries the attitude), whichever comes first")
+    return out
 
 
 def _finite(v):

@@ -32,8 +32,10 @@ from daemon.safety import FaultReport, TimeBaseTracker
 from runtime.events import event
 from wire import ardupilot as ap
 from wire.mavlink import NAN21, M
-from wire.odometry import (INSANE, REJ_TIME, REJECT_REASONS, OdometryLimits, check_odometry, odometry_state,
-                           odometry_state_f, reason_key)
+from tracking.estimator import PositionCovariance
+from wire.odometry import (INSANE, REJ_TIME, REJECT_REASONS, AttitudeSample, OdometryLimits, check_attitude_part,
+                           check_odometry, check_position_part, odometry_state, odometry_state_f, reason_key,
+                           split_state_f)
 from wire.telemetry import Fault
 
 log = logging.getLogger("rtd")
@@ -105,6 +107,53 @@ class ArduPilotOdometry:
                 "unpaired": self.join.unpaired}
 
 
+class PositionOutage:
+    """The position-variance rule (docs/daemon.md, *Position outage*): the estimator's translational
+    covariance, carried by its own recursion (`tracking.estimator.PositionCovariance`, fed the source times of
+    the accepted position samples), grows while none arrives; `fault(age)` is the position-lost fault once
+    3 sqrt(P_00) after `age` s without a sample exceeds `limit_m` (None below it: the next sample clears it).
+    Transitions are logged (`position_lost`, `position_restored`)."""
+
+    def __init__(self, spec, limit_m: float):
+        self.spec = spec
+        self.limit = float(limit_m)
+        self.cov = PositionCovariance(spec)
+        self.lost = False
+        self.losses = 0                       # transitions to lost
+        self.sigma3 = math.inf                # 3 sqrt(P_00) at the last judgement
+        self.sigma3_max = 0.0                 # the largest judged while not lost (how close it came)
+
+    def restart(self) -> None:
+        """A new time base: the sample times start again."""
+        self.cov = PositionCovariance(self.spec)
+
+    def sample(self, t_src_s: float) -> None:
+        self.cov.sample(t_src_s)
+
+    def fault(self, age: float) -> FaultReport | None:
+        c = self.cov
+        s3 = c.sigma3(c.t + max(0.0, age)) if c.t is not None else math.inf
+        self.sigma3 = s3
+        if s3 > self.limit:
+            if not self.lost:
+                self.lost = True
+                self.losses += 1
+                event(log, "position_lost", logging.WARNING, uncertainty_m=round(s3, 4), limit_m=round(self.limit, 4),
+                      age_s=round(age, 3))
+            return FaultReport(Fault.ODOM_STALE, f"position lost: uncertainty {s3:.3f} m > limit {self.limit:.3f} m "
+                                                 f"({age:.2f} s without position)")
+        if self.lost:
+            self.lost = False
+            event(log, "position_restored", uncertainty_m=round(s3, 4), limit_m=round(self.limit, 4))
+        elif s3 > self.sigma3_max:
+            self.sigma3_max = s3
+        return None
+
+    def counters(self) -> dict:
+        return {"position_lost": self.losses, "position_sigma3_max_m": round(self.sigma3_max, 6),
+                "position_limit_m": round(self.limit, 6)}
+
+
 class Ema:
     """Exponential moving average (NaN until the first sample)."""
 
@@ -119,7 +168,8 @@ class Ema:
 class OdometryInput:
     def __init__(self, limits: OdometryLimits, timeout_s: float, max_jump_usec: int, lockstep: bool,
                  insane_trip_count: int = 1, insane_window_s: float = 1.0,
-                 time_base_confirm: int = TimeBaseTracker.CONFIRM):
+                 time_base_confirm: int = TimeBaseTracker.CONFIRM, check=check_odometry):
+        self.check = check                      # the per-message sanity check (wire.odometry)
         self.limits = limits
         self.timeout = float(timeout_s)
         self.max_jump_usec = int(max_jump_usec)
@@ -153,16 +203,36 @@ class OdometryInput:
         self._state_f = None
         self._last_read = math.inf              # last read of the vehicle link (for the backlog evidence)
         self.source: ArduPilotOdometry | None = None   # odometry.source = "ardupilot"
+        self.outage: PositionOutage | None = None       # [estimator] on: the position-variance rule
+        self.judge_age = True                   # stale after `timeout` (split: not the position stream)
+        self.label = "odometry"                 # of the fault texts (split: "attitude", "position")
+        self.missing = MISSING
+        self.pace: OdometryInput | None = None  # lockstep, split: the tick's stream (the time a gap may jump)
 
     @classmethod
     def from_config(cls, cfg) -> "OdometryInput":
         s = cfg.safety
+        if cfg.split:
+            return SplitOdometryInput(cfg)
         o = cls(OdometryLimits.from_config(s, cfg.links.odometry_system), s.freshness_timeout_s,
                  int(s.max_time_jump_s * 1e6), cfg.lockstep, s.insane_trip_count, s.insane_window_s,
                  s.time_base_confirm)
         if cfg.odometry.source == "ardupilot":
             o.source = ArduPilotOdometry(cfg.odometry.join_tolerance_ms)
+        if cfg.outage_rule:
+            o.outage = PositionOutage(cfg.estimator, cfg.position_limit_m)
         return o
+
+    def reconfigure(self, cfg) -> None:
+        """Take a new configuration's limits, timeout and position limit (the daemon's `reconfigure`)."""
+        self.limits = OdometryLimits.from_config(cfg.safety, cfg.links.odometry_system)
+        self.timeout = cfg.safety.freshness_timeout_s
+        if not cfg.outage_rule:
+            self.outage = None
+        elif self.outage is None or self.outage.spec != cfg.estimator:
+            self.outage = PositionOutage(cfg.estimator, cfg.position_limit_m)
+        else:
+            self.outage.limit = cfg.position_limit_m
 
     @property
     def msg_ids(self) -> tuple:
@@ -188,7 +258,9 @@ class OdometryInput:
         jump = self.max_jump_usec             # wall clock: plus the wall time since the last accepted one
         if not self.lockstep and self._last_rx_wall > -math.inf:
             jump += int(max(0.0, rx - self._last_rx_wall) * 1e6)
-        reason = check_odometry(m, self.last_time_usec, self.last_reset, self.limits, jump)
+        elif self.pace is not None and self.pace.last_time_usec is not None and self.last_time_usec is not None:
+            jump += max(0, self.pace.last_time_usec - self.last_time_usec)   # lockstep: the ticks' time since
+        reason = self.check(m, self.last_time_usec, self.last_reset, self.limits, jump)
         self.last_rejected = None
         new_base = False
         if reason is None and self.last_reset is not None and m.reset_counter != self.last_reset:
@@ -233,6 +305,10 @@ class OdometryInput:
         self.last_time_usec = m.time_usec
         self.last_reset = m.reset_counter
         self.rx += 1
+        if self.outage is not None:
+            if new_base:
+                self.outage.restart()
+            self.outage.sample(m.time_usec * 1e-6)
         return True, False
 
     def _insane_window(self, reason: str, rx: float) -> None:
@@ -286,24 +362,28 @@ class OdometryInput:
         r, self._reset_request = self._reset_request, False
         return r
 
-    def fault(self, now: float) -> FaultReport | None:
-        """The odometry fault at `now` (a time base change is a fault for one tick)."""
+    def fault(self, now: float, outage_age: float | None = None) -> FaultReport | None:
+        """The odometry fault at `now` (a time base change is a fault for one tick). With the position
+        rule (`outage`), its age is `outage_age` (default: the age on our clock, as the freshness)."""
         if self._time_base_fault:
             self._time_base_fault = False
-            return TIME_BASE_CHANGED
+            return TIME_BASE_CHANGED if self.label == "odometry" else \
+                FaultReport(Fault.ODOM_INSANE, f"{self.label} time base changed")
         trip, self._insane_trip = self._insane_trip, None
         if self.insane is not None:
-            return FaultReport(Fault.ODOM_INSANE, f"odometry rejected: {reason_key(self.insane)}")
+            return FaultReport(Fault.ODOM_INSANE, f"{self.label} rejected: {reason_key(self.insane)}")
         if trip is not None:                  # insane ones in the window, a sane one after them
             self.insane_trips += 1
-            return FaultReport(Fault.ODOM_INSANE, f"odometry rejected: {reason_key(trip)} "
+            return FaultReport(Fault.ODOM_INSANE, f"{self.label} rejected: {reason_key(trip)} "
                                                   f"({self.insane_trip_count} in {self.insane_window_s:g} s)")
         if self.last is None:
-            return self.source.missing_fault() if self.source is not None else MISSING
+            return self.source.missing_fault() if self.source is not None else self.missing
         age = now - self.last_rx
         self.last_age = age
-        if age > self.timeout:
-            return FaultReport(Fault.ODOM_STALE, f"odometry stale {age:.3f} s")
+        if self.judge_age and age > self.timeout:
+            return FaultReport(Fault.ODOM_STALE, f"{self.label} stale {age:.3f} s")
+        if self.outage is not None:
+            return self.outage.fault(age if outage_age is None else outage_age)
         return None
 
     def stale(self, now: float) -> bool:
@@ -331,4 +411,166 @@ class OdometryInput:
              "insane_trips": self.insane_trips, "reset_counter_rejected": self.reset_counter_rejected}
         if self.source is not None:
             c["ardupilot"] = self.source.counters()
+        if self.outage is not None:
+            c.update(self.outage.counters())
+        return c
+
+
+NO_ATTITUDE_STREAM = FaultReport(Fault.ODOM_MISSING, "odometry missing: no ATTITUDE_QUATERNION (attitude stream)")
+NO_POSITION_STREAM = FaultReport(Fault.ODOM_MISSING, "odometry missing: no position ODOMETRY (position stream)")
+
+
+class SplitOdometryInput:
+    """`odometry.streams = "split"` (docs/daemon.md, *Split streams*): the attitude stream (ATTITUDE_QUATERNION,
+    seen as `wire.odometry.AttitudeSample`) and the position stream (ODOMETRY with q[0] = NaN), each judged
+    by an `OdometryInput` of its own: its part of the ODOMETRY checks (`check_attitude_part`,
+    `check_position_part`), its own time base, insane window and backlog-corrected receipt time. The
+    attitude stream is the tick's (lockstep: a tick per accepted ATTITUDE_QUATERNION) and is stale after
+    `safety.freshness_timeout_s`; the position stream is lost by the position-variance rule
+    (`PositionOutage`), its age the source-time gap to the attitude in lockstep, the wall time since its
+    receipt otherwise. The same interface as `OdometryInput` for the loop, telemetry and missions."""
+    source = None
+    MSG_IDS = (M.MAVLINK_MSG_ID_ODOMETRY, M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION)
+
+    def __init__(self, cfg):
+        s = cfg.safety
+        lim = OdometryLimits.from_config(s, cfg.links.odometry_system)
+
+        def stream(check, label, missing):
+            o = OdometryInput(lim, s.freshness_timeout_s, int(s.max_time_jump_s * 1e6), cfg.lockstep,
+                              s.insane_trip_count, s.insane_window_s, s.time_base_confirm, check=check)
+            o.label, o.missing = label, missing
+            return o
+
+        self.att = stream(check_attitude_part, "attitude", NO_ATTITUDE_STREAM)
+        self.pos = stream(check_position_part, "position", NO_POSITION_STREAM)
+        self.pos.judge_age = False
+        self.pos.pace = self.att
+        self.pos.outage = PositionOutage(cfg.estimator, cfg.position_limit_m)
+        self.lockstep = cfg.lockstep
+        self.msg_ids = self.MSG_IDS
+        self.tick_msg_id = M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+        self.last_is_tick = False               # the last message judged was the tick's stream's
+        self._state = self._state_f = None
+        self._seen = (-1, -1)                   # (att.rx, pos.rx) of the cached state
+
+    def reconfigure(self, cfg) -> None:
+        for o in (self.att, self.pos):
+            o.limits = OdometryLimits.from_config(cfg.safety, cfg.links.odometry_system)
+            o.timeout = cfg.safety.freshness_timeout_s
+        self.pos.outage.limit = cfg.position_limit_m
+
+    # ---- the interface of OdometryInput ----------------------------------------------------------------
+    @property
+    def limits(self) -> OdometryLimits:
+        return self.att.limits
+
+    @property
+    def timeout(self) -> float:
+        return self.att.timeout
+
+    @property
+    def last(self):
+        """The attitude sample once both streams have given one (None before)."""
+        return self.att.last if self.pos.last is not None else None
+
+    @property
+    def last_time_usec(self) -> int | None:
+        """The attitude stream's (the ticks' time)."""
+        return self.att.last_time_usec
+
+    @property
+    def last_rx(self) -> float:
+        return self.att.last_rx
+
+    @property
+    def rx(self) -> int:
+        return self.att.rx + self.pos.rx
+
+    @property
+    def rate(self) -> Ema:
+        return self.att.rate
+
+    @property
+    def last_rejected(self) -> str | None:
+        return self.att.last_rejected if self.last_is_tick else self.pos.last_rejected
+
+    @property
+    def rejected(self) -> dict:
+        return {k: self.att.rejected.get(k, 0) + self.pos.rejected.get(k, 0) for k in REJECT_REASONS}
+
+    @property
+    def outage(self) -> PositionOutage:
+        return self.pos.outage
+
+    def read_backlog(self, rx: float, n_attitude: int) -> bool:
+        return self.att.read_backlog(rx, n_attitude)
+
+    def on_message(self, m, rx: float, backlog: bool = False) -> tuple[bool, bool]:
+        """Judge an ATTITUDE_QUATERNION (attitude stream) or an ODOMETRY (position stream)."""
+        if m.get_msgId() == M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION:
+            self.last_is_tick = True
+            return self.att.on_message(AttitudeSample(m), rx, backlog)
+        self.last_is_tick = False
+        return self.pos.on_message(m, rx, backlog)
+
+    def take_reset_request(self) -> bool:
+        a, p = self.att.take_reset_request(), self.pos.take_reset_request()
+        return a or p
+
+    def position_age(self, now: float) -> float:
+        """Since the last position sample: the source-time gap to the attitude sample (lockstep: the tick's
+        time), else the wall time since its (backlog-corrected) receipt."""
+        if self.lockstep:
+            if self.att.last_time_usec is None or self.pos.last_time_usec is None:
+                return 0.0
+            return max(0.0, (self.att.last_time_usec - self.pos.last_time_usec) * 1e-6)
+        return max(0.0, now - self.pos.last_rx)
+
+    def fault(self, now: float) -> FaultReport | None:
+        """The attitude stream's fault (freshness by the timeout), else the position stream's (the
+        position-variance rule)."""
+        f = self.att.fault(now)
+        if f is not None:
+            self.pos.fault(now, self.position_age(now))     # its one-tick latches are consumed too
+            return f
+        return self.pos.fault(now, self.position_age(now))
+
+    def stale(self, now: float) -> bool:
+        return self.att.stale(now)
+
+    def age(self, now: float) -> float:
+        """Of the older part (telemetry `odom_age_s`)."""
+        return max(self.att.age(now), self.pos.age(now))
+
+    def _cache(self):
+        seen = (self.att.rx, self.pos.rx)
+        if seen != self._seen:
+            self._seen, self._state, self._state_f = seen, None, None
+
+    def state_f(self) -> tuple[tuple, tuple]:
+        """(eta, nu): position and velocity of the position stream, attitude and rates of the attitude's."""
+        self._cache()
+        if self._state_f is None:
+            self._state_f = split_state_f(self.pos.last, self.att.last)
+        return self._state_f
+
+    def state(self):
+        self._cache()
+        if self._state is None:
+            import numpy as np
+            eta, nu = self.state_f()
+            self._state = np.array(eta), np.array(nu)
+        return self._state
+
+    def counters(self) -> dict:
+        c = {"odom_rx": self.rx, "rejected": self.rejected,
+             "time_base_changes": self.att.time_base_changes + self.pos.time_base_changes,
+             "backlog_corrections": self.att.backlog_corrections + self.pos.backlog_corrections,
+             "offset_rebases": self.att.offset_rebases + self.pos.offset_rebases,
+             "insane_trips": self.att.insane_trips + self.pos.insane_trips,
+             "reset_counter_rejected": self.pos.reset_counter_rejected,
+             "streams": {"attitude_rx": self.att.rx, "position_rx": self.pos.rx,
+                         "attitude_rejected": dict(self.att.rejected), "position_rejected": dict(self.pos.rejected)}}
+        c.update(self.pos.outage.counters())
         return c

@@ -552,3 +552,81 @@ class EstimatingController:
         out = self.ctrl.step(t, eta_e, nu_e)
         est.applied(out.achieved)
         return out
+
+
+# ---- position outage: the translational covariance without samples (rtd's position-variance fail-safe) ---
+# While no position sample arrives the estimate is the model's prediction and its translational covariance
+# grows as P(T) = F(T) P F(T)^T + Q(T) (`cov_predict` over the whole gap T: F and Q of the white-acceleration
+# / random-walk model compose exactly, so one step of T equals many small ones). Per axis
+#
+#     P_00(T) = a^T P a + q_a T^3/3 + q_d T^5/20,   a = (1, T, T^2/2)
+#
+# (docs/daemon.md, "Position outage"). rtd declares the position lost when 3 sqrt(P_00(T)) exceeds a limit;
+# the outage a configuration allows is the T where that happens from the steady state (P just after a
+# sample at the configured rate, `steady_state`).
+
+def position_sigma3(P, age: float, qa: float, qd: float) -> float:
+    """3 sqrt(P_00) of the translational covariance P (after a sample) carried `age` s without one."""
+    return 3.0 * math.sqrt(max(0.0, cov_predict(P, max(0.0, float(age)), qa, qd)[0]))
+
+
+def shell_margin(rho_inf1: float, eps_1b: float) -> float:
+    """The final shell's margin around its centre: min(rho_inf1 - r_c, r_c - sqrt(eps_1b)) with
+    r_c = sqrt((rho_inf1^2 + eps_1b) / 2), where V1 is smallest and the steady distance sits (0.412 m with
+    Table I; the paper scenario's steady max 0.413 m): 0.088 m with Table I (the outer side)."""
+    r_c = math.sqrt(0.5 * (rho_inf1 * rho_inf1 + eps_1b))
+    return min(rho_inf1 - r_c, r_c - math.sqrt(eps_1b))
+
+
+def outage_allowance(spec: EstimatorSpec, rate_hz: float, limit_m: float, t_max: float = 3600.0) -> float:
+    """How long a position outage, from the steady state of position samples at `rate_hz`, keeps
+    3 sqrt(P_00) <= `limit_m` (s; 0 when the steady state itself is above it, `t_max` when never reached).
+    The first crossing: P_00(T) is scanned on a grid (it can dip first when the position and velocity
+    errors are anti-correlated), then bisected."""
+    qa, qd = spec.acceleration_noise_m_s2 ** 2, spec.disturbance_rate_m_s3 ** 2
+    P, _ = steady_state(1.0 / float(rate_hz), qa, qd, spec.position_noise_m ** 2, spec.velocity_noise_m_s ** 2,
+                        n_max=20000, tol=1e-10)
+    if position_sigma3(P, 0.0, qa, qd) > limit_m:
+        return 0.0
+    lo, step = 0.0, 0.01
+    while lo < t_max:
+        hi = min(lo + step, t_max)
+        if position_sigma3(P, hi, qa, qd) > limit_m:
+            for _ in range(60):
+                mid = 0.5 * (lo + hi)
+                if position_sigma3(P, mid, qa, qd) > limit_m:
+                    hi = mid
+                else:
+                    lo = mid
+            return lo
+        lo, step = hi, step * 1.1
+    return t_max
+
+
+class PositionCovariance:
+    """The estimator's translational covariance recursion on its own (the same `cov_predict` /
+    `cov_update` over the same figures as `OdometryEstimator`, started from the same P): fed with the times
+    of the position samples, it gives 3 sqrt(P_00) at any later time. rtd keeps one beside the law, so the
+    outage rule also runs while the law does not (fail-safe, disarmed) and clears on the first sample."""
+
+    def __init__(self, spec: EstimatorSpec):
+        self.qa, self.qd = spec.acceleration_noise_m_s2 ** 2, spec.disturbance_rate_m_s3 ** 2
+        self.r0, self.r1 = spec.position_noise_m ** 2, spec.velocity_noise_m_s ** 2
+        self.P = (self.r0, 0.0, 0.0, self.r1, 0.0, D0_T)
+        self.t: float | None = None         # time of the last sample (the caller's clock, s)
+
+    def sample(self, t: float) -> None:
+        """A position sample taken at t (an older one than the last is taken at the last's time)."""
+        t = float(t)
+        if self.t is None:
+            self.t = t
+            return
+        h = max(0.0, t - self.t)
+        _, self.P = cov_update(cov_predict(self.P, h, self.qa, self.qd), self.r0, self.r1)
+        self.t = max(self.t, t)
+
+    def sigma3(self, t: float) -> float:
+        """3 sqrt(P_00) at t (inf before the first sample)."""
+        if self.t is None:
+            return math.inf
+        return position_sigma3(self.P, float(t) - self.t, self.qa, self.qd)

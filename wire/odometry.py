@@ -120,6 +120,99 @@ def check_odometry_reference(m, last_time_usec: int | None, last_reset: int | No
     return None
 
 
+# ---- split streams: attitude (ATTITUDE_QUATERNION) and position (ODOMETRY, q[0] = NaN) judged apart -------
+
+class AttitudeSample:
+    """An ATTITUDE_QUATERNION (#31) seen as one sample of the attitude stream: time_usec = time_boot_ms *
+    1000 (the source clock the position stream's ODOMETRY time_usec shares), reset_counter 0 (the message
+    has none: a new time base is confirmed like a time jump), q = (q1, q2, q3, q4) = (w, x, y, z) NED ->
+    body, rollspeed / pitchspeed / yawspeed the body rates."""
+    __slots__ = ("time_usec", "reset_counter", "q", "rollspeed", "pitchspeed", "yawspeed", "_src", "_comp")
+
+    def __init__(self, m):
+        self.time_usec = int(m.time_boot_ms) * 1000
+        self.reset_counter = 0
+        self.q = (m.q1, m.q2, m.q3, m.q4)
+        self.rollspeed, self.pitchspeed, self.yawspeed = m.rollspeed, m.pitchspeed, m.yawspeed
+        self._src, self._comp = m.get_srcSystem(), m.get_srcComponent()
+
+    def get_srcSystem(self) -> int:
+        return self._src
+
+    def get_srcComponent(self) -> int:
+        return self._comp
+
+    def get_msgId(self) -> int:
+        return 31                               # MAVLINK_MSG_ID_ATTITUDE_QUATERNION
+
+
+def check_time(t: int, reset: int, last_time_usec: int | None, last_reset: int | None,
+               max_jump_usec: int | None) -> str | None:
+    """`check_odometry`'s time rule on its own: strictly increasing, by at most `max_jump_usec`, within one
+    reset_counter (None: usable)."""
+    if last_time_usec is None:
+        return None
+    same = last_reset is None or reset == last_reset
+    if t <= last_time_usec and same:
+        return f"{REJ_TIME}: time_usec {t} <= {last_time_usec}"
+    if max_jump_usec is not None and t - last_time_usec > max_jump_usec and same:
+        return f"{REJ_TIME}: time_usec jumps +{(t - last_time_usec) * 1e-6:.6g} s"
+    return None
+
+
+def check_attitude_part(a, last_time_usec: int | None, last_reset: int | None,
+                        lim: OdometryLimits, max_jump_usec: int | None = None) -> str | None:
+    """The attitude stream's sample `a` (an `AttitudeSample`): `check_odometry`'s checks of the parts it
+    carries (source system, finite quaternion and rates, |q|, rate limit, time), same reasons."""
+    if lim.system_id and a.get_srcSystem() != lim.system_id:
+        return f"{REJ_SYSTEM}: from system {a.get_srcSystem()}"
+    q0, q1, q2, q3 = a.q
+    p, q, r = a.rollspeed, a.pitchspeed, a.yawspeed
+    for v in (q0, q1, q2, q3, p, q, r):
+        if not math.isfinite(v):
+            return f"{REJ_NONFINITE}: field not finite"
+    n = math.sqrt(q0 * q0 + q1 * q1 + q2 * q2 + q3 * q3)
+    if abs(n - 1.0) > lim.quaternion_tolerance:
+        return f"{REJ_QUATERNION}: |q| = {n:.4g}"
+    if math.sqrt(p * p + q * q + r * r) > lim.max_rate_rad_s:
+        return f"{REJ_LIMITS}: angular rate"
+    return check_time(a.time_usec, a.reset_counter, last_time_usec, last_reset, max_jump_usec)
+
+
+def check_position_part(m, last_time_usec: int | None, last_reset: int | None,
+                        lim: OdometryLimits, max_jump_usec: int | None = None) -> str | None:
+    """The position stream's ODOMETRY `m` (q[0] = NaN: no attitude; rates NaN): `check_odometry`'s checks of
+    the parts it carries (system, frame ids, finite position and velocity, quality, speed and position
+    limits, time), same reasons; its quaternion and rates are not read."""
+    if lim.system_id and m.get_srcSystem() != lim.system_id:
+        return f"{REJ_SYSTEM}: from system {m.get_srcSystem()}"
+    if m.frame_id not in lim.frame_ids:
+        return f"{REJ_FRAME}: frame_id {m.frame_id}"
+    if m.child_frame_id not in lim.child_frame_ids:
+        return f"{REJ_FRAME}: child_frame_id {m.child_frame_id}"
+    x, y, z, vx, vy, vz = m.x, m.y, m.z, m.vx, m.vy, m.vz
+    for v in (x, y, z, vx, vy, vz):
+        if not math.isfinite(v):
+            return f"{REJ_NONFINITE}: field not finite"
+    if getattr(m, "quality", 0) == -1:
+        return f"{REJ_QUALITY}: source reports failure"
+    if math.sqrt(vx * vx + vy * vy + vz * vz) > lim.max_speed_m_s:
+        return f"{REJ_LIMITS}: speed"
+    if math.sqrt(x * x + y * y + z * z) > lim.max_position_m:
+        return f"{REJ_LIMITS}: position"
+    return check_time(m.time_usec, m.reset_counter, last_time_usec, last_reset, max_jump_usec)
+
+
+def split_state_f(pos, att) -> tuple[tuple, tuple]:
+    """(eta, nu) of a position sample (ODOMETRY) and an attitude sample (`AttitudeSample`) as tuples of
+    floats: `odometry_state_f` with the position and velocity of one and the attitude and rates of the other."""
+    w, x, y, z = att.q
+    n = math.sqrt(w * w + x * x + y * y + z * z)
+    phi, theta, psi = quaternion_to_euler(w / n, x / n, y / n, z / n)     # Fossen (2.75)
+    return ((pos.x, pos.y, pos.z, phi, theta, psi),
+            (pos.vx, pos.vy, pos.vz, att.rollspeed, att.pitchspeed, att.yawspeed))
+
+
 def reason_key(reason: str) -> str:
     return reason.split(":", 1)[0]
 
