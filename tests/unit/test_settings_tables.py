@@ -43,8 +43,11 @@ def _rtd():
     waypoints = {"reference": {"type": "waypoints", "points": [[0.0, 0.0, 1.0], [5.0, 0.0, 1.0]], "speed": 0.2}}
     can = {**minimal, "output": "can", "can": {"interface": "slcan", "channel": "socket://127.0.0.1:1"}}
     ardusub = toml(ROOT / "daemon/config/ardusub-example.toml")
+    split = {**minimal, "estimator": {"enabled": True}}     # odometry.streams = "split" needs the estimator
 
     def base(key: str) -> dict:
+        if key == "odometry.streams":
+            return split
         if key == "rc_override" or key.startswith("rc_override."):
             return ardusub
         if key == "can" or key.startswith("can."):
