@@ -140,7 +140,7 @@ class PositionOutage:
                 self.losses += 1
                 event(log, "position_lost", logging.WARNING, uncertainty_m=round(s3, 4), limit_m=round(self.limit, 4),
                       age_s=round(age, 3))
-            return FaultReport(Fault.ODOM_STALE, f"position lost: uncertainty {s3:.3f} m > limit {self.limit:.3f} m "
+            return FaultReport(Fault.ODOM_STALE, f"position lost: uncertainty {s3:.4f} m > limit {self.limit:.4f} m "
                                                  f"({age:.2f} s without position)")
         if self.lost:
             self.lost = False

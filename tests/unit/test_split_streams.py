@@ -200,7 +200,7 @@ def test_outage_rule_trips_after_the_computed_allowance_not_before_and_clears():
         assert o.fault(age) is None, age
     f = o.fault(allow + 1e-3)
     assert f is not None and f.code == Fault.ODOM_STALE and o.lost and o.losses == 1
-    assert f"limit {limit:.3f} m" in f.text and "position lost: uncertainty" in f.text
+    assert f"limit {limit:.4f} m" in f.text and "position lost: uncertainty" in f.text
     assert o.fault(allow + 1.0) is not None and o.losses == 1          # one loss, not one per tick
     o.sample(o.cov.t + allow + 1.0)                                    # a sample returns
     assert o.fault(0.0) is None and not o.lost
@@ -247,7 +247,7 @@ def test_daemon_split_stays_active_through_a_short_gap_and_failsafes_on_a_long_o
         assert allow - 0.02 <= gap <= allow + 0.04, (gap, allow)    # not before the allowance, within a tick
         assert not cap.sent[-1][0].any()
         texts = [t for _, t in vl.statustexts() if "FAILSAFE" in t]
-        assert texts and "position lost: uncertainty" in texts[-1] and "limit 0.088 m" in texts[-1]
+        assert texts and "position lost: uncertainty" in texts[-1] and "limit 0.0877 m" in texts[-1]
         for _ in range(20):                       # samples return: recovered after recovery_s
             step(dm, clock, k, k % 10 == 0)
             k += 1
