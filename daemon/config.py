@@ -602,6 +602,9 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
     if cfg.split and not cfg.estimator.enabled:
         raise ConfigError("odometry.streams: \"split\" needs estimator.enabled = true (the estimator puts the "
                           "attitude and position samples, each at its own time, into one state)")
+    if cfg.split and not cfg.odometry.rate_hz > 0:
+        raise ConfigError("odometry.rate_hz: required with odometry.streams = \"split\": the position stream's rate "
+                          "(its outage allowance is judged at it; one per control period would be too kind)")
     if cfg.split and cfg.odometry.source == "ardupilot":
         raise ConfigError("odometry.streams: \"split\" reads ATTITUDE_QUATERNION + ODOMETRY; with odometry.source "
                           "= \"ardupilot\" (LOCAL_POSITION_NED) it is not supported: use \"joined\"")
@@ -787,7 +790,7 @@ RTD_SETTINGS = SettingsTable("rtd", [
     S("odometry.join_tolerance_ms", "integer", 5, "0..100, at most half the stream period", "ardupilot: a #31 and a #32 sample pair when their `time_boot_ms` differ by at most this"),
     S("odometry.stream_rate_hz", "number", 0.0, "[0, 200]", "ardupilot: rate asked with MAV_CMD_SET_MESSAGE_INTERVAL; 0 = `loop.rate_hz` capped at 200 (ArduPilot's cap)"),
     S("odometry.streams", "string", "joined", STREAMS, "`\"joined\"`: one ODOMETRY (#331) per sample (or the ArduPilot pair); `\"split\"`: attitude and rates from ATTITUDE_QUATERNION (#31, the tick's stream), position and body velocity from ODOMETRY with `q[0]` = NaN, each judged and fresh on its own (needs `estimator.enabled`, `odometry.source = \"odometry\"`; see *Split streams*)"),
-    S("odometry.rate_hz", "number", 0.0, "[0, 1000] Hz", "the rate position samples come at (split: the position stream's; joined: the one stream's), for the position-outage allowance (see *Position outage*); 0 = unknown: `odometry.stream_rate_hz` with the ardupilot source, else `loop.rate_hz`"),
+    S("odometry.rate_hz", "number", 0.0, "[0, 1000] Hz", "the rate position samples come at (split: the position stream's; joined: the one stream's), for the position-outage allowance (see *Position outage*); 0 = unknown: `odometry.stream_rate_hz` with the ardupilot source, else `loop.rate_hz`; required (> 0) with `streams = \"split\"`"),
     S("odometry.restream_after_s", "number", 0.5, "[0.05, 10] s", "ardupilot: a stream silent this long is requested again (at most once a second)"),
     S("rc_override", "table", {}, "", "the RC-override output (only with `output` containing `rc_override`; needs `loop.clock = \"wall\"`)"),
     S("rc_override.channels", "integer[]", REQUIRED, "1..16 each, distinct, one per thruster", "RC channel of each thruster, e.g. `[9, 10, 11, 12, 13, 14, 15, 16]`"),

@@ -6,6 +6,8 @@ Clocks
             the latest accepted ODOMETRY. Reference time = time since the arm that started the mission.
   lockstep  a tick on every accepted (or insane) ODOMETRY, reference time = its time_usec. If no
             odometry arrives for freshness_timeout_s (wall), watchdog ticks send neutral every period.
+            Split streams (odometry.streams = "split"): the tick's message is the ATTITUDE_QUATERNION
+            (time_boot_ms); a position ODOMETRY is taken without a tick.
 
 Each tick: freshness + sanity (`OdometryInput.fault`, then the outputs' faults: CAN link, autopilot not
 armed) -> `SafetyMachine.observe` -> (ACTIVE) law step -> breach policy (`GuaranteeMonitor`) -> commands

@@ -21,6 +21,13 @@ SITL). "ardupilot" (`ArduPilotOdometry`) joins ATTITUDE_QUATERNION (#31) and LOC
 time_boot_ms (`wire.ardupilot.OdometryJoin`) into an ODOMETRY with the velocity in the body frame, which
 then takes exactly the ODOMETRY path (same checks, freshness, time base). While attitude arrives but no
 LOCAL_POSITION_NED ever did, the odometry fault says the autopilot has no EKF origin yet.
+
+Streams (``odometry.streams``): "joined" is the above; "split" (`SplitOdometryInput`) takes attitude and
+rates from ATTITUDE_QUATERNION and position and body velocity from ODOMETRY with q[0] = NaN, each an
+`OdometryInput` of its own with its part of the checks (`wire.odometry.check_attitude_part`,
+`check_position_part`). With the estimator on, `PositionOutage` (the position-variance rule) judges the
+position: lost when the estimate's 3 sqrt(P_00), grown since the last position sample, exceeds
+`estimator.max_position_uncertainty_m` (docs/daemon.md, *Position outage*).
 """
 from __future__ import annotations
 

@@ -43,7 +43,7 @@ def _rtd():
     waypoints = {"reference": {"type": "waypoints", "points": [[0.0, 0.0, 1.0], [5.0, 0.0, 1.0]], "speed": 0.2}}
     can = {**minimal, "output": "can", "can": {"interface": "slcan", "channel": "socket://127.0.0.1:1"}}
     ardusub = toml(ROOT / "daemon/config/ardusub-example.toml")
-    split = {**minimal, "estimator": {"enabled": True}}     # odometry.streams = "split" needs the estimator
+    split = {**minimal, "estimator": {"enabled": True}, "odometry": {"rate_hz": 5.0}}   # what "split" needs
 
     def base(key: str) -> dict:
         if key == "odometry.streams":

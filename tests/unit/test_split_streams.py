@@ -288,6 +288,8 @@ def test_joined_stream_with_the_estimator_applies_the_rule_wall_clock():
 def test_config_errors_name_the_keys():
     with pytest.raises(ConfigError, match=r"^odometry\.streams: .*estimator\.enabled"):
         split_cfg(estimator__enabled=False)
+    with pytest.raises(ConfigError, match=r"^odometry\.rate_hz: required with odometry\.streams = \"split\""):
+        split_cfg(odometry__rate_hz=0.0)
     with pytest.raises(ConfigError, match=r"^odometry\.streams: expected one of joined, split"):
         split_cfg(odometry__streams="both")
     with pytest.raises(ConfigError, match=r"^estimator\.max_position_uncertainty_m: .*less than two position samples"
