@@ -22,7 +22,7 @@ from wire.odometry import (AttitudeSample, OdometryLimits, check_attitude_part, 
                            odometry_state_f, reason_key)
 from wire.telemetry import Fault
 
-from test_daemon_unit import CaptureOutput, FakeClock, RecordingLink, base_config, build_daemon, odo, wire, with_key
+from test_daemon_unit import CaptureOutput, FakeClock, base_config, build_daemon, odo, wire, with_key
 
 ETA = (1.0, -2.0, 2.5, 0.1, -0.2, 2.9)
 NU = (0.2, -0.1, 0.05, 0.01, -0.02, 0.3)
