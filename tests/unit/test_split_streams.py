@@ -311,3 +311,36 @@ def test_check_prints_the_outage_allowance():
     joined = "\n".join(check_report(config_from_dict(d)))
     assert "assumed loop.rate_hz" in joined and "joined stream: a message older than" in joined
     assert "position outage" not in "\n".join(check_report(config_from_dict(base_config())))
+
+
+def test_wall_clock_takes_the_newest_sample_of_each_stream_at_its_age():
+    cfg = split_cfg(loop__clock="wall", arming__auto_arm=True, arming__arm_healthy_s=0.0)
+    clock = FakeClock()
+    dm = build_daemon(cfg, clock, [CaptureOutput()])
+    calls = []
+    real = dm.ctrl.step_sample
+
+    def spy(t, fresh, t_s, eta, nu, attitude=None):
+        calls.append((t, fresh, t_s, attitude))
+        return real(t, fresh, t_s, eta, nu, attitude)
+
+    dm.ctrl.step_sample = spy
+    try:
+        t0 = clock.t
+        dm.on_odometry(pos(0), clock())                  # no tick on the wall clock: stored
+        clock.t += 0.05
+        dm.on_odometry(aq(50), clock())
+        clock.t += 0.01
+        dm.tick_wall(clock())                            # arms
+        for k in range(1, 6):                            # 50 Hz attitude, no new position
+            clock.t += 0.02
+            dm.on_odometry(aq(50 + 20 * k), clock() - 0.004)     # received 4 ms before the tick
+            dm.tick_wall(clock())
+        assert dm.safety.mode == Mode.ACTIVE and len(calls) >= 5
+        t, fresh, t_s, (fresh_a, t_a) = calls[-1]
+        assert fresh_a and not fresh
+        assert t - t_a == pytest.approx(0.004, abs=1e-9)                   # each at its own age
+        assert t - t_s == pytest.approx(clock() - t0, abs=1e-9)
+        assert not dm.odom.stale(clock()) and dm.odom.stale(clock() + cfg.safety.freshness_timeout_s + 0.01)
+    finally:
+        dm.close()
