@@ -211,7 +211,8 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
         cfg["estimator"] = dataclasses.asdict(sc.estimator)
     if sensor_errors and sc.sensors.attitude_rate_hz > 0:
         # the AHRS and the DVL as two streams (the split-stream contract, docs/daemon.md "rt-sitl serve")
-        cfg["odometry"] = {"streams": "split"}
+        # and the DVL's declared rate (rtd's position-outage rule needs it)
+        cfg["odometry"] = {"streams": "split", "rate_hz": float(sc.sensors.odometry_rate_hz)}
     if autopilot == "ardusub":
         # ArduSub: odometry from ATTITUDE_QUATERNION + LOCAL_POSITION_NED, thrusters by RC_CHANNELS_OVERRIDE
         # to the RCIN9..16 passthrough of SERVO1..n, sent as the GCS system id ArduSub accepts
@@ -624,10 +625,9 @@ def run_demo(out: Path, scenario: str = "paper", seed: int | None = None, durati
 
 
 def _wait_end(sitl, rtd, budget: float, out: Path, ardusub: bool) -> str | None:
-    """The SITL's END line, or None after `budget` s. With --autopilot ardusub an rtd that exits first
-    (typically: it does not know the ArduPilot configuration keys) ends the demo with a clear error."""
-    if not ardusub:
-        return sitl.wait_out("END ", budget)
+    """The SITL's END line, or None after `budget` s. An rtd that exits first (a configuration it refuses,
+    or with --autopilot ardusub, typically, the ArduPilot keys it does not know) ends the demo at once with
+    a clear error carrying rtd's own last error line."""
     t_end = time.monotonic() + budget
     while time.monotonic() < t_end:
         end = sitl.wait_out("END ", min(0.5, max(0.0, t_end - time.monotonic())))
@@ -638,10 +638,16 @@ def _wait_end(sitl, rtd, budget: float, out: Path, ardusub: bool) -> str | None:
             errs = [ln for ln in (out / "rtd.log").read_text(errors="replace").splitlines()
                     if "error" in ln.lower()] if (out / "rtd.log").exists() else []
             hint = errs[-1] if errs else f"exit status {rc}"
-            raise RuntimeError(f"rtd exited (status {rc}) before the ArduSub run ended: {hint}. rtd needs the "
-                               f"ArduPilot odometry source and the RC-override output (odometry.source = "
-                               f"\"ardupilot\", output = \"rc_override\", [rc_override]); see {out / 'rtd.log'}")
+            if ardusub:
+                raise RuntimeError(f"rtd exited (status {rc}) before the ArduSub run ended: {hint}. rtd needs "
+                                   f"the ArduPilot odometry source and the RC-override output (odometry.source "
+                                   f"= \"ardupilot\", output = \"rc_override\", [rc_override]); see "
+                                   f"{out / 'rtd.log'}")
+            raise RuntimeError(f"rtd exited (status {rc}) before the run ended: {hint} (see {out / 'rtd.toml'}, "
+                               f"{out / 'rtd.log'})")
     return None
+
+
 def _script_summary(out: Path, logd: dict, runner) -> dict:
     """What the operator script did, rtd's reference switches (event reference_switch) and the largest
     reference step at a switch in the merged log (position and velocity change over the switch tick)."""

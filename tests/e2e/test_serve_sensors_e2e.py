@@ -8,6 +8,8 @@
 * split AHRS/DVL streams in lockstep (rtd's odometry.streams = "split"): skipped until rtd has the key."""
 from __future__ import annotations
 
+import math
+import time
 import tomllib
 from importlib import resources
 from pathlib import Path
@@ -75,8 +77,15 @@ def _rtd_has_split_streams() -> bool:
                     reason="rtd has no odometry.streams = \"split\" yet (the rtd side of the split-stream "
                            "contract, issue 14): this runs once it is merged")
 def test_demo_split_ahrs_and_dvl_streams_in_lockstep(tmp_path):
-    name = str(SCENARIOS / "field-dvl-ahrs.toml")
-    s = run_demo(tmp_path, name, duration=3.0, plot=False)
+    # field-dvl-ahrs with process-noise figures whose position-outage allowance covers rtd's rule (its own
+    # figures, 1 m/s^2 of model error, allow 0.13 s: rtd refuses them at 5 Hz, as a test below checks)
+    text = (SCENARIOS / "field-dvl-ahrs.toml").read_text()
+    text = text.replace("acceleration_noise_m_s2 = 1.0", "acceleration_noise_m_s2 = 0.05")
+    text = text.replace("disturbance_rate_m_s3 = 1.0", "disturbance_rate_m_s3 = 0.1")
+    name = str(tmp_path / "field-dvl-ahrs-moderate.toml")
+    Path(name).write_text(text)
+    s = run_demo(tmp_path / "run", name, duration=3.0, plot=False)
+    tmp_path = tmp_path / "run"
     cfg = tomllib.loads((tmp_path / "rtd.toml").read_text())
     assert cfg["odometry"]["streams"] == "split" and cfg["estimator"]["enabled"]
     assert s["daemon_failsafes"] == 0, s["daemon_failsafe_reasons"]
@@ -84,9 +93,19 @@ def test_demo_split_ahrs_and_dvl_streams_in_lockstep(tmp_path):
     sensors = load_truth(tmp_path / "truth.npz")["meta"]["stats"]["sensors"]
     sc = load_scenario(name)
     steps = int(round(3.0 * sc.control_rate_hz))
-    late = int(round(sc.sensors.latency_s * sc.control_rate_hz))
+    late = math.ceil(sc.sensors.latency_s * sc.control_rate_hz - 1e-9)   # sent at the first step >= t + latency
     assert sensors["split"] and sensors["attitude_sent"] == steps - late
     assert sensors["odometry_sent"] == int(3.0 * sc.sensors.odometry_rate_hz)
     _, ref = run_closed_loop(sc.with_overrides(duration_s=3.0))
     print(f"split lockstep over UDP vs in process: outside {s['dbcd_outside_s']} / {ref['dbcd_outside_s']} s, "
           f"steady max {s['steady_dbcd_max_m']:.4f} / {ref['steady_dbcd_max_m']:.4f} m")
+
+
+@pytest.mark.skipif(not _rtd_has_split_streams(), reason="rtd has no odometry.streams = \"split\" yet")
+def test_demo_stops_at_once_with_rtds_reason_when_rtd_refuses_the_config(tmp_path):
+    # field-dvl-ahrs's own figures: 3 sigma of position passes the shell's margin 0.13 s after a DVL fix, less
+    # than two 5 Hz samples; rtd refuses the config and the demo says why at once (not after its budget)
+    t0 = time.monotonic()
+    with pytest.raises(RuntimeError, match=r"rtd exited.*estimator\.max_position_uncertainty_m.*odometry\.rate_hz"):
+        run_demo(tmp_path, str(SCENARIOS / "field-dvl-ahrs.toml"), duration=3.0, plot=False)
+    assert time.monotonic() - t0 < 30.0

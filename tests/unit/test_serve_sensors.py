@@ -250,12 +250,12 @@ def test_the_demo_hands_rtd_the_scenarios_estimator_split_streams_and_a_freshnes
     assert cfg["estimator"] == dataclasses.asdict(sc.estimator) and cfg["estimator"]["enabled"]
     assert "odometry" not in cfg and cfg["safety"]["freshness_timeout_s"] == 0.2
     rtd = config_from_dict(tomllib.loads(toml_dumps(cfg)))       # rtd reads it back: the same estimator
-    assert rtd.estimator == sc.estimator
+    assert EstimatorSpec(**{k: getattr(rtd.estimator, k) for k in dataclasses.asdict(sc.estimator)}) == sc.estimator
     assert "estimator" not in daemon_config_for(load_scenario("paper"), "paper", "blf", 1, 2, tmp_path, False)
     # the AHRS/DVL scenario: split streams (rtd's odometry.streams), the timeout of the AHRS's rate
     ahrs = load_scenario(str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"))
     cfg = daemon_config_for(ahrs, str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"), "blf", 1, 2, tmp_path, False)
-    assert cfg["odometry"] == {"streams": "split"} and cfg["estimator"]["enabled"]
+    assert cfg["odometry"] == {"streams": "split", "rate_hz": 5.0} and cfg["estimator"]["enabled"]
     assert cfg["safety"]["freshness_timeout_s"] == 0.2
     off = daemon_config_for(ahrs, str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"), "blf", 1, 2, tmp_path, False,
                             sensor_errors=False)            # --no-sensor-errors: one stream, every step
