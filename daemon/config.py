@@ -122,10 +122,14 @@ class LoopConfig:
     clock: str = "wall"                         # "wall" | "lockstep"
     codec: str = "lean"                         # CODECS; "pymavlink": the codec before issue 13 (benchmarks)
     law_impl: str = "float"                     # LAW_IMPLS (blf); "reference": the numpy law (benchmarks)
+    rate_rule: str = "refuse"                   # RATE_RULES: rate_hz below the BLF minimum: refuse | widen the band
 
     def validate(self):
         if not (math.isfinite(self.rate_hz) and 1.0 <= self.rate_hz <= 2000.0):
             raise ValueError("rate_hz: must be in [1, 2000]")
+        from tracking.laws import RATE_RULES
+        if self.rate_rule not in RATE_RULES:
+            raise ValueError(f"rate_rule: expected one of {', '.join(RATE_RULES)}, got {self.rate_rule!r}")
         if self.clock not in CLOCKS:
             raise ValueError(f"clock: expected one of {', '.join(CLOCKS)}, got {self.clock!r}")
         if self.codec not in CODECS:
@@ -213,8 +217,13 @@ class OdometryConfig:
     join_tolerance_ms: int = 5                  # ardupilot: pair samples whose time_boot_ms differ by <= this
     stream_rate_hz: float = 0.0                 # ardupilot: rate requested for #31/#32; 0 = loop.rate_hz (<= 200)
     restream_after_s: float = 0.5               # ardupilot: a stream silent this long is requested again
+    rate_hz: float = 0.0                        # declared rate of the position/velocity samples; 0 = unknown
+    attitude_rate_hz: float = 0.0               # declared rate of the attitude samples; 0 = with the position
 
     def validate(self):
+        for k in ("rate_hz", "attitude_rate_hz"):
+            if not (math.isfinite(getattr(self, k)) and 0 <= getattr(self, k) <= 2000):
+                raise ValueError(f"{k}: must be in [0, 2000] Hz (0 = not declared)")
         if self.source not in SOURCES:
             raise ValueError(f"source: expected one of {', '.join(SOURCES)}, got {self.source!r}")
         if not 0 <= self.join_tolerance_ms <= 100:
@@ -368,6 +377,7 @@ class DaemonConfig:
     mission: MissionConfig = field(default_factory=MissionConfig)   # [mission]: run-time references
     reference_limits: "VehicleLimits | None" = None   # what the vehicle can fly (tracking.feasibility)
     reference_note: str = ""                    # what the load did to [reference] (re-timed: by how much)
+    rate_note: str = ""                         # what loop.rate_rule = "widen" did to [boundaries]
     estimator: EstimatorSpec = field(default_factory=EstimatorSpec)  # [estimator]: the law on a state estimate
 
     @property
@@ -395,7 +405,8 @@ class DaemonConfig:
         try:
             ctrl = make_controller(self.controller_type, self.vehicle, self.reference(), self.boundaries,
                                    self.controller_tables, "controller", period=self.period_s,
-                                   rate_key="loop.rate_hz", impl=self.loop.law_impl)
+                                   rate_key="loop.rate_hz", impl=self.loop.law_impl,
+                                   rule_key="loop.rate_rule")
         except ImportError as e:
             raise ConfigError(f"controller.type: law {self.controller_type!r} is not available ({e})") from None
         except ConfigError:                                       # already names its key (e.g. loop.rate_hz)
@@ -554,6 +565,16 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         cfg.can_settings = parse_can_table(cfg.can, cfg.vehicle.thrusters.count)
     if cfg.vehicle.thrusters.count > 16:
         raise ConfigError("vehicle: HIL_ACTUATOR_CONTROLS carries at most 16 thruster commands")
+    from tracking.laws import check_odometry_rate, gains_for, rate_rule_boundaries
+    # loop.rate_rule: a loop too slow for the BLF gains and band is refused (make_controller, naming the
+    # minimum rate and the band that would pass) or, "widen", runs on that band (docs/control-law.md, Rates)
+    if kind == "blf":
+        cfg.boundaries, cfg.rate_note = rate_rule_boundaries(
+            cfg.boundaries, gains_for("blf", tables.get("blf"), "controller.blf"), cfg.loop.rate_hz,
+            cfg.loop.rate_rule, "loop.rate_hz", "loop.rate_rule")
+    if cfg.estimator.enabled:     # the law on the estimator's prediction between the declared samples
+        check_odometry_rate(cfg.boundaries, cfg.vehicle, cfg.odometry.rate_hz, cfg.odometry.attitude_rate_hz,
+                            "odometry.rate_hz", "odometry.attitude_rate_hz")
     cfg.make_controller()     # gains validated now (errors name controller.<type>.<key>)
     # [reference] judged against the limits: refused by default (reference.feasibility, docs/daemon.md)
     judged = feasible_reference(ref_table, limits, "reference", default="refuse")
@@ -687,7 +708,8 @@ RTD_SETTINGS = SettingsTable("rtd", [
     S("signing.vehicle_link", "boolean", False, "", "also sign and require signatures on the vehicle link (the GCS link is always signed with a key)"),
     S("signing.state_file", "string", "", "a file in a writable directory", "replay-protection state (stream timestamps, our timestamp), saved atomically <= 1/s and before acting on a command; `\"\"` = `<key_file>.state.json`"),
     S("loop", "table", {}, "", "the control loop"),
-    S("loop.rate_hz", "number", 100.0, "[1, 2000], >= the BLF law's minimum", "control rate, Hz (at least the BLF law's minimum rate for its gains and boundaries: docs/control-law.md, *Rates*)"),
+    S("loop.rate_hz", "number", 100.0, "[1, 2000], >= the BLF law's minimum", "control rate, Hz (at least the BLF law's minimum rate for its gains and boundaries: docs/control-law.md, *Rates*; the refusal names that minimum and the final band that would pass at this rate)"),
+    S("loop.rate_rule", "string", "refuse", ("refuse", "widen"), "`loop.rate_hz` below the BLF law's minimum for the final band: `refuse` it (exit 2, naming the minimum rate and the band that would pass); `widen` the final band (`boundaries.rho_inf1`, `rho_inf2`) to the narrowest that passes, said by `rtd --check` and the `band_widened` event: the funnels rtd keeps (and rtctl shows) are then the widened ones. Refuse by default: the configured band is the guarantee asked for"),
     S("loop.clock", "string", "wall", CLOCKS, "`\"wall\"` or `\"lockstep\"` (see *Clocks*)"),
     S("loop.codec", "string", "lean", CODECS, "`\"lean\"`: ODOMETRY in and the commands out by `wire/fastlink.py` on unsigned links (see *Hot path*); `\"pymavlink\"`: pymavlink for every frame (the code path before issue 13, for `rt-sitl bench`'s before figures). The bytes on the wire are the same either way"),
     S("loop.law_impl", "string", "float", LAW_IMPLS, "the BLF law as plain floats (`tracking/blf_float.py`) or `\"reference\"`, the numpy formulation (`tracking/blf.py`; equal to 1e-9, slower: the bench's before)"),
@@ -720,6 +742,8 @@ RTD_SETTINGS = SettingsTable("rtd", [
     S("odometry.source", "string", "odometry", SOURCES, "`\"odometry\"`: ODOMETRY (#331) as sent (PX4, bridges, the SITL); `\"ardupilot\"`: ATTITUDE_QUATERNION (#31) + LOCAL_POSITION_NED (#32) requested from the autopilot and joined (needs `loop.clock = \"wall\"`; see *ArduPilot*)"),
     S("odometry.join_tolerance_ms", "integer", 5, "0..100, at most half the stream period", "ardupilot: a #31 and a #32 sample pair when their `time_boot_ms` differ by at most this"),
     S("odometry.stream_rate_hz", "number", 0.0, "[0, 200]", "ardupilot: rate asked with MAV_CMD_SET_MESSAGE_INTERVAL; 0 = `loop.rate_hz` capped at 200 (ArduPilot's cap)"),
+    S("odometry.rate_hz", "number", 0.0, "[0, 2000], with `[estimator]`: at least the minimum for the band", "declared rate of the position/velocity samples (a DVL: 5-10 Hz), Hz; with `[estimator] enabled` a rate below the minimum for the final band's margin is refused (docs/control-law.md, *Rates*); 0 = not declared, not checked"),
+    S("odometry.attitude_rate_hz", "number", 0.0, "[0, 2000], with `[estimator]`: at least the minimum for rho_inf2", "declared rate of the attitude samples (an AHRS), Hz, checked against the yaw margin with `[estimator] enabled`; 0 = they come with the position samples (`odometry.rate_hz`)"),
     S("odometry.restream_after_s", "number", 0.5, "[0.05, 10] s", "ardupilot: a stream silent this long is requested again (at most once a second)"),
     S("rc_override", "table", {}, "", "the RC-override output (only with `output` containing `rc_override`; needs `loop.clock = \"wall\"`)"),
     S("rc_override.channels", "integer[]", REQUIRED, "1..16 each, distinct, one per thruster", "RC channel of each thruster, e.g. `[9, 10, 11, 12, 13, 14, 15, 16]`"),

@@ -169,6 +169,8 @@ def main(argv=None) -> int:
         sys.stderr.write(f"rtd: {cfg.reference_limits.line()}\n")      # tracking.feasibility
         if cfg.reference_note:
             sys.stderr.write(f"rtd: {cfg.reference_note}\n")
+        if cfg.rate_note:                          # loop.rate_rule = "widen": the band the guarantee is
+            sys.stderr.write(f"rtd: {cfg.rate_note}\n")
         for line in check_report(cfg):
             sys.stderr.write(f"rtd:   {line}\n")
         for w in check_warnings(cfg):
@@ -176,6 +178,10 @@ def main(argv=None) -> int:
         return Exit.OK
     from runtime import events
     events.configure(cfg.log.format, cfg.log.level)
+    if cfg.rate_note:               # loop.rate_rule = "widen": the funnels rtd keeps are the widened ones
+        from runtime.events import event
+        event(log, "band_widened", logging.WARNING, note=cfg.rate_note, rho_inf1=cfg.boundaries.rho_inf1,
+              rho_inf2=cfg.boundaries.rho_inf2)
     rc = Exit.INTERNAL
     try:
         rc = _run(args, cfg)

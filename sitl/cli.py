@@ -67,6 +67,8 @@ def cmd_run(args) -> int:
     print(f"rt-sitl: {sc.limits.line()}", file=sys.stderr)        # tracking.feasibility
     if sc.reference_note:
         print(f"rt-sitl: {sc.reference_note}", file=sys.stderr)
+    if sc.rate_note:                                               # rate_rule = "widen" (tracking.laws)
+        print(f"rt-sitl: {sc.rate_note}", file=sys.stderr)
     rec, summary = run_closed_loop(sc, args.controller, progress=not args.quiet)
     write_run(args.out, rec, summary)
     if args.plot:

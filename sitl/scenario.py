@@ -13,7 +13,7 @@ from tracking.tables import dataclass_from_table
 from tracking.controller import Boundaries
 from tracking.feasibility import VehicleLimits, feasible_reference, vehicle_limits
 from tracking.estimator import EstimatorSpec
-from tracking.laws import CONTROLLERS, validate_tables
+from tracking.laws import CONTROLLERS, RATE_RULES, check_odometry_rate, gains_for, rate_rule_boundaries, validate_tables
 from tracking.reference import paper_eta_to_ned, reference_from_table
 from vehicle.kinematics import nu_from_eta_dot
 from vehicle.params import ConfigError, VehicleParams, load_vehicle, perturb
@@ -24,7 +24,7 @@ from sitl.plant import Plant, ThrusterFault
 BUILTIN = ("paper", "bluerov2")
 _TOP_KEYS = {"name", "description", "duration_s", "seed", "vehicle", "controller_vehicle", "control_rate_hz",
              "plant_step_s", "thrust_scale", "initial", "reference", "boundaries", "current", "disturbance",
-             "model_error", "controller", "sensors", "estimator", "thruster_faults", "pushes"}
+             "model_error", "controller", "sensors", "estimator", "thruster_faults", "pushes", "rate_rule"}
 
 
 @dataclass(frozen=True)
@@ -135,6 +135,10 @@ class Scenario:
     # what the controller's vehicle can fly (tracking.feasibility) and what the loader did to the reference
     limits: VehicleLimits | None = None
     reference_note: str = ""
+    # rate_rule: what a control rate below the BLF law's minimum does ("refuse" | "widen"), and what the
+    # loader did to [boundaries] under it (widened: from what to what)
+    rate_rule: str = "refuse"
+    rate_note: str = ""
 
     @property
     def controller_params(self) -> VehicleParams:
@@ -349,6 +353,18 @@ def scenario_from_dict(d: dict, source: str = "scenario") -> Scenario:
                           f"({sc.controller_vehicle.thrusters.count} != {vehicle.thrusters.count})")
     if sc.plant_step_s > sc.dt + 1e-12:
         raise ConfigError("plant_step_s: must not exceed the control period 1/control_rate_hz")
+    rule = d.get("rate_rule", "refuse")
+    if rule not in RATE_RULES:
+        raise ConfigError(f"rate_rule: expected one of {', '.join(RATE_RULES)}, got {rule!r}")
+    # the BLF gains set the minimum control rate (tracking/rates.py); "widen": the final band that passes
+    sc.rate_rule = rule
+    sc.boundaries, sc.rate_note = rate_rule_boundaries(
+        sc.boundaries, gains_for("blf", ctrl.get("blf"), "controller.blf"), sc.control_rate_hz, rule,
+        "control_rate_hz", "rate_rule")
+    if sc.estimator.enabled or sc.sensors.between_samples == "predict":
+        # the law on the model's prediction between slow samples: the prediction error against the margin
+        check_odometry_rate(sc.boundaries, sc.controller_params, sc.sensors.odometry_rate_hz,
+                            sc.sensors.attitude_rate_hz, "sensors.odometry_rate_hz", "sensors.attitude_rate_hz")
     return sc
 
 
@@ -387,6 +403,7 @@ SCENARIO_SETTINGS = SettingsTable("scenario", [
     S("vehicle", "string", "odin", "a built-in name or a file", "the plant's vehicle file (the nominal model; the plant gets its seeded perturbation, `[model_error]`)"),
     S("controller_vehicle", "string", Computed("`vehicle`"), "a name or a file relative to the scenario, as many thrusters as `vehicle`", "the controller's vehicle file when it differs from the plant's on purpose (model mismatch)"),
     S("control_rate_hz", "number", 100.0, "> 0, at least the BLF law's minimum", "control rate, Hz (the paper does not state one)"),
+    S("rate_rule", "string", "refuse", RATE_RULES, "a `control_rate_hz` below the BLF law's minimum for the final band (docs/control-law.md, *Rates*): `refuse` it, naming the minimum rate and the band that would pass; `widen` the final band (`rho_inf1`, `rho_inf2`) to the narrowest that passes, said on stderr (`rt-sitl run`): the funnels judged are then the widened ones. Refuse by default: a band is the guarantee asked for"),
     S("plant_step_s", "number", 0.005, "> 0, <= 1/control_rate_hz", "RK4 step of the plant, s"),
     S("thrust_scale", "number", 1.0, "> 0", "the plant's thrusters deliver this times the commanded thrust"),
     S("initial", "table", REQUIRED, "", "the initial state"),
@@ -439,8 +456,8 @@ SCENARIO_SETTINGS = SettingsTable("scenario", [
     S("sensors.rate_bias_rad_s", "number[]", [0.0, 0.0, 0.0], "3 numbers", "constant bias on the body rates, rad/s"),
     S("sensors.outages", "number[][]", [], "[[start_s, end_s], ...], 0 <= start_s < end_s", "windows without odometry"),
     S("sensors.latency_s", "number", 0.0, ">= 0", "time between measuring and delivering a sample, s"),
-    S("sensors.odometry_rate_hz", "number", 0.0, ">= 0", "odometry rate, Hz; 0 = one sample per control tick"),
-    S("sensors.attitude_rate_hz", "number", 0.0, ">= 0", "attitude and body rates from an AHRS/INS stream of their own at this rate, Hz (same latency; `outages` and `odometry_rate_hz` are then the DVL's: position and velocity); 0 = with each odometry sample"),
+    S("sensors.odometry_rate_hz", "number", 0.0, ">= 0; with `[estimator]` or `predict`: at least the minimum for the band", "odometry rate, Hz; 0 = one sample per control tick. With the law on a prediction between samples (`[estimator]` on, or `between_samples = \"predict\"`) a rate below the minimum for the final band's margin is refused (docs/control-law.md, *Rates*)"),
+    S("sensors.attitude_rate_hz", "number", 0.0, ">= 0", "attitude and body rates from an AHRS/INS stream of their own at this rate, Hz (same latency; `outages` and `odometry_rate_hz` are then the DVL's: position and velocity); 0 = with each odometry sample. Checked against the yaw margin like `odometry_rate_hz`"),
     S("sensors.between_samples", "string", "hold", BETWEEN_SAMPLES, "at a control tick without a new sample: `hold` the last command (what rtd does: it ticks on each ODOMETRY), `repeat` the control step on the last sample, or `predict` it forward to the tick (tracking.predict)"),
     S("thruster_faults[]", "table", [], "", "`[[thruster_faults]]`: thruster faults of the plant, each reported to the controller's allocation later (as an ESC status would tell rtd)"),
     S("thruster_faults[].thruster", "integer", REQUIRED, ">= 1, a thruster of the vehicle", "the thruster, 1-based (T1..Tn of the vehicle file)"),
