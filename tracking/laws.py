@@ -56,33 +56,37 @@ def check_rate(boundaries: Boundaries, gains, period: float, rate_key: str = "ra
                rule_key: str = "rate_rule") -> None:
     """Refuse a control period too long for the BLF law's gains and boundaries (tracking/rates.py),
     naming the rate key, the minimum rate and the final band that would pass at the configured rate."""
-    from .rates import band_for_rate, minimum_rate_hz
+    from .rates import H_SMOOTH, band_for_rate, minimum_rate_hz
     f_min = minimum_rate_hz(boundaries, gains)
     f = 1.0 / period
     if f < f_min - 1e-9:
         r1, r2 = band_for_rate(boundaries, gains, f)
+        w1, w2 = band_for_rate(boundaries, gains, f, H_SMOOTH)
+        widen = (f"{rule_key} = \"widen\" runs on {_band_text(boundaries, w1, w2)} (h |lambda_f| <= 1: "
+                 f"no alternation)" if w1 is not None and w2 is not None else "")
         raise ConfigError(f"{rate_key}: {f:g} Hz is below the minimum {f_min:.1f} Hz the BLF law "
                           f"needs with these gains and boundaries (sampled-data check, docs/control-law.md "
                           f"'Rates'; rho_inf1, eps_1b, rho_inf2 and beta set it); at {f:g} Hz the final band "
-                          f"that passes: {_band_text(boundaries, r1, r2)} (or {rule_key} = \"widen\")")
+                          f"that passes: {_band_text(boundaries, r1, r2)}" + (f"; {widen}" if widen else ""))
 
 
 def rate_rule_boundaries(boundaries: Boundaries, gains, rate_hz: float, rule: str,
                          rate_key: str = "rate_hz", rule_key: str = "rate_rule") -> tuple[Boundaries, str]:
     """(boundaries, note) under the rate rule: "refuse" keeps the boundaries (check_rate refuses a slow
-    loop); "widen" widens each channel's final band to the narrowest that passes at rate_hz
-    (tracking.rates.band_for_rate) and says so in the note (empty when nothing changed). ConfigError
+    loop); "widen", when rate_hz is below the minimum, widens each channel's final band to the narrowest
+    with h |lambda_f| <= H_SMOOTH = 1 at rate_hz (tracking.rates.band_for_rate: the held loop's fastest
+    pole does not alternate) and says so in the note (empty when nothing changed). ConfigError
     naming rule_key when no band passes (a beta too fast for the rate) or the widened band exceeds the
     initial one (rho_01 / rho_02)."""
     if rule not in RATE_RULES:
         raise ConfigError(f"{rule_key}: expected one of {', '.join(RATE_RULES)}, got {rule!r}")
     if rule == "refuse":
         return boundaries, ""
-    from .rates import band_for_rate, minimum_rate_hz
+    from .rates import H_SMOOTH, band_for_rate, minimum_rate_hz
     f_min = minimum_rate_hz(boundaries, gains)
     if rate_hz >= f_min - 1e-9:
         return boundaries, ""
-    r1, r2 = band_for_rate(boundaries, gains, rate_hz)
+    r1, r2 = band_for_rate(boundaries, gains, rate_hz, H_SMOOTH)
     if r1 is None or r2 is None:
         raise ConfigError(f"{rule_key}: \"widen\" cannot reach {rate_key} = {rate_hz:g} Hz: "
                           f"{_band_text(boundaries, r1, r2)}")
@@ -92,7 +96,7 @@ def rate_rule_boundaries(boundaries: Boundaries, gains, rate_hz: float, rule: st
                           f"(rho_01 = {boundaries.rho_01:g} m, rho_02 = {boundaries.rho_02:g} rad)")
     widened = dataclasses.replace(boundaries, rho_inf1=r1, rho_inf2=r2)
     note = (f"{rule_key} = widen: {rate_key} = {rate_hz:g} Hz is below the {f_min:.1f} Hz the configured band "
-            f"needs; final band widened to rho_inf1 = {r1:.3f} m (was {boundaries.rho_inf1:g}), rho_inf2 = "
+            f"needs; final band widened (h |lambda_f| <= 1) to rho_inf1 = {r1:.3f} m (was {boundaries.rho_inf1:g}), rho_inf2 = "
             f"{r2:.3f} rad (was {boundaries.rho_inf2:g}): the guarantee is the widened band")
     return widened, note
 

@@ -55,6 +55,12 @@ def minimum_rate_hz(boundaries, gains) -> float:
 # iff H_MAX f > max(1, beta); the narrowest band is then found by bisection, rounded up to BAND_STEP.
 
 BAND_STEP = 1e-3            # m (rho_inf1) and rad (rho_inf2): the widened band is rounded up to this
+# The band a widened loop runs on: h |lambda_f| <= H_SMOOTH = 1, where the held (forward-Euler) pole
+# 1 - h |lambda_f| of the fastest mode stays >= 0: the held command does not alternate from tick to tick.
+# Between 1 and H_MAX the loop is stable but its fastest mode alternates: measured at 20 Hz (field-20hz,
+# seeds 0-4) the band of H_MAX chattered (40-60 % saturated, 4-5 s outside on one seed), h |lambda_f| =
+# 0.8-0.9 did not (docs/control-law.md, "Rates").
+H_SMOOTH = 1.0
 
 
 def translational_mode(rho_inf1: float, eps_1b: float, beta_1: float) -> float:
@@ -96,26 +102,27 @@ def _narrowest(mode, lo: float, limit: float, floor: float) -> float | None:
     return float(x if mode(x) <= limit else x + BAND_STEP)
 
 
-def narrowest_rho_inf1(eps_1b: float, beta_1: float, rate_hz: float) -> float | None:
-    """The narrowest final outer radius rho_inf1 (m) at this eps_1b for which h |lambda_f| <= H_MAX at
+def narrowest_rho_inf1(eps_1b: float, beta_1: float, rate_hz: float, h_max: float = H_MAX) -> float | None:
+    """The narrowest final outer radius rho_inf1 (m) at this eps_1b for which h |lambda_f| <= h_max at
     rate_hz; None when beta_1 (or the limit 1 s^-1 of a wide band) is too fast for the rate at any band."""
     return _narrowest(lambda r: translational_mode(r, eps_1b, beta_1), np.sqrt(eps_1b) * (1.0 + 1e-9),
-                      H_MAX * rate_hz, max(1.0, beta_1))
+                      h_max * rate_hz, max(1.0, beta_1))
 
 
-def narrowest_rho_inf2(beta_2: float, rate_hz: float) -> float | None:
-    """The narrowest final yaw band rho_inf2 (rad) for which h |lambda_f| <= H_MAX at rate_hz; None when
+def narrowest_rho_inf2(beta_2: float, rate_hz: float, h_max: float = H_MAX) -> float | None:
+    """The narrowest final yaw band rho_inf2 (rad) for which h |lambda_f| <= h_max at rate_hz; None when
     beta_2 (or 1 s^-1) is too fast for the rate at any band."""
-    return _narrowest(lambda r: yaw_mode(r, beta_2), 1e-6, H_MAX * rate_hz, max(1.0, beta_2))
+    return _narrowest(lambda r: yaw_mode(r, beta_2), 1e-6, h_max * rate_hz, max(1.0, beta_2))
 
 
-def band_for_rate(boundaries, gains, rate_hz: float) -> tuple[float | None, float | None]:
-    """(rho_inf1, rho_inf2) that pass at rate_hz: each channel's configured value when it passes, else its
-    narrowest passing value (None: no band passes, the channel's beta must come down)."""
+def band_for_rate(boundaries, gains, rate_hz: float, h_max: float = H_MAX) -> tuple[float | None, float | None]:
+    """(rho_inf1, rho_inf2) with h |lambda_f| <= h_max at rate_hz: each channel's configured value when it
+    passes, else its narrowest passing value (None: no band passes, the channel's beta must come down)."""
     lt, ly = fastest_modes(boundaries, gains)
-    limit = H_MAX * rate_hz
-    r1 = boundaries.rho_inf1 if lt <= limit else narrowest_rho_inf1(boundaries.eps_1b, gains.beta_1, rate_hz)
-    r2 = boundaries.rho_inf2 if ly <= limit else narrowest_rho_inf2(gains.beta_2, rate_hz)
+    limit = h_max * rate_hz
+    r1 = (boundaries.rho_inf1 if lt <= limit
+          else narrowest_rho_inf1(boundaries.eps_1b, gains.beta_1, rate_hz, h_max))
+    r2 = boundaries.rho_inf2 if ly <= limit else narrowest_rho_inf2(gains.beta_2, rate_hz, h_max)
     return r1, r2
 
 
