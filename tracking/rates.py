@@ -99,7 +99,8 @@ def _narrowest(mode, lo: float, limit: float, floor: float) -> float | None:
         if hi - lo < 1e-7:
             break
     x = np.ceil(hi / BAND_STEP - 1e-9) * BAND_STEP
-    return float(x if mode(x) <= limit else x + BAND_STEP)
+    x = x if mode(x) <= limit else x + BAND_STEP
+    return round(float(x), 9)
 
 
 def narrowest_rho_inf1(eps_1b: float, beta_1: float, rate_hz: float, h_max: float = H_MAX) -> float | None:
