@@ -16,7 +16,7 @@ def test_the_set_covers_the_issue():
     want = {"field-start-far.toml", "field-start-1ms.toml", "field-start-fast.toml", "field-noise-ins.toml",
             "field-noise-heavy.toml", "field-dvl-rate.toml", "field-thruster-dies.toml",
             "field-thruster-sticks.toml", "field-current-step.toml", "field-current-beyond.toml",
-            "field-push.toml", "field-model-mismatch.toml"}
+            "field-push.toml", "field-model-mismatch.toml", "field-20hz.toml"}
     assert want <= set(FIELD)
 
 
@@ -47,7 +47,10 @@ def test_field_scenario_runs_reduced(name):
                                                  # tests/unit/test_recovery.py runs field-push-yaw at 60 s)
     if sc.sensors.odometry_rate_hz:
         assert s["odometry_samples"] == pytest.approx(4.0 * sc.sensors.odometry_rate_hz, abs=1)
-        assert s["odometry_lost_in_outage"] >= 2
+        assert s["odometry_lost_in_outage"] >= (2 if sc.sensors.outages else 0)
+    if name == "field-20hz.toml":       # below Table I's 40.2 Hz: runs on the band rate_rule widened to
+        assert sc.control_rate_hz == 20.0 and sc.rate_note and sc.boundaries.rho_inf1 > 0.5
+        assert s["ticks"] == 80 and s["dbcd_outside_s"] == 0.0 and s["yaw_outside_s"] == 0.0
     if "noise" in name:
         assert sc.sensors.position_noise_m > 0
     if name == "field-current-beyond.toml":
