@@ -403,7 +403,7 @@ SCENARIO_SETTINGS = SettingsTable("scenario", [
     S("vehicle", "string", "odin", "a built-in name or a file", "the plant's vehicle file (the nominal model; the plant gets its seeded perturbation, `[model_error]`)"),
     S("controller_vehicle", "string", Computed("`vehicle`"), "a name or a file relative to the scenario, as many thrusters as `vehicle`", "the controller's vehicle file when it differs from the plant's on purpose (model mismatch)"),
     S("control_rate_hz", "number", 100.0, "> 0, at least the BLF law's minimum", "control rate, Hz (the paper does not state one)"),
-    S("rate_rule", "string", "refuse", RATE_RULES, "a `control_rate_hz` below the BLF law's minimum for the final band (docs/control-law.md, *Rates*): `refuse` it, naming the minimum rate and the band that would pass; `widen` the final band (`rho_inf1`, `rho_inf2`) to the narrowest that passes, said on stderr (`rt-sitl run`): the funnels judged are then the widened ones. Refuse by default: a band is the guarantee asked for"),
+    S("rate_rule", "string", "refuse", RATE_RULES, "a `control_rate_hz` below the BLF law's minimum for the final band (docs/control-law.md, *Rates*): `refuse` it, naming the minimum rate and the band that would pass; `widen` the final band (`rho_inf1`, `rho_inf2`) to the narrowest with `h |lambda_f| <= 1` (no alternation of the held command), said on stderr (`rt-sitl run`): the funnels judged are then the widened ones. Refuse by default: a band is the guarantee asked for"),
     S("plant_step_s", "number", 0.005, "> 0, <= 1/control_rate_hz", "RK4 step of the plant, s"),
     S("thrust_scale", "number", 1.0, "> 0", "the plant's thrusters deliver this times the commanded thrust"),
     S("initial", "table", REQUIRED, "", "the initial state"),
