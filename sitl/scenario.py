@@ -13,7 +13,8 @@ from tracking.tables import dataclass_from_table
 from tracking.controller import Boundaries
 from tracking.feasibility import VehicleLimits, feasible_reference, vehicle_limits
 from tracking.estimator import EstimatorSpec
-from tracking.laws import CONTROLLERS, RATE_RULES, check_odometry_rate, gains_for, rate_rule_boundaries, validate_tables
+from tracking.laws import (CONTROLLERS, RATE_RULES, check_odometry_rate, gains_for, rate_rule_boundaries,
+                           validate_tables)
 from tracking.reference import paper_eta_to_ned, reference_from_table
 from vehicle.kinematics import nu_from_eta_dot
 from vehicle.params import ConfigError, VehicleParams, load_vehicle, perturb

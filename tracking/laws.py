@@ -96,8 +96,9 @@ def rate_rule_boundaries(boundaries: Boundaries, gains, rate_hz: float, rule: st
                           f"(rho_01 = {boundaries.rho_01:g} m, rho_02 = {boundaries.rho_02:g} rad)")
     widened = dataclasses.replace(boundaries, rho_inf1=r1, rho_inf2=r2)
     note = (f"{rule_key} = widen: {rate_key} = {rate_hz:g} Hz is below the {f_min:.1f} Hz the configured band "
-            f"needs; final band widened (h |lambda_f| <= 1) to rho_inf1 = {r1:.3f} m (was {boundaries.rho_inf1:g}), rho_inf2 = "
-            f"{r2:.3f} rad (was {boundaries.rho_inf2:g}): the guarantee is the widened band")
+            f"needs; final band widened (h |lambda_f| <= 1) to rho_inf1 = {r1:.3f} m (was "
+            f"{boundaries.rho_inf1:g}), rho_inf2 = {r2:.3f} rad (was {boundaries.rho_inf2:g}): the guarantee "
+            f"is the widened band")
     return widened, note
 
 
