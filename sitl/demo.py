@@ -210,9 +210,12 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
     if sc.estimator != EstimatorSpec():        # the scenario's [estimator]: rtd runs the law on the same estimate
         cfg["estimator"] = dataclasses.asdict(sc.estimator)
     if sensor_errors and sc.sensors.attitude_rate_hz > 0:
-        # the AHRS and the DVL as two streams (the split-stream contract, docs/daemon.md "rt-sitl serve")
-        # and the DVL's declared rate (rtd's position-outage rule needs it)
-        cfg["odometry"] = {"streams": "split", "rate_hz": float(sc.sensors.odometry_rate_hz)}
+        # the AHRS and the DVL as two streams (the split-stream contract, docs/daemon.md "rt-sitl serve"),
+        # with their declared rates (rtd's odometry-rate check and position-outage rule judge them)
+        cfg["odometry"] = {"streams": "split", "rate_hz": float(sc.sensors.odometry_rate_hz),
+                           "attitude_rate_hz": float(sc.sensors.attitude_rate_hz)}
+    elif sensor_errors and sc.estimator.enabled and sc.sensors.odometry_rate_hz > 0:
+        cfg["odometry"] = {"rate_hz": float(sc.sensors.odometry_rate_hz)}   # one slow stream, declared
     if autopilot == "ardusub":
         # ArduSub: odometry from ATTITUDE_QUATERNION + LOCAL_POSITION_NED, thrusters by RC_CHANNELS_OVERRIDE
         # to the RCIN9..16 passthrough of SERVO1..n, sent as the GCS system id ArduSub accepts

@@ -255,11 +255,16 @@ def test_the_demo_hands_rtd_the_scenarios_estimator_split_streams_and_a_freshnes
     # the AHRS/DVL scenario: split streams (rtd's odometry.streams), the timeout of the AHRS's rate
     ahrs = load_scenario(str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"))
     cfg = daemon_config_for(ahrs, str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"), "blf", 1, 2, tmp_path, False)
-    assert cfg["odometry"] == {"streams": "split", "rate_hz": 5.0} and cfg["estimator"]["enabled"]
+    assert cfg["odometry"] == {"streams": "split", "rate_hz": 5.0, "attitude_rate_hz": 100.0} and cfg["estimator"]["enabled"]
     assert cfg["safety"]["freshness_timeout_s"] == 0.2
     off = daemon_config_for(ahrs, str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"), "blf", 1, 2, tmp_path, False,
                             sensor_errors=False)            # --no-sensor-errors: one stream, every step
     assert "odometry" not in off and off["safety"]["freshness_timeout_s"] == 0.2
+    # one slow stream with the estimator: its rate declared to rtd (the rate check, the outage rule)
+    slow = dataclasses.replace(sc, sensors=dataclasses.replace(sc.sensors, odometry_rate_hz=10.0))
+    cfg = daemon_config_for(slow, str(ROOT_SCENARIOS / "field-noise-ins.toml"), "blf", 1, 2, tmp_path / "l.npz", True)
+    assert cfg["odometry"] == {"rate_hz": 10.0} and cfg["safety"]["freshness_timeout_s"] == pytest.approx(0.3)
+    config_from_dict(tomllib.loads(toml_dumps(cfg)))                           # rtd accepts it
     # one stream on the wall clock: three sample intervals of its rate
     assert freshness_timeout_for(SensorSpec(odometry_rate_hz=10.0), 100.0) == pytest.approx(0.3)
     assert freshness_timeout_for(SensorSpec(odometry_rate_hz=5.0, latency_s=0.05), 50.0) == pytest.approx(0.6)
