@@ -624,7 +624,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         cfg.can_settings = parse_can_table(cfg.can, cfg.vehicle.thrusters.count)
     if cfg.vehicle.thrusters.count > 16:
         raise ConfigError("vehicle: HIL_ACTUATOR_CONTROLS carries at most 16 thruster commands")
-    from tracking.laws import check_odometry_rate, gains_for, rate_rule_boundaries
+    from tracking.laws import check_odometry_rate, check_rate, gains_for, rate_rule_boundaries
     # loop.rate_rule: a loop too slow for the BLF gains and band is refused (make_controller, naming the
     # minimum rate and the band that would pass) or, "widen", runs on that band (docs/control-law.md, Rates)
     if kind == "blf":
@@ -634,6 +634,12 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
     if cfg.estimator.enabled:     # the law on the estimator's prediction between the declared samples
         check_odometry_rate(cfg.boundaries, cfg.vehicle, cfg.odometry.rate_hz, cfg.odometry.attitude_rate_hz,
                             "odometry.rate_hz", "odometry.attitude_rate_hz")
+    elif kind == "blf" and 0 < cfg.odometry.rate_hz < cfg.loop.rate_hz:
+        # no estimator: the law runs each tick on the last sample as received, so its feedback is sampled at
+        # the odometry's rate, whatever loop.rate_hz is: the same sampled-data check at that rate
+        check_rate(cfg.boundaries, gains_for("blf", tables.get("blf"), "controller.blf"), 1.0 / cfg.odometry.rate_hz,
+                   "odometry.rate_hz (without [estimator] the law's feedback comes at this rate; "
+                   "estimator.enabled = true predicts between samples)", "loop.rate_rule")
     # the position-outage rule on the (possibly widened) band, after the rate it is judged at was checked
     if cfg.outage_rule:
         allow, rate = cfg.outage_allowance_s(), cfg.position_rate_hz
@@ -811,7 +817,7 @@ RTD_SETTINGS = SettingsTable("rtd", [
     S("odometry.join_tolerance_ms", "integer", 5, "0..100, at most half the stream period", "ardupilot: a #31 and a #32 sample pair when their `time_boot_ms` differ by at most this"),
     S("odometry.stream_rate_hz", "number", 0.0, "[0, 200]", "ardupilot: rate asked with MAV_CMD_SET_MESSAGE_INTERVAL; 0 = `loop.rate_hz` capped at 200 (ArduPilot's cap)"),
     S("odometry.streams", "string", "joined", STREAMS, "`\"joined\"`: one ODOMETRY (#331) per sample (or the ArduPilot pair); `\"split\"`: attitude and rates from ATTITUDE_QUATERNION (#31, the tick's stream), position and body velocity from ODOMETRY with `q[0]` = NaN, each judged and fresh on its own (needs `estimator.enabled`, `odometry.source = \"odometry\"`; see *Split streams*)"),
-    S("odometry.rate_hz", "number", 0.0, "[0, 1000] Hz; with `[estimator]`: at least the minimum for the band", "the declared rate position samples come at (a DVL: 5-10 Hz) (split: the position stream's; joined: the one stream's), for the position-outage allowance (see *Position outage*); 0 = unknown: `odometry.stream_rate_hz` with the ardupilot source, else `loop.rate_hz`; required (> 0) with `streams = \"split\"`; with `[estimator] enabled` a rate below the minimum for the final band's margin is refused (docs/control-law.md, *Rates*)"),
+    S("odometry.rate_hz", "number", 0.0, "[0, 1000] Hz; with `[estimator]`: at least the minimum for the band", "the declared rate position samples come at (a DVL: 5-10 Hz) (split: the position stream's; joined: the one stream's), for the position-outage allowance (see *Position outage*); 0 = unknown: `odometry.stream_rate_hz` with the ardupilot source, else `loop.rate_hz`; required (> 0) with `streams = \"split\"`; with `[estimator] enabled` a rate below the minimum for the final band's margin is refused, without it a rate below `loop.rate_hz` is the law's feedback rate and must pass the control-rate check (docs/control-law.md, *Rates*)"),
     S("odometry.attitude_rate_hz", "number", 0.0, "[0, 2000], with `[estimator]`: at least the minimum for rho_inf2", "declared rate of the attitude samples (an AHRS), Hz, checked against the yaw margin with `[estimator] enabled`; 0 = they come with the position samples (`odometry.rate_hz`)"),
     S("odometry.restream_after_s", "number", 0.5, "[0.05, 10] s", "ardupilot: a stream silent this long is requested again (at most once a second)"),
     S("rc_override", "table", {}, "", "the RC-override output (only with `output` containing `rc_override`; needs `loop.clock = \"wall\"`)"),

@@ -190,7 +190,8 @@ def test_odometry_rate_refused_in_rtd_with_the_estimator():
     rtd(estimator=est, odometry={"rate_hz": 5.0})                               # one 5 Hz stream
     rtd(estimator=est, odometry={"rate_hz": 1.2, "attitude_rate_hz": 100.0})    # a 1.2 Hz DVL + an AHRS
     rtd(estimator=est)                                      # not declared: not checked
-    rtd(odometry={"rate_hz": 0.5})                          # no estimator: not this check
+    with pytest.raises(ConfigError, match=r"without \[estimator\]"):   # no estimator: the control-rate check
+        rtd(odometry={"rate_hz": 0.5})
     with pytest.raises(ConfigError, match=r"odometry\.rate_hz: must be in \[0, 1000\]"):
         rtd(odometry={"rate_hz": -1.0})
 
@@ -232,3 +233,12 @@ def test_the_odometry_limit_separates_measured_runs():
     assert out[5.0]["dbcd_outside_s"] == 0.0 and out[5.0]["yaw_outside_s"] == 0.0
     assert out[2.0]["estimate_yaw_error_max_rad"] > band_margins(sc0.boundaries)[1]
     assert out[5.0]["estimate_yaw_error_max_rad"] < band_margins(sc0.boundaries)[1]
+
+
+def test_slow_odometry_without_the_estimator_is_the_laws_feedback_rate_and_is_checked():
+    # without [estimator] rtd runs the law every tick on the last sample: a 10 Hz stream is a 10 Hz feedback
+    with pytest.raises(ConfigError, match=r"odometry\.rate_hz \(without \[estimator\].*10 Hz is below the "
+                                          r"minimum 40\.2 Hz"):
+        rtd(odometry={"rate_hz": 10.0})
+    rtd(odometry={"rate_hz": 50.0})                          # above the law's minimum
+    rtd(odometry={"rate_hz": 10.0}, estimator={"enabled": True})   # predicted between samples: the odometry check
