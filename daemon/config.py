@@ -639,7 +639,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         # the odometry's rate, whatever loop.rate_hz is: the same sampled-data check at that rate
         check_rate(cfg.boundaries, gains_for("blf", tables.get("blf"), "controller.blf"), 1.0 / cfg.odometry.rate_hz,
                    "odometry.rate_hz (without [estimator] the law's feedback comes at this rate; "
-                   "estimator.enabled = true predicts between samples)", "loop.rate_rule")
+                   "estimator.enabled = true predicts between samples)", "")
     # the position-outage rule on the (possibly widened) band, after the rate it is judged at was checked
     if cfg.outage_rule:
         allow, rate = cfg.outage_allowance_s(), cfg.position_rate_hz

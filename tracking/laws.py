@@ -63,7 +63,7 @@ def check_rate(boundaries: Boundaries, gains, period: float, rate_key: str = "ra
         r1, r2 = band_for_rate(boundaries, gains, f)
         w1, w2 = band_for_rate(boundaries, gains, f, H_SMOOTH)
         widen = (f"{rule_key} = \"widen\" runs on {_band_text(boundaries, w1, w2)} (h |lambda_f| <= 1: "
-                 f"no alternation)" if w1 is not None and w2 is not None else "")
+                 f"no alternation)" if rule_key and w1 is not None and w2 is not None else "")
         raise ConfigError(f"{rate_key}: {f:g} Hz is below the minimum {f_min:.1f} Hz the BLF law "
                           f"needs with these gains and boundaries (sampled-data check, docs/control-law.md "
                           f"'Rates'; rho_inf1, eps_1b, rho_inf2 and beta set it); at {f:g} Hz the final band "

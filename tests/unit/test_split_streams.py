@@ -279,7 +279,8 @@ def test_joined_stream_with_the_estimator_applies_the_rule_wall_clock():
     assert f.code == Fault.ODOM_STALE and f.text.startswith("position lost")
     assert od.fault(t_last + 5.01).text.startswith("odometry stale")     # the message's own freshness
     # estimator off: the joined input is today's (no rule, no new counters)
-    plain = OdometryInput.from_config(config_from_dict(with_key(d, "estimator.enabled", False)))
+    plain = OdometryInput.from_config(config_from_dict(with_key(with_key(d, "estimator.enabled", False),
+                                                                "odometry.rate_hz", 0.0)))
     assert plain.outage is None and "position_lost" not in plain.counters()
 
 
