@@ -69,6 +69,18 @@ D0_R = 1.0
 
 H_WIDTH = 13         # one history row: t, eta_hat (6), nu_hat (6)
 
+# ---- layout of the wrench-effectiveness buffer A (effectiveness_time_s > 0; docs/control-law.md, "Latency")
+A_G = 0              # the per-axis gains g_i = 1 + theta_i the prediction uses (6; 1 = the nominal model)
+A_P = 6              # the variance of theta_i (6)
+A_U = 12             # running integral of the nominal acceleration [M^-1 (tau - n)] (6)
+A_TPREV = 18         # time of the previous sample per group (translation, rotation)
+A_HAVE = 20          # per group: 0 no sample yet, 1 a previous sample, 2 also a previous interval
+A_NU = 22            # the previous sample's body velocity and rates (6)
+A_YP = 28            # the previous interval's mean measured acceleration (6)
+A_AP = 34            # the previous interval's mean nominal acceleration (6)
+A_SIZE = 40
+U_WIDTH = 7          # one row of the running-integral ring: t, A_U (6); same rows as the history
+
 
 @dataclass(frozen=True)
 class EstimatorSpec:
@@ -89,6 +101,8 @@ class EstimatorSpec:
     history_s: float = 0.5                          # the oldest sample (latency) corrected in place
     correction_spread_s: float = 0.1                # position/velocity corrections enter over this time constant
     angular_correction_spread_s: float = 0.0        # the same for angles and rates
+    effectiveness_time_s: float = 0.0               # online wrench effectiveness (1 + theta_i): memory, s; 0 = off
+    model_uncertainty: float = 0.4                  # declared inertia error f: theta_i in [-f/(1+f), f/(1-f)]
 
     def validate(self):
         for k in ("position_noise_m", "attitude_noise_rad", "velocity_noise_m_s", "rate_noise_rad_s",
@@ -102,6 +116,12 @@ class EstimatorSpec:
         for k in ("correction_spread_s", "angular_correction_spread_s"):
             if not 0 <= getattr(self, k) <= 10.0:
                 raise ValueError(f"{k}: must be in [0, 10]")
+        if not 0 <= self.effectiveness_time_s <= 1000.0:
+            raise ValueError("effectiveness_time_s: must be in [0, 1000]")
+        if not 0 <= self.model_uncertainty < 1:
+            raise ValueError("model_uncertainty: must be in [0, 1)")
+        if self.effectiveness_time_s > 0 and self.history_s <= 0:
+            raise ValueError("effectiveness_time_s: needs history_s > 0 (the increments between samples)")
 
 
 # ---- the 3x3 covariance recursion per axis group -------------------------------------------------------
@@ -169,9 +189,10 @@ def steady_state(h: float, qa: float, qd: float, r0: float, r1: float, n_max: in
 
 
 @maybe_njit
-def model_derivative(MC, MI, e0, e1, e2, e3, e4, e5, u, v, w, p, q, r, tau, d):
+def model_derivative(MC, MI, e0, e1, e2, e3, e4, e5, u, v, w, p, q, r, tau, d, g):
     """(eta_dot, nu_dot) of the nominal model: J(eta) nu (Fossen 2.18, 2.28) and
-    [M1^-1 (tau1 - n1); M2^-1 (tau2 - n2)] + d (eq. (4)); MI: M1^-1 then M2^-1, 9 each, row-major."""
+    g_i [M1^-1 (tau1 - n1); M2^-1 (tau2 - n2)]_i + d_i (eq. (4)); MI: M1^-1 then M2^-1, 9 each, row-major;
+    g: the per-axis wrench effectiveness 1 + theta_i (all 1: the nominal model)."""
     cph, sph = math.cos(e3), math.sin(e3)
     cth, sth = math.cos(e4), math.sin(e4)
     cps, sps = math.cos(e5), math.sin(e5)
@@ -186,19 +207,21 @@ def model_derivative(MC, MI, e0, e1, e2, e3, e4, e5, u, v, w, p, q, r, tau, d):
     a0, a1, a2 = tau[0] - n0, tau[1] - n1, tau[2] - n2
     b0, b1, b2 = tau[3] - n3, tau[4] - n4, tau[5] - n5
     return (x_dot, y_dot, z_dot, phi_dot, theta_dot, psi_dot,
-            MI[0] * a0 + MI[1] * a1 + MI[2] * a2 + d[0],
-            MI[3] * a0 + MI[4] * a1 + MI[5] * a2 + d[1],
-            MI[6] * a0 + MI[7] * a1 + MI[8] * a2 + d[2],
-            MI[9] * b0 + MI[10] * b1 + MI[11] * b2 + d[3],
-            MI[12] * b0 + MI[13] * b1 + MI[14] * b2 + d[4],
-            MI[15] * b0 + MI[16] * b1 + MI[17] * b2 + d[5])
+            g[0] * (MI[0] * a0 + MI[1] * a1 + MI[2] * a2) + d[0],
+            g[1] * (MI[3] * a0 + MI[4] * a1 + MI[5] * a2) + d[1],
+            g[2] * (MI[6] * a0 + MI[7] * a1 + MI[8] * a2) + d[2],
+            g[3] * (MI[9] * b0 + MI[10] * b1 + MI[11] * b2) + d[3],
+            g[4] * (MI[12] * b0 + MI[13] * b1 + MI[14] * b2) + d[4],
+            g[5] * (MI[15] * b0 + MI[16] * b1 + MI[17] * b2) + d[5])
 
 
 @maybe_njit
-def predict_step(E, h, MC, MI, T, W):
+def predict_step(E, h, MC, MI, T, W, A):
     """Carry the estimate in E over h on the nominal model (one Heun step; the wrench the mean of the
     lagged one over h: f(s) = f_c + (f_0 - f_c) e^{-s/T}, mean f_c + (f_0 - f_c) T/h (1 - e^{-h/T}),
-    T = 0: no lag). W: a 6-float scratch buffer."""
+    T = 0: no lag). W: a 6-float scratch buffer. A: the effectiveness buffer (A_*): its gains scale the
+    model's wrench response, and the step's nominal velocity increment int [M^-1 (tau - n)] ds is added
+    to its running integral A[A_U:]."""
     if h <= 0.0:
         return
     keep = math.exp(-h / T) if T > 0.0 else 0.0
@@ -211,14 +234,17 @@ def predict_step(E, h, MC, MI, T, W):
     d = (E[E_D], E[E_D + 1], E[E_D + 2], E[E_D + 3], E[E_D + 4], E[E_D + 5])
     x0, x1, x2, x3, x4, x5 = E[E_ETA], E[E_ETA + 1], E[E_ETA + 2], E[E_ETA + 3], E[E_ETA + 4], E[E_ETA + 5]
     v0, v1, v2, v3, v4, v5 = E[E_NU], E[E_NU + 1], E[E_NU + 2], E[E_NU + 3], E[E_NU + 4], E[E_NU + 5]
-    k = model_derivative(MC, MI, x0, x1, x2, x3, x4, x5, v0, v1, v2, v3, v4, v5, W, d)
+    g = (A[A_G], A[A_G + 1], A[A_G + 2], A[A_G + 3], A[A_G + 4], A[A_G + 5])
+    k = model_derivative(MC, MI, x0, x1, x2, x3, x4, x5, v0, v1, v2, v3, v4, v5, W, d, g)
     m = model_derivative(MC, MI, x0 + h * k[0], x1 + h * k[1], x2 + h * k[2], x3 + h * k[3],
                          x4 + h * k[4], x5 + h * k[5], v0 + h * k[6], v1 + h * k[7], v2 + h * k[8],
-                         v3 + h * k[9], v4 + h * k[10], v5 + h * k[11], W, d)
+                         v3 + h * k[9], v4 + h * k[10], v5 + h * k[11], W, d, g)
     hh = 0.5 * h
     for i in range(6):
         E[E_ETA + i] = E[E_ETA + i] + hh * (k[i] + m[i])
-        E[E_NU + i] = E[E_NU + i] + hh * (k[6 + i] + m[6 + i])
+        inc = hh * (k[6 + i] + m[6 + i])
+        E[E_NU + i] = E[E_NU + i] + inc
+        A[A_U + i] = A[A_U + i] + (inc - h * d[i]) / g[i]
     E[E_ETA + 5] = wrap_f(E[E_ETA + 5])
     E[E_T] = E[E_T] + h
 
@@ -398,6 +424,103 @@ def correct(E, H, n_rows, ts, eta_m, nu_m, rp, rv, ra, rw, qat, qdt, qar, qdr, p
     return KT
 
 
+# ---- online wrench effectiveness (ours; docs/control-law.md, "Latency") -------------------------------
+# The prediction over the latency window gives the law the response to its own recent commands on the
+# nominal inertia; the plant's differs by theta = M_t^-1 M_n - I (per axis). Over the interval between two
+# samples of a group (length h, body velocity or rates nu_m) the mean measured acceleration is
+#     y = (nu_m(t_1) - nu_m(t_0)) / h = (1 + theta_i) a_i + b_i + noise,   a_i = (1/h) int [M^-1 (tau - n)]_i ds
+# (eq. (4) on the plant; b_i the slow rest: current, tau_ed, damping error, which the law's command
+# mostly cancels, so a_i is dominated by -b_i). The difference of two consecutive intervals removes b_i:
+#     (y_k - y_{k-1}) - (a_k - a_{k-1}) = theta_i (a_k - a_{k-1}) + noise,
+# a scalar regression per axis solved by recursive least squares with exponential forgetting. Roll and
+# pitch keep g = 1: the law commands no moment there (their nominal acceleration is the restoring
+# moment, and what the block-diagonal M1, M2 of eq. (4) drop, the m r_g coupling, is no effectiveness).
+
+@maybe_njit
+def ident_reset(A, pg0):
+    """Gains 1 (the nominal model), variance pg0, no previous sample."""
+    for i in range(A_SIZE):
+        A[i] = 0.0
+    for i in range(6):
+        A[A_G + i] = 1.0
+        A[A_P + i] = pg0
+
+
+@maybe_njit
+def ident_push(E, A, UH, n_rows):
+    """Store (t, running integral) as the row of the ring UH the history row just pushed uses."""
+    if n_rows <= 0:
+        return
+    o = int(E[E_HEAD]) * U_WIDTH
+    UH[o] = E[E_T]
+    for i in range(6):
+        UH[o + 1 + i] = A[A_U + i]
+
+
+@maybe_njit
+def ident_integral_at(E, UH, n_rows, t):
+    """The running integral of the newest ring row at or before t: (found, row offset)."""
+    rows = int(E[E_ROWS])
+    head = int(E[E_HEAD])
+    for back in range(rows):
+        r = (head - back) % n_rows
+        if UH[r * U_WIDTH] <= t + 1e-9:
+            return True, r * U_WIDTH
+    return False, 0
+
+
+@maybe_njit
+def ident_update(E, A, UH, n_rows, ts, nu_m, parts, r_t, r_r, tau_f, lo, hi, pg0):
+    """The regression step of each group the sample at ts carries (PARTS_*): the interval from the
+    group's previous sample (when the ring still holds its time) to this one gives (y, a) per axis; with
+    the previous interval's (y', a'),
+        phi = a - a',  z = (y - y') - phi,  K = P phi / (r + P phi^2),  theta += K (z - theta phi),
+        P = (1 - K phi) P / lambda,  lambda = e^{-h / tau_f}
+    with theta clamped to [lo, hi] and P to pg0 (no wind-up without excitation). r_t, r_r: the variance
+    of a velocity, a rate sample (the noise of z is 6 r / h^2 for equal intervals)."""
+    for grp in range(2):
+        if (parts & (grp + 1)) == 0:
+            continue
+        base = 3 * grp
+        have = A[A_HAVE + grp]
+        nxt = 1.0
+        if have != 0.0 and ts > A[A_TPREV + grp] + 1e-9:
+            ok0, o0 = ident_integral_at(E, UH, n_rows, A[A_TPREV + grp])
+            ok1, o1 = ident_integral_at(E, UH, n_rows, ts)
+            if ok0 and ok1 and o0 != o1:
+                h = ts - A[A_TPREV + grp]
+                lam = math.exp(-h / tau_f)
+                r = 6.0 * (r_t if grp == 0 else r_r) / (h * h)
+                for j in range(3):
+                    i = base + j
+                    if i == 3 or i == 4:        # roll, pitch: not commanded (the restoring moment only)
+                        continue
+                    a = (UH[o1 + 1 + i] - UH[o0 + 1 + i]) / h
+                    y = (nu_m[i] - A[A_NU + i]) / h
+                    if have == 2.0:
+                        phi = a - A[A_AP + i]
+                        z = (y - A[A_YP + i]) - phi
+                        P = A[A_P + i]
+                        k = P * phi / (r + P * phi * phi)
+                        th = A[A_G + i] - 1.0
+                        th = min(max(th + k * (z - th * phi), lo), hi)
+                        A[A_G + i] = 1.0 + th
+                        A[A_P + i] = min((1.0 - k * phi) * P / lam, pg0)
+                    A[A_YP + i] = y
+                    A[A_AP + i] = a
+                nxt = 2.0
+        for j in range(3):
+            A[A_NU + base + j] = nu_m[base + j]
+        A[A_TPREV + grp] = ts
+        A[A_HAVE + grp] = nxt
+
+
+def theta_bounds(f: float) -> tuple:
+    """The effectiveness error theta = M_t^-1 M_n - 1 of an inertia within [1 - f, 1 + f] of the nominal:
+    [1/(1+f) - 1, 1/(1-f) - 1]."""
+    return 1.0 / (1.0 + f) - 1.0, 1.0 / (1.0 - f) - 1.0
+
+
 def _buffer(size: int):
     return np.zeros(size) if JIT_ACTIVE else [0.0] * size
 
@@ -423,6 +546,8 @@ class OdometryEstimator:
                    spec.angular_acceleration_noise_rad_s2 ** 2, spec.angular_disturbance_rate_rad_s3 ** 2)
         self.n_rows = int(math.ceil(spec.history_s / float(period))) + 2 if spec.history_s > 0 else 0
         self._W = _buffer(6)
+        self._ident = spec.effectiveness_time_s > 0
+        self._theta_lo, self._theta_hi = theta_bounds(spec.model_uncertainty)
         self.reset()
 
     def reset(self) -> None:
@@ -431,6 +556,9 @@ class OdometryEstimator:
         self.H = _buffer(max(self.n_rows, 1) * H_WIDTH)
         self.E[E_HEAD] = -1.0
         self.gain = (0.0,) * 6
+        self.A = _buffer(A_SIZE)
+        self.UH = _buffer(max(self.n_rows, 1) * U_WIDTH)
+        ident_reset(self.A, max(self._theta_lo ** 2, self._theta_hi ** 2))
 
     @property
     def started(self) -> bool:
@@ -445,10 +573,11 @@ class OdometryEstimator:
         if not self.started:
             return
         h = float(t) - self.E[E_T]
-        predict_step(self.E, h, self._MC, self._MI, self._T, self._W)
+        predict_step(self.E, h, self._MC, self._MI, self._T, self._W, self.A)
         spread_step(self.E, h, self.spec.correction_spread_s, self.spec.angular_correction_spread_s)
         self.E[E_T] = float(t)
         push_history(self.E, self.H, self.n_rows)
+        ident_push(self.E, self.A, self.UH, self.n_rows)
 
     def sample(self, t_s: float, eta_m, nu_m, parts: int = PARTS_ALL) -> None:
         """Correct by the odometry sample taken at t_s (<= the estimate's time). parts: the axes it
@@ -468,14 +597,29 @@ class OdometryEstimator:
             for i, v in enumerate((ra, 0.0, 0.0, rw, 0.0, D0_R)):
                 E[E_PR + i] = v
             push_history(E, self.H, self.n_rows)
+            ident_push(E, self.A, self.UH, self.n_rows)
+            if self._ident:
+                self._identify(float(t_s), nt, PARTS_ALL)
             return
         rp, rv, ra, rw = self._var
         qat, qdt, qar, qdr = self._q
         k = correct(E, self.H, self.n_rows, float(t_s), et, nt, rp, rv, ra, rw, qat, qdt, qar, qdr, int(parts))
         if parts & PARTS_TRANSLATION:
             self.gain = k
+        if self._ident:
+            self._identify(float(t_s), nt, int(parts))
         if self.spec.correction_spread_s == 0.0 or self.spec.angular_correction_spread_s == 0.0:
             spread_step(E, 0.0, self.spec.correction_spread_s, self.spec.angular_correction_spread_s)  # all now
+
+    def _identify(self, t_s: float, nu_m, parts: int) -> None:
+        rp, rv, ra, rw = self._var
+        ident_update(self.E, self.A, self.UH, self.n_rows, t_s, nu_m, parts, 2.0 * rv, 2.0 * rw,
+                     self.spec.effectiveness_time_s, self._theta_lo, self._theta_hi,
+                     max(self._theta_lo ** 2, self._theta_hi ** 2))
+
+    def effectiveness(self):
+        """The per-axis wrench effectiveness 1 + theta_i the prediction uses (6; all 1 when off)."""
+        return np.array(self.A[A_G:A_G + 6], dtype=float)
 
     def applied(self, tau) -> None:
         """The wrench allocated at this tick: the thrusters' target from now on."""
