@@ -213,8 +213,11 @@ class OdometryConfig:
     join_tolerance_ms: int = 5                  # ardupilot: pair samples whose time_boot_ms differ by <= this
     stream_rate_hz: float = 0.0                 # ardupilot: rate requested for #31/#32; 0 = loop.rate_hz (<= 200)
     restream_after_s: float = 0.5               # ardupilot: a stream silent this long is requested again
+    latency_s: float = 0.0                      # the odometry's latency (measurement to delivery); 0 = unknown, no check
 
     def validate(self):
+        if not (math.isfinite(self.latency_s) and 0 <= self.latency_s <= 10):
+            raise ValueError("latency_s: must be in [0, 10] s")
         if self.source not in SOURCES:
             raise ValueError(f"source: expected one of {', '.join(SOURCES)}, got {self.source!r}")
         if not 0 <= self.join_tolerance_ms <= 100:
@@ -555,6 +558,12 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
     if cfg.vehicle.thrusters.count > 16:
         raise ConfigError("vehicle: HIL_ACTUATOR_CONTROLS carries at most 16 thruster commands")
     cfg.make_controller()     # gains validated now (errors name controller.<type>.<key>)
+    if cfg.odometry.latency_s > 0 and cfg.controller_type == "blf":   # docs/control-law.md "Latency"
+        from tracking.laws import gains_for
+        from tracking.latency import check_latency
+        check_latency(cfg.odometry.latency_s, cfg.boundaries, gains_for("blf", cfg.controller_tables.get("blf"),
+                      "controller.blf"), cfg.vehicle.thrusters.time_constant_s, cfg.estimator,
+                      cfg.estimator.enabled, "odometry.latency_s")
     # [reference] judged against the limits: refused by default (reference.feasibility, docs/daemon.md)
     judged = feasible_reference(ref_table, limits, "reference", default="refuse")
     cfg.reference_table, cfg.reference_note = judged.table, judged.note("reference")
@@ -720,6 +729,7 @@ RTD_SETTINGS = SettingsTable("rtd", [
     S("odometry.source", "string", "odometry", SOURCES, "`\"odometry\"`: ODOMETRY (#331) as sent (PX4, bridges, the SITL); `\"ardupilot\"`: ATTITUDE_QUATERNION (#31) + LOCAL_POSITION_NED (#32) requested from the autopilot and joined (needs `loop.clock = \"wall\"`; see *ArduPilot*)"),
     S("odometry.join_tolerance_ms", "integer", 5, "0..100, at most half the stream period", "ardupilot: a #31 and a #32 sample pair when their `time_boot_ms` differ by at most this"),
     S("odometry.stream_rate_hz", "number", 0.0, "[0, 200]", "ardupilot: rate asked with MAV_CMD_SET_MESSAGE_INTERVAL; 0 = `loop.rate_hz` capped at 200 (ArduPilot's cap)"),
+    S("odometry.latency_s", "number", 0.0, "[0, 10] s", "the odometry's latency (measurement to delivery), s; 0 = unknown: no check. Above the limit the gains, boundaries and `estimator.model_uncertainty` (or `estimator.effectiveness_residual` with the online effectiveness estimate) tolerate, rtd refuses to start naming the limit (docs/control-law.md \"Latency\")"),
     S("odometry.restream_after_s", "number", 0.5, "[0.05, 10] s", "ardupilot: a stream silent this long is requested again (at most once a second)"),
     S("rc_override", "table", {}, "", "the RC-override output (only with `output` containing `rc_override`; needs `loop.clock = \"wall\"`)"),
     S("rc_override.channels", "integer[]", REQUIRED, "1..16 each, distinct, one per thruster", "RC channel of each thruster, e.g. `[9, 10, 11, 12, 13, 14, 15, 16]`"),

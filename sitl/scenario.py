@@ -38,6 +38,7 @@ class ModelError:
 
 
 BETWEEN_SAMPLES = ("hold", "repeat", "predict")
+LATENCY_CHECKS = ("refuse", "off")
 
 
 @dataclass(frozen=True)
@@ -68,8 +69,11 @@ class SensorSpec:
     odometry_rate_hz: float = 0.0
     attitude_rate_hz: float = 0.0        # 0: attitude and rates come with each odometry sample
     between_samples: str = "hold"
+    latency_check: str = "refuse"        # "off": run beyond the latency limit (measurements of it)
 
     def validate(self):
+        if self.latency_check not in LATENCY_CHECKS:
+            raise ValueError(f"latency_check: expected one of {', '.join(LATENCY_CHECKS)}, got {self.latency_check!r}")
         if not 0 <= self.dropout_probability < 1:
             raise ValueError("dropout_probability: must be in [0, 1)")
         for k in ("position_noise_m", "attitude_noise_rad", "velocity_noise_m_s", "rate_noise_rad_s",
@@ -349,6 +353,12 @@ def scenario_from_dict(d: dict, source: str = "scenario") -> Scenario:
                           f"({sc.controller_vehicle.thrusters.count} != {vehicle.thrusters.count})")
     if sc.plant_step_s > sc.dt + 1e-12:
         raise ConfigError("plant_step_s: must not exceed the control period 1/control_rate_hz")
+    if sc.sensors.latency_check == "refuse":        # docs/control-law.md "Latency" (tracking/latency.py)
+        from tracking.latency import check_latency
+        from tracking.laws import gains_for
+        check_latency(sc.sensors.latency_s, sc.boundaries, gains_for("blf", ctrl.get("blf"), "controller.blf"),
+                      sc.controller_params.thrusters.time_constant_s, sc.estimator,
+                      sc.estimator.enabled or sc.sensors.between_samples == "predict", "sensors.latency_s")
     return sc
 
 
@@ -439,6 +449,7 @@ SCENARIO_SETTINGS = SettingsTable("scenario", [
     S("sensors.rate_bias_rad_s", "number[]", [0.0, 0.0, 0.0], "3 numbers", "constant bias on the body rates, rad/s"),
     S("sensors.outages", "number[][]", [], "[[start_s, end_s], ...], 0 <= start_s < end_s", "windows without odometry"),
     S("sensors.latency_s", "number", 0.0, ">= 0", "time between measuring and delivering a sample, s"),
+    S("sensors.latency_check", "string", "refuse", LATENCY_CHECKS, "`refuse`: a `latency_s` above what the BLF gains, boundaries and the estimator's declared uncertainty tolerate is a configuration error naming the limit (tracking/latency.py, docs/control-law.md \"Latency\"); `off`: run anyway (measurements beyond the limit)"),
     S("sensors.odometry_rate_hz", "number", 0.0, ">= 0", "odometry rate, Hz; 0 = one sample per control tick"),
     S("sensors.attitude_rate_hz", "number", 0.0, ">= 0", "attitude and body rates from an AHRS/INS stream of their own at this rate, Hz (same latency; `outages` and `odometry_rate_hz` are then the DVL's: position and velocity); 0 = with each odometry sample"),
     S("sensors.between_samples", "string", "hold", BETWEEN_SAMPLES, "at a control tick without a new sample: `hold` the last command (what rtd does: it ticks on each ODOMETRY), `repeat` the control step on the last sample, or `predict` it forward to the tick (tracking.predict)"),

@@ -39,6 +39,7 @@ from vehicle.dynamics import model_constants, n_terms_f
 
 from .blf_float import wrap_angle_f as wrap_f
 from .jit import JIT_ACTIVE, maybe_njit
+from .latency import theta_bounds
 
 
 # ---- layout of the estimator's state buffer E -------------------------------------------------------
@@ -103,6 +104,7 @@ class EstimatorSpec:
     angular_correction_spread_s: float = 0.0        # the same for angles and rates
     effectiveness_time_s: float = 0.0               # online wrench effectiveness (1 + theta_i): memory, s; 0 = off
     model_uncertainty: float = 0.4                  # declared inertia error f: theta_i in [-f/(1+f), f/(1-f)]
+    effectiveness_residual: float = 0.1             # the identified effectiveness's error the latency check assumes
 
     def validate(self):
         for k in ("position_noise_m", "attitude_noise_rad", "velocity_noise_m_s", "rate_noise_rad_s",
@@ -118,8 +120,9 @@ class EstimatorSpec:
                 raise ValueError(f"{k}: must be in [0, 10]")
         if not 0 <= self.effectiveness_time_s <= 1000.0:
             raise ValueError("effectiveness_time_s: must be in [0, 1000]")
-        if not 0 <= self.model_uncertainty < 1:
-            raise ValueError("model_uncertainty: must be in [0, 1)")
+        for k in ("model_uncertainty", "effectiveness_residual"):
+            if not 0 <= getattr(self, k) < 1:
+                raise ValueError(f"{k}: must be in [0, 1)")
         if self.effectiveness_time_s > 0 and self.history_s <= 0:
             raise ValueError("effectiveness_time_s: needs history_s > 0 (the increments between samples)")
 
@@ -513,12 +516,6 @@ def ident_update(E, A, UH, n_rows, ts, nu_m, parts, r_t, r_r, tau_f, lo, hi, pg0
             A[A_NU + base + j] = nu_m[base + j]
         A[A_TPREV + grp] = ts
         A[A_HAVE + grp] = nxt
-
-
-def theta_bounds(f: float) -> tuple:
-    """The effectiveness error theta = M_t^-1 M_n - 1 of an inertia within [1 - f, 1 + f] of the nominal:
-    [1/(1+f) - 1, 1/(1-f) - 1]."""
-    return 1.0 / (1.0 + f) - 1.0, 1.0 / (1.0 - f) - 1.0
 
 
 def _buffer(size: int):

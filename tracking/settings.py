@@ -162,4 +162,13 @@ ESTIMATOR_ROWS = (
     ("correction_spread_s", "number", 0.1, "[0, 10] s", "a sample's position/velocity correction enters the "
      "law's estimate over this time constant (0 = at once), s"),
     ("angular_correction_spread_s", "number", 0.0, "[0, 10] s", "the same for angles and rates, s"),
+    ("effectiveness_time_s", "number", 0.0, "[0, 1000] s", "memory (forgetting time constant) of the online "
+     "estimate of the per-axis wrench effectiveness (the plant's inertia against the nominal: x, y, z, yaw) "
+     "the prediction over the latency window uses; 0 = off, the nominal model (docs/control-law.md, "
+     "\"Latency\"), s"),
+    ("model_uncertainty", "number", 0.4, "[0, 1)", "the declared inertia error f: the plant's mass and inertia "
+     "within [1 - f, 1 + f] of the vehicle file's; bounds the effectiveness estimate and sets the latency "
+     "limit without it"),
+    ("effectiveness_residual", "number", 0.1, "[0, 1)", "the error of the identified effectiveness the "
+     "latency check assumes when `effectiveness_time_s` > 0 (measured 2-4 % on field-dvl-ahrs)"),
 )
