@@ -563,7 +563,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
         from tracking.latency import check_latency
         check_latency(cfg.odometry.latency_s, cfg.boundaries, gains_for("blf", cfg.controller_tables.get("blf"),
                       "controller.blf"), cfg.vehicle.thrusters.time_constant_s, cfg.estimator,
-                      cfg.estimator.enabled, "odometry.latency_s")
+                      cfg.estimator.enabled, "odometry.latency_s", cfg.period_s)
     # [reference] judged against the limits: refused by default (reference.feasibility, docs/daemon.md)
     judged = feasible_reference(ref_table, limits, "reference", default="refuse")
     cfg.reference_table, cfg.reference_note = judged.table, judged.note("reference")

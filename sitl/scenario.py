@@ -358,7 +358,7 @@ def scenario_from_dict(d: dict, source: str = "scenario") -> Scenario:
         from tracking.laws import gains_for
         check_latency(sc.sensors.latency_s, sc.boundaries, gains_for("blf", ctrl.get("blf"), "controller.blf"),
                       sc.controller_params.thrusters.time_constant_s, sc.estimator,
-                      sc.estimator.enabled or sc.sensors.between_samples == "predict", "sensors.latency_s")
+                      sc.estimator.enabled or sc.sensors.between_samples == "predict", "sensors.latency_s", sc.dt)
     return sc
 
 

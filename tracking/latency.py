@@ -23,7 +23,10 @@ Without a prediction (the law on the late sample) the loop is the plain delayed 
 
 stable for L < phi_m / omega_c (phase margin over crossover). (L1) is stable for theta in
 (theta_-(L), theta_+(L)), the nearest real crossings of -1/G(j omega), G = e^{-sL} (k_p + (k_d + k_p L) s) /
-(s^2 (1 + s T) + k_d s + k_p) (Nyquist: the nominal loop is stable when k_d > T k_p). Pure math: no I/O.
+(s^2 (1 + s T) + k_d s + k_p) (Nyquist: the nominal loop is stable when k_d > T k_p). The law's command is
+held over the control period h: L in (L1), (L2) is the latency plus the hold's mean delay h/2 (with it
+(L1) predicts which seeds of field-dvl-ahrs lose the shell at 20, 50 and 100 ms, seed by seed).
+Pure math: no I/O.
 """
 from __future__ import annotations
 
@@ -36,6 +39,10 @@ import numpy as np
 _W = np.logspace(math.log10(0.05), math.log10(3000.0), 2500)
 #: the latency grid step of the limit search, s
 STEP_S = 0.001
+#: the longest latency (L1) is validated to (field-dvl-ahrs, seeds 0-9: 0 s outside up to 100 ms with the
+#: effectiveness estimate; at 200 ms 7 seeds of 10 lose the shell with the effectiveness identified to a few
+#: per cent, and even with the plant's exact model on 2 of 2: something (L1) does not hold limits there)
+VALIDATED_S = 0.1
 
 
 def theta_bounds(f: float) -> tuple[float, float]:
@@ -96,32 +103,33 @@ class LatencyLimit:
 
 
 def latency_limit(boundaries, gains, time_constant_s: float, uncertainty: float | None,
-                  l_max: float = 0.5) -> LatencyLimit:
-    """The largest odometry latency these boundaries and gains tolerate. uncertainty: the effectiveness
-    error f the prediction over the latency window may have (the declared inertia uncertainty, or the
-    effectiveness estimate's residual): (L1) must hold for every theta in theta_bounds(f) at every
-    latency up to the limit; None: the law runs on the late sample without a prediction, (L2).
-    Searched on a STEP_S grid up to l_max (the estimator's history_s: older samples are not corrected
-    where they belong)."""
+                  period_s: float = 0.0, l_max: float = 0.5) -> LatencyLimit:
+    """The largest odometry latency these boundaries and gains tolerate at control period period_s.
+    uncertainty: the effectiveness error f the prediction over the latency window may have (the declared
+    inertia uncertainty, or the effectiveness estimate's residual): (L1) at L + period_s/2 must hold for
+    every theta in theta_bounds(f) at every latency up to the limit; None: the law runs on the late
+    sample without a prediction, (L2). Searched on a STEP_S grid up to l_max (the estimator's
+    history_s: older samples are not corrected where they belong)."""
     T = float(time_constant_s)
+    hold = 0.5 * float(period_s)
     ch = channel_gains(boundaries, gains)
     if any(not nominal_stable(kd, kp, T) for kd, kp in ch.values()):
         bad = next(k for k, (kd, kp) in ch.items() if not nominal_stable(kd, kp, T))
         return LatencyLimit(0.0, bad, None if uncertainty is None else theta_bounds(uncertainty), True)
     if uncertainty is None:
-        lims = {k: delay_limit(kd, kp, T) for k, (kd, kp) in ch.items()}
+        lims = {k: max(delay_limit(kd, kp, T) - hold, 0.0) for k, (kd, kp) in ch.items()}
         k = min(lims, key=lims.get)
         if lims[k] >= l_max:
             return LatencyLimit(float(l_max), "", None, False)
         return LatencyLimit(float(lims[k]), k, None, True)
     lo, hi = theta_bounds(uncertainty)
     n = int(round(l_max / STEP_S))
-    for j in range(1, n + 1):
+    for j in range(0, n + 1):
         L = j * STEP_S
         for k, (kd, kp) in ch.items():
-            tm, tp = mismatch_margin(kd, kp, T, L)
+            tm, tp = mismatch_margin(kd, kp, T, L + hold)
             if not (tm < lo and hi < tp):
-                return LatencyLimit((j - 1) * STEP_S, k, (lo, hi), True)
+                return LatencyLimit(max(j - 1, 0) * STEP_S, k, (lo, hi), True)
     return LatencyLimit(float(l_max), "", (lo, hi), False)
 
 
@@ -137,7 +145,7 @@ def prediction_uncertainty(estimator, predicted: bool):
 
 
 def check_latency(latency_s: float, boundaries, gains, time_constant_s: float, estimator, predicted: bool,
-                  key: str) -> LatencyLimit | None:
+                  key: str, period_s: float = 0.0) -> LatencyLimit | None:
     """Refuse (ConfigError naming key) a declared odometry latency above latency_limit(...) with the
     uncertainty prediction_uncertainty(estimator, predicted); None for latency 0 (unknown: no check).
     With the estimator on, its history_s (a later sample is not corrected where it belongs) caps it too."""
@@ -151,7 +159,11 @@ def check_latency(latency_s: float, boundaries, gains, time_constant_s: float, e
     if history_s is not None and L > history_s + 1e-12:
         raise ConfigError(f"{key}: {1e3 * L:g} ms is beyond estimator.history_s ({history_s:g} s): a sample "
                           f"that late is not corrected where it belongs; raise history_s or reduce the latency")
-    lim = latency_limit(boundaries, gains, time_constant_s, uncertainty, l_max=L)
+    if uncertainty is not None and L > VALIDATED_S + 1e-12:
+        raise ConfigError(f"{key}: {1e3 * L:g} ms is beyond the {1e3 * VALIDATED_S:g} ms up to which the latency "
+                          f"model is validated (docs/control-law.md 'Latency': at 200 ms the shell is lost even "
+                          f"with an exact model); reduce the latency")
+    lim = latency_limit(boundaries, gains, time_constant_s, uncertainty, period_s, l_max=L)
     if lim.bounded and lim.limit_s < L - 1e-12:
         if uncertainty is None:
             why = "with the law on the late sample (no prediction: [estimator] off)"

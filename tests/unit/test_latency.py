@@ -88,17 +88,39 @@ def test_delay_limit_is_the_stability_boundary_without_prediction():
 
 
 def test_latency_limit_for_table_i():
-    """Table I, T = 0.1 s: 15 ms with a 40 % inertia uncertainty (measured: 20 ms loses the shell on 4 of 10
-    seeds of field-dvl-ahrs, 0 ms on 1 for 0.6 s), 43 ms with 20 %, 10 ms without a prediction; the
-    identified effectiveness's 10 % residual tolerates 320 ms; a wider final band tolerates more."""
+    """Table I, T = 0.1 s, 50 Hz control (the hold adds h/2 = 10 ms): 5 ms with a 40 % inertia uncertainty
+    (field-dvl-ahrs without the effectiveness estimate: 20 ms loses the shell on 4 seeds of 10), 33 ms
+    with 20 %, none without a prediction (measured: one tick late loses the shell on 3 seeds of 3), 310 ms
+    with the identified effectiveness's 10 % residual; a wider final band tolerates more."""
     b = _boundaries()
-    lim = {f: latency_limit(b, GAINS, T, f).limit_s for f in (0.4, 0.2, 0.1)}
-    assert lim[0.4] == pytest.approx(0.015, abs=1e-3) and lim[0.2] == pytest.approx(0.043, abs=1e-3)
-    assert lim[0.1] == pytest.approx(0.32, abs=0.01)
-    assert latency_limit(b, GAINS, T, None).limit_s == pytest.approx(0.0102, abs=5e-4)
-    assert latency_limit(_boundaries(rho_inf1=0.8, rho_inf2=0.2), GAINS, T, 0.4).limit_s > 3 * lim[0.4]
-    assert latency_limit(b, GAINS, T, 0.0) .bounded is False
+    lim = {f: latency_limit(b, GAINS, T, f, 0.02).limit_s for f in (0.4, 0.2, 0.1)}
+    assert lim[0.4] == pytest.approx(0.005, abs=1e-3) and lim[0.2] == pytest.approx(0.033, abs=1e-3)
+    assert lim[0.1] == pytest.approx(0.31, abs=0.01)
+    assert latency_limit(b, GAINS, T, None, 0.02).limit_s < 0.001
+    assert latency_limit(b, GAINS, T, 0.4, 0.01).limit_s == pytest.approx(0.010, abs=1e-3)   # 100 Hz
+    assert latency_limit(_boundaries(rho_inf1=0.8, rho_inf2=0.2), GAINS, T, 0.4, 0.02).limit_s > 5 * lim[0.4]
+    assert latency_limit(b, GAINS, T, 0.0, 0.02).bounded is False
     assert theta_bounds(0.4) == pytest.approx((-0.4 / 1.4, 0.4 / 0.6))
+
+
+def test_the_limit_predicts_which_seeds_lose_the_shell():
+    """(L1) at L + h/2 with each seed's own yaw and translational effectiveness error (the plant's
+    perturbation): unstable exactly on the seeds field-dvl-ahrs (nominal inertia, seeds 0-9, 200 s)
+    loses the shell on: 0, 2, 5, 7 at 20 ms; 0, 1, 2, 5, 7, 9 at 50 and 100 ms."""
+    sc = load_scenario(str(SCEN / "field-dvl-ahrs.toml"))
+    ch = channel_gains(sc.boundaries, GAINS)
+    Mn = Model(sc.vehicle)
+    lost = {0.02: {0, 2, 5, 7}, 0.05: {0, 1, 2, 5, 7, 9}, 0.1: {0, 1, 2, 5, 7, 9}}
+    theta = {}
+    for seed in range(10):
+        Mt = Model(sc.with_overrides(seed=seed).true_vehicle())
+        theta[seed] = (np.diag(Mt.M1_inv @ Mn.M1) - 1.0, np.diag(Mt.M2_inv @ Mn.M2)[2] - 1.0)
+    for L, seeds in lost.items():
+        mt = mismatch_margin(*ch["translation"], T, L + sc.dt / 2)
+        my = mismatch_margin(*ch["yaw"], T, L + sc.dt / 2)
+        unstable = {s for s, (tt, ty) in theta.items()
+                    if tt.max() >= mt[1] or tt.min() <= mt[0] or not my[0] < ty < my[1]}
+        assert unstable == seeds, L
 
 
 def _scenario_dict(**sensors):
@@ -110,13 +132,13 @@ def _scenario_dict(**sensors):
 def test_scenario_refuses_a_latency_above_the_limit():
     d = _scenario_dict()
     d["estimator"] = d["estimator"] | {"effectiveness_time_s": 0.0}
-    with pytest.raises(ConfigError, match=r"sensors\.latency_s: 50 ms is above the 15 ms .* 40 %.*"
+    with pytest.raises(ConfigError, match=r"sensors\.latency_s: 50 ms is above the 5 ms .* 40 %.*"
                                           r"wider final band.*less latency.*effectiveness_time_s"):
         scenario_from_dict(d)
-    d["estimator"]["model_uncertainty"] = 0.2                 # a 20 % uncertainty tolerates 43 ms
-    with pytest.raises(ConfigError, match=r"43 ms"):
+    d["estimator"]["model_uncertainty"] = 0.2                 # a 20 % uncertainty tolerates 33 ms
+    with pytest.raises(ConfigError, match=r"33 ms"):
         scenario_from_dict(d)
-    d["sensors"]["latency_s"] = 0.04
+    d["sensors"]["latency_s"] = 0.03
     scenario_from_dict(d)
     d["sensors"] |= {"latency_s": 0.05, "latency_check": "off"}  # measurements beyond the limit
     scenario_from_dict(d)
@@ -128,7 +150,7 @@ def test_scenario_refuses_a_latency_above_the_limit():
 def test_scenario_without_a_prediction_has_the_plain_delay_limit():
     d = _scenario_dict(between_samples="hold")
     d["estimator"] = {"enabled": False}
-    with pytest.raises(ConfigError, match=r"sensors\.latency_s: 50 ms is above the 10 ms .*no prediction"):
+    with pytest.raises(ConfigError, match=r"sensors\.latency_s: 50 ms is above the 0 ms .*no prediction"):
         scenario_from_dict(d)
 
 
@@ -138,12 +160,12 @@ def test_rtd_refuses_a_declared_latency_above_the_limit():
     d = tomllib.loads(base.read_text())
     d["odometry"] = dict(d.get("odometry", {})) | {"latency_s": 0.05}
     d["estimator"] = {"enabled": True}
-    with pytest.raises(ConfigError, match=r"odometry\.latency_s: 50 ms is above the 15 ms"):
+    with pytest.raises(ConfigError, match=r"odometry\.latency_s: 50 ms is above the 10 ms .* 40 %"):   # 100 Hz
         config_from_dict(d, base_dir=base.parent)
     d["estimator"] = {"enabled": True, "effectiveness_time_s": 20.0}
     config_from_dict(d, base_dir=base.parent)
     d["estimator"] = {"enabled": False}
-    with pytest.raises(ConfigError, match=r"odometry\.latency_s: 50 ms is above the 10 ms"):
+    with pytest.raises(ConfigError, match=r"odometry\.latency_s: 50 ms is above the 5 ms .*no prediction"):
         config_from_dict(d, base_dir=base.parent)
     d["odometry"]["latency_s"] = 0.0                          # unknown: no check
     config_from_dict(d, base_dir=base.parent)
@@ -152,11 +174,16 @@ def test_rtd_refuses_a_declared_latency_above_the_limit():
         config_from_dict(d, base_dir=base.parent)
 
 
-def test_check_latency_caps_at_the_estimators_history():
-    spec = EstimatorSpec(enabled=True, effectiveness_time_s=20.0, history_s=0.1)
-    with pytest.raises(ConfigError, match=r"k: 200 ms is beyond estimator\.history_s"):
-        check_latency(0.2, _boundaries(), GAINS, T, spec, True, "k")
-    assert check_latency(0.0, _boundaries(), GAINS, T, spec, True, "k") is None
+def test_check_latency_caps_at_the_estimators_history_and_the_validated_range():
+    spec = EstimatorSpec(enabled=True, effectiveness_time_s=20.0, history_s=0.05)
+    with pytest.raises(ConfigError, match=r"k: 80 ms is beyond estimator\.history_s"):
+        check_latency(0.08, _boundaries(), GAINS, T, spec, True, "k", 0.02)
+    spec = EstimatorSpec(enabled=True, effectiveness_time_s=20.0)
+    assert latency_limit(_boundaries(), GAINS, T, 0.1, 0.02).limit_s > 0.2      # (L1) alone would allow it
+    with pytest.raises(ConfigError, match=r"k: 200 ms is beyond the 100 ms up to which the latency model is validated"):
+        check_latency(0.2, _boundaries(), GAINS, T, spec, True, "k", 0.02)
+    assert check_latency(0.1, _boundaries(), GAINS, T, spec, True, "k", 0.02).limit_s == pytest.approx(0.1)
+    assert check_latency(0.0, _boundaries(), GAINS, T, spec, True, "k", 0.02) is None
 
 
 def test_effectiveness_estimate_holds_the_shell_at_50_ms_latency():

@@ -100,7 +100,7 @@ KINDS = {"rtd": _rtd, "scenario": _scenario, "campaign": _campaign}
 #: a closed bound of `allowed` that a cross-key rule refuses in the base document (the reason)
 BOUND_CROSS_CHECKED = {
     "loop.rate_hz": "1 Hz: below the BLF law's minimum rate (about 40 Hz with Table I), and 0.2 s freshness",
-    "odometry.latency_s": "10 s: above the latency the BLF gains tolerate (tracking/latency.py; 10 ms without [estimator])",
+    "odometry.latency_s": "10 s: above the latency the BLF gains tolerate (tracking/latency.py; 5 ms at 100 Hz without [estimator])",
 }
 #: validators outside these modules that name a key as "<table>: <what>: ..." (the leaf still named)
 LOOSE_NAMES = {"reference.speed", "reference.turn_radius"}
