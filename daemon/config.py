@@ -223,7 +223,11 @@ class OdometryConfig:
     rate_hz: float = 0.0                        # the rate position samples come at (declared); 0 = unknown (loop.rate_hz)
     attitude_rate_hz: float = 0.0               # declared rate of the attitude samples; 0 = with the position
 
+    latency_s: float = 0.0                      # the odometry's latency (measurement to delivery); 0 = unknown, no check
+
     def validate(self):
+        if not (math.isfinite(self.latency_s) and 0 <= self.latency_s <= 10):
+            raise ValueError("latency_s: must be in [0, 10] s")
         if not (math.isfinite(self.attitude_rate_hz) and 0 <= self.attitude_rate_hz <= 2000):
             raise ValueError("attitude_rate_hz: must be in [0, 2000] Hz (0 = not declared)")
         if self.source not in SOURCES:
@@ -650,6 +654,12 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
                 f"samples ({2.0 / rate:.3g} s): raise estimator.max_position_uncertainty_m, lower "
                 f"estimator.acceleration_noise_m_s2 / estimator.disturbance_rate_m_s3, or raise odometry.rate_hz")
     cfg.make_controller()     # gains validated now (errors name controller.<type>.<key>)
+    if cfg.odometry.latency_s > 0 and cfg.controller_type == "blf":   # docs/control-law.md "Latency"
+        from tracking.laws import gains_for
+        from tracking.latency import check_latency
+        check_latency(cfg.odometry.latency_s, cfg.boundaries, gains_for("blf", cfg.controller_tables.get("blf"),
+                      "controller.blf"), cfg.vehicle.thrusters.time_constant_s, cfg.estimator,
+                      cfg.estimator.enabled, "odometry.latency_s", cfg.period_s)
     # [reference] judged against the limits: refused by default (reference.feasibility, docs/daemon.md)
     judged = feasible_reference(ref_table, limits, "reference", default="refuse")
     cfg.reference_table, cfg.reference_note = judged.table, judged.note("reference")
@@ -819,6 +829,7 @@ RTD_SETTINGS = SettingsTable("rtd", [
     S("odometry.streams", "string", "joined", STREAMS, "`\"joined\"`: one ODOMETRY (#331) per sample (or the ArduPilot pair); `\"split\"`: attitude and rates from ATTITUDE_QUATERNION (#31, the tick's stream), position and body velocity from ODOMETRY with `q[0]` = NaN, each judged and fresh on its own (needs `estimator.enabled`, `odometry.source = \"odometry\"`; see *Split streams*)"),
     S("odometry.rate_hz", "number", 0.0, "[0, 1000] Hz; with `[estimator]`: at least the minimum for the band", "the declared rate position samples come at (a DVL: 5-10 Hz) (split: the position stream's; joined: the one stream's), for the position-outage allowance (see *Position outage*); 0 = unknown: `odometry.stream_rate_hz` with the ardupilot source, else `loop.rate_hz`; required (> 0) with `streams = \"split\"`; with `[estimator] enabled` a rate below the minimum for the final band's margin is refused, without it a rate below `loop.rate_hz` is the law's feedback rate and must pass the control-rate check (docs/control-law.md, *Rates*)"),
     S("odometry.attitude_rate_hz", "number", 0.0, "[0, 2000], with `[estimator]`: at least the minimum for rho_inf2", "declared rate of the attitude samples (an AHRS), Hz, checked against the yaw margin with `[estimator] enabled`; 0 = they come with the position samples (`odometry.rate_hz`)"),
+    S("odometry.latency_s", "number", 0.0, "[0, 10] s", "the odometry's latency (measurement to delivery), s; 0 = unknown: no check. Above the limit the gains, boundaries and `estimator.model_uncertainty` (or `estimator.effectiveness_residual` with the online effectiveness estimate) tolerate, rtd refuses to start naming the limit (docs/control-law.md \"Latency\")"),
     S("odometry.restream_after_s", "number", 0.5, "[0.05, 10] s", "ardupilot: a stream silent this long is requested again (at most once a second)"),
     S("rc_override", "table", {}, "", "the RC-override output (only with `output` containing `rc_override`; needs `loop.clock = \"wall\"`)"),
     S("rc_override.channels", "integer[]", REQUIRED, "1..16 each, distinct, one per thruster", "RC channel of each thruster, e.g. `[9, 10, 11, 12, 13, 14, 15, 16]`"),
