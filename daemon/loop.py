@@ -92,6 +92,7 @@ class Daemon:
         self._estimating = isinstance(self.ctrl, EstimatingController)   # [estimator]: the law on an estimate
         self._est_rx = -1                       # odom.rx at the estimator's last sample
         self._split = cfg.split                 # odometry.streams = "split": attitude and position streams
+        self._latency = cfg.odometry.latency_s  # declared odometry latency: each sample is that much older
         self._est_rx_a = -1                     # split: the attitude stream's rx at the estimator's last sample
         self.safety = SafetyMachine.from_config(cfg.safety, cfg.arming)
         self.odom = OdometryInput.from_config(cfg)
@@ -509,9 +510,14 @@ class Daemon:
                     # a sample is new when an ODOMETRY was accepted since the last tick (not when its values
                     # differ: a vehicle at rest repeats them); it was taken its age ago (wall clock) or at t
                     # (lockstep: the tick is the sample's), so the estimator corrects it at its own time
+                    # (less the declared odometry.latency_s: in lockstep the tick's time is the sample's
+                    # measurement time, so the plant, and the law's now, is that much later)
                     fresh = self.odom.rx != self._est_rx
                     self._est_rx = self.odom.rx
-                    t_s = t if self.lockstep else t - max(0.0, c0 - self.odom.last_rx)
+                    if self.lockstep:
+                        t_s, t = t, t + self._latency
+                    else:
+                        t_s = t - max(0.0, c0 - self.odom.last_rx) - self._latency
                     out = self.ctrl.step_sample(t, fresh, t_s, eta, nu)
                 else:
                     out = self.ctrl.step(t, eta, nu)
@@ -557,16 +563,20 @@ class Daemon:
         """The law's step on split streams (the estimator is on): each stream's newest sample, if new since
         the last tick, corrects its axes at its own time (PARTS_ROTATION / PARTS_TRANSLATION): in lockstep
         the attitude's is the tick's t and the position's t minus their source-time gap; on the wall
-        clock each is t minus its age."""
+        clock each is t minus its age. A declared odometry.latency_s makes each sample that much older:
+        in lockstep the law's now is t + latency (the plant's time), on the wall clock the samples' times
+        move back by it."""
         att, pos = self.odom.att, self.odom.pos
         fresh_a, fresh = att.rx != self._est_rx_a, pos.rx != self._est_rx
         self._est_rx_a, self._est_rx = att.rx, pos.rx
+        lat = self._latency
         if self.lockstep:
             t_a = t
             t_s = t - max(0.0, (att.last_time_usec - pos.last_time_usec) * 1e-6)
+            t = t + lat
         else:
-            t_a = t - max(0.0, c0 - att.last_rx)
-            t_s = t - max(0.0, c0 - pos.last_rx)
+            t_a = t - max(0.0, c0 - att.last_rx) - lat
+            t_s = t - max(0.0, c0 - pos.last_rx) - lat
         return self.ctrl.step_sample(t, fresh, t_s, eta, nu, (fresh_a, t_a))
 
     def _send(self, cmd, answer_usec: int, live: bool):
@@ -694,6 +704,7 @@ class Daemon:
         self.cfg, self.ctrl = cfg, ctrl
         self._float_law = isinstance(ctrl, BlfFloatController)
         self._estimating = isinstance(ctrl, EstimatingController)
+        self._latency = cfg.odometry.latency_s
         self.mission.ctrl = self.monitor.controller = ctrl     # run-time references switch the law now in use
         self._reset_pending = True
         self.period = self.stats.period = cfg.period_s

@@ -216,6 +216,10 @@ def daemon_config_for(sc, scenario_arg: str, controller: str, vehicle_port: int,
                            "attitude_rate_hz": float(sc.sensors.attitude_rate_hz)}
     elif sensor_errors and sc.estimator.enabled and sc.sensors.odometry_rate_hz > 0:
         cfg["odometry"] = {"rate_hz": float(sc.sensors.odometry_rate_hz)}   # one slow stream, declared
+    if sensor_errors and sc.sensors.latency_s > 0 and sc.sensors.latency_check == "refuse":
+        # the latency declared: rtd checks it against the gains as the scenario loader did, and its estimator
+        # places each sample that much earlier (in lockstep the tick's time is the measurement time)
+        cfg.setdefault("odometry", {})["latency_s"] = float(sc.sensors.latency_s)
     if autopilot == "ardusub":
         # ArduSub: odometry from ATTITUDE_QUATERNION + LOCAL_POSITION_NED, thrusters by RC_CHANNELS_OVERRIDE
         # to the RCIN9..16 passthrough of SERVO1..n, sent as the GCS system id ArduSub accepts

@@ -9,6 +9,7 @@
 from __future__ import annotations
 
 import math
+import re
 import time
 import tomllib
 from importlib import resources
@@ -77,15 +78,8 @@ def _rtd_has_split_streams() -> bool:
                     reason="rtd has no odometry.streams = \"split\" yet (the rtd side of the split-stream "
                            "contract, issue 14): this runs once it is merged")
 def test_demo_split_ahrs_and_dvl_streams_in_lockstep(tmp_path):
-    # field-dvl-ahrs with process-noise figures whose position-outage allowance covers rtd's rule (its own
-    # figures, 1 m/s^2 of model error, allow 0.13 s: rtd refuses them at 5 Hz, as a test below checks)
-    text = (SCENARIOS / "field-dvl-ahrs.toml").read_text()
-    text = text.replace("acceleration_noise_m_s2 = 1.0", "acceleration_noise_m_s2 = 0.05")
-    text = text.replace("disturbance_rate_m_s3 = 1.0", "disturbance_rate_m_s3 = 0.1")
-    name = str(tmp_path / "field-dvl-ahrs-moderate.toml")
-    Path(name).write_text(text)
-    s = run_demo(tmp_path / "run", name, duration=3.0, plot=False)
-    tmp_path = tmp_path / "run"
+    name = str(SCENARIOS / "field-dvl-ahrs.toml")
+    s = run_demo(tmp_path, name, duration=3.0, plot=False)
     cfg = tomllib.loads((tmp_path / "rtd.toml").read_text())
     assert cfg["odometry"]["streams"] == "split" and cfg["estimator"]["enabled"]
     assert s["daemon_failsafes"] == 0, s["daemon_failsafe_reasons"]
@@ -103,9 +97,15 @@ def test_demo_split_ahrs_and_dvl_streams_in_lockstep(tmp_path):
 
 @pytest.mark.skipif(not _rtd_has_split_streams(), reason="rtd has no odometry.streams = \"split\" yet")
 def test_demo_stops_at_once_with_rtds_reason_when_rtd_refuses_the_config(tmp_path):
-    # field-dvl-ahrs's own figures: 3 sigma of position passes the shell's margin 0.13 s after a DVL fix, less
-    # than two 5 Hz samples; rtd refuses the config and the demo says why at once (not after its budget)
+    # field-dvl-ahrs with process-noise figures of 1 m/s^2, 1 m/s^3: 3 sigma of position passes the shell's
+    # margin 0.13 s after a DVL fix, less than two 5 Hz samples; rtd refuses the config and the demo says why
+    # at once (not after its budget)
+    text = (SCENARIOS / "field-dvl-ahrs.toml").read_text()
+    text = re.sub(r"(?m)^acceleration_noise_m_s2 = .*$", "acceleration_noise_m_s2 = 1.0", text)
+    text = re.sub(r"(?m)^disturbance_rate_m_s3 = .*$", "disturbance_rate_m_s3 = 1.0", text)
+    name = tmp_path / "field-dvl-ahrs-1.toml"
+    name.write_text(text)
     t0 = time.monotonic()
     with pytest.raises(RuntimeError, match=r"rtd exited.*estimator\.max_position_uncertainty_m.*odometry\.rate_hz"):
-        run_demo(tmp_path, str(SCENARIOS / "field-dvl-ahrs.toml"), duration=3.0, plot=False)
+        run_demo(tmp_path / "run", str(name), duration=3.0, plot=False)
     assert time.monotonic() - t0 < 30.0

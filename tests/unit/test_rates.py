@@ -209,6 +209,7 @@ def test_odometry_rate_refused_in_a_scenario():
         scenario_from_dict(d)
     d["estimator"]["enabled"] = False
     d["sensors"]["between_samples"] = "hold"                # the law on held samples: not this check
+    d["sensors"]["latency_s"] = 0.0                         # (50 ms on held samples is the latency check's)
     scenario_from_dict(d)
 
 
@@ -219,6 +220,10 @@ def test_the_odometry_limit_separates_measured_runs():
     from sitl.run import run_closed_loop
     from sitl.scenario import load_scenario
     sc0 = load_scenario(str(SCEN / "field-dvl-ahrs.toml"))
+    # the figures the measured table was taken with (each sample taken almost whole, nominal inertia); with the
+    # shipped moderate figures and the identified inertia a 2 Hz stream also holds seed 0: the check is a bound
+    sc0 = dataclasses.replace(sc0, estimator=dataclasses.replace(
+        sc0.estimator, acceleration_noise_m_s2=1.0, disturbance_rate_m_s3=1.0, effectiveness_time_s=0.0))
     out = {}
     for f in (2.0, 5.0):                     # built past the loader's check, to measure below it
         sens = dataclasses.replace(sc0.sensors, odometry_rate_hz=f, attitude_rate_hz=0.0, latency_s=0.0,

@@ -255,7 +255,7 @@ def test_the_demo_hands_rtd_the_scenarios_estimator_split_streams_and_a_freshnes
     # the AHRS/DVL scenario: split streams (rtd's odometry.streams), the timeout of the AHRS's rate
     ahrs = load_scenario(str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"))
     cfg = daemon_config_for(ahrs, str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"), "blf", 1, 2, tmp_path, False)
-    assert cfg["odometry"] == {"streams": "split", "rate_hz": 5.0, "attitude_rate_hz": 100.0} and cfg["estimator"]["enabled"]
+    assert cfg["odometry"] == {"streams": "split", "rate_hz": 5.0, "attitude_rate_hz": 100.0, "latency_s": 0.05} and cfg["estimator"]["enabled"]
     assert cfg["safety"]["freshness_timeout_s"] == 0.2
     off = daemon_config_for(ahrs, str(ROOT_SCENARIOS / "field-dvl-ahrs.toml"), "blf", 1, 2, tmp_path, False,
                             sensor_errors=False)            # --no-sensor-errors: one stream, every step

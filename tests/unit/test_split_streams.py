@@ -345,3 +345,47 @@ def test_wall_clock_takes_the_newest_sample_of_each_stream_at_its_age():
         assert not dm.odom.stale(clock()) and dm.odom.stale(clock() + cfg.safety.freshness_timeout_s + 0.01)
     finally:
         dm.close()
+
+
+def test_declared_latency_places_each_sample_that_much_earlier():
+    """odometry.latency_s with the estimator: in lockstep the tick's time is the sample's measurement time,
+    so the law's now is latency later (the plant's time) with the samples at their own times; on the wall
+    clock each sample is its age plus the latency old (docs/daemon.md, *Split streams*)."""
+    lat = 0.04
+    dm, clock, cap = split_daemon(odometry__latency_s=lat, estimator__effectiveness_time_s=20.0)
+    calls = []
+    real = dm.ctrl.step_sample
+
+    def spy(t, fresh, t_s, eta, nu, attitude=None):
+        calls.append((t, fresh, t_s, attitude))
+        return real(t, fresh, t_s, eta, nu, attitude)
+
+    dm.ctrl.step_sample = spy
+    try:
+        for k in range(20):
+            step(dm, clock, k, k % 10 == 0)
+        assert dm.safety.mode == Mode.ACTIVE and calls
+        for t, fresh, t_s, (fresh_a, t_a) in calls:
+            k = round((t - lat) / 0.02)
+            assert t_a == pytest.approx(0.02 * k) and t - t_a == pytest.approx(lat)   # attitude: latency old
+            assert t_s == pytest.approx(0.02 * (k - k % 10))                           # position: its own time
+    finally:
+        dm.close()
+    # wall clock, joined stream: age + latency
+    cfg = split_cfg(loop__clock="wall", arming__auto_arm=True, arming__arm_healthy_s=0.0,
+                    odometry__streams="joined", odometry__latency_s=lat, estimator__effectiveness_time_s=20.0)
+    clock = FakeClock()
+    dm = build_daemon(cfg, clock, [CaptureOutput()])
+    calls.clear()
+    real = dm.ctrl.step_sample
+    dm.ctrl.step_sample = spy
+    try:
+        for k in range(5):
+            clock.t += 0.02
+            dm.on_odometry(odo(20000 * k), clock() - 0.004)      # received 4 ms before the tick
+            dm.tick_wall(clock())
+        assert calls
+        t, fresh, t_s, _ = calls[-1]
+        assert fresh and t - t_s == pytest.approx(0.004 + lat, abs=1e-9)
+    finally:
+        dm.close()
