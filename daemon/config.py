@@ -248,13 +248,13 @@ class OdometryConfig:
 class RtdEstimatorSpec(EstimatorSpec):
     """rtd's [estimator]: the estimator's figures (tracking.estimator.EstimatorSpec, shared with the scenarios)
     plus the position-outage limit, which only rtd enforces (docs/daemon.md, *Position outage*)."""
-    max_position_uncertainty_m: float = 0.0     # 3 sqrt(P_00) above -> position lost; 0 = the shell's margin
+    max_position_uncertainty_m: float = 0.0     # 3 sqrt(P_00) above -> position lost; 0 = the final outer radius
 
     def validate(self):
         super().validate()
         v = self.max_position_uncertainty_m
         if not (math.isfinite(v) and v >= 0):
-            raise ValueError("max_position_uncertainty_m: must be >= 0 m (0 = the final shell's margin)")
+            raise ValueError("max_position_uncertainty_m: must be >= 0 m (0 = the final outer radius rho_inf1)")
 
 
 @dataclass(frozen=True)
@@ -435,21 +435,28 @@ class DaemonConfig:
 
     @property
     def position_limit_m(self) -> float:
-        """estimator.max_position_uncertainty_m, its 0 the final shell's margin (tracking.estimator.shell_margin)."""
+        """estimator.max_position_uncertainty_m (position lost: the fail-safe), its 0 the final outer radius
+        rho_inf1: the estimate could then be anywhere in the final shell."""
+        return self.estimator.max_position_uncertainty_m or self.boundaries.rho_inf1
+
+    @property
+    def position_warn_m(self) -> float:
+        """The warning level (guarantee not assured): the final shell's margin (tracking.estimator.shell_margin),
+        at most the lost level."""
         from tracking.estimator import shell_margin
-        return self.estimator.max_position_uncertainty_m or shell_margin(self.boundaries.rho_inf1,
-                                                                         self.boundaries.eps_1b)
+        return min(shell_margin(self.boundaries.rho_inf1, self.boundaries.eps_1b), self.position_limit_m)
 
     @property
     def outage_rule(self) -> bool:
         """The position-outage rule runs: [estimator] on (split or joined streams)."""
         return self.estimator.enabled
 
-    def outage_allowance_s(self) -> float:
-        """The position outage the limit allows from the steady state at position_rate_hz
-        (tracking.estimator.outage_allowance)."""
+    def outage_allowance_s(self, level_m: float | None = None) -> float:
+        """The position outage a level of 3 sqrt(P_00) (default: the lost level, position_limit_m) allows from
+        the steady state at position_rate_hz (tracking.estimator.outage_allowance)."""
         from tracking.estimator import outage_allowance
-        return outage_allowance(self.estimator, self.position_rate_hz, self.position_limit_m)
+        return outage_allowance(self.estimator, self.position_rate_hz,
+                                self.position_limit_m if level_m is None else level_m)
 
     def reference(self):
         return reference_from_table(self.reference_table, "reference", self.reference_limits)
@@ -646,13 +653,19 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
                    "estimator.enabled = true predicts between samples)", "")
     # the position-outage rule on the (possibly widened) band, after the rate it is judged at was checked
     if cfg.outage_rule:
-        allow, rate = cfg.outage_allowance_s(), cfg.position_rate_hz
+        # judged at the warning level: an estimate whose 3 sigma leaves the shell's margin between two regular
+        # samples never assures the guarantee
+        warn, rate = cfg.position_warn_m, cfg.position_rate_hz
+        allow = cfg.outage_allowance_s(warn)
         if allow < 2.0 / rate:
+            what = ("the final shell's margin" if warn < cfg.position_limit_m
+                    else "estimator.max_position_uncertainty_m")
             raise ConfigError(
-                f"estimator.max_position_uncertainty_m: {cfg.position_limit_m:.3g} m allows a position outage of "
-                f"{allow:.3g} s from the steady state at {rate:g} Hz (odometry.rate_hz), less than two position "
-                f"samples ({2.0 / rate:.3g} s): raise estimator.max_position_uncertainty_m, lower "
-                f"estimator.acceleration_noise_m_s2 / estimator.disturbance_rate_m_s3, or raise odometry.rate_hz")
+                f"estimator: its figures let the estimate's 3 sqrt(P_00) pass {warn:.3g} m ({what}) {allow:.3g} s "
+                f"after a position sample at {rate:g} Hz (odometry.rate_hz), less than two sample intervals "
+                f"({2.0 / rate:.3g} s): lower estimator.acceleration_noise_m_s2 / estimator.disturbance_rate_m_s3, "
+                f"raise odometry.rate_hz, or (when it is below the margin) raise "
+                f"estimator.max_position_uncertainty_m")
     cfg.make_controller()     # gains validated now (errors name controller.<type>.<key>)
     if cfg.odometry.latency_s > 0 and cfg.controller_type == "blf":   # docs/control-law.md "Latency"
         from tracking.laws import gains_for
@@ -865,7 +878,7 @@ RTD_SETTINGS = SettingsTable("rtd", [
     *rows_under("boundaries", BOUNDARY_ROWS),
     S("estimator", "table", {}, "", "the odometry estimate the law runs on (docs/control-law.md, \"Noisy and slow odometry\"); off by default"),
     *rows_under("estimator", ESTIMATOR_ROWS),
-    S("estimator.max_position_uncertainty_m", "number", 0.0, ">= 0", "rtd only: with the estimator on, the position is lost (fail-safe, `fault` 2) when the 3-sigma uncertainty `3 sqrt(P_00)` of the estimate, grown since the last position sample, exceeds this, m; cleared by the next sample. `0` = the final shell's margin `rho_inf1 - sqrt((rho_inf1^2 + eps_1b)/2)` (0.088 m with Table I). Refused when it allows less than two position-sample intervals (see *Position outage*)"),
+    S("estimator.max_position_uncertainty_m", "number", 0.0, ">= 0", "rtd only: with the estimator on, the position is lost (fail-safe, `fault` 2) when the 3-sigma uncertainty `3 sqrt(P_00)` of the estimate, grown since the last position sample, exceeds this, m; cleared by the next sample. `0` = the final outer radius `rho_inf1` (0.5 m with Table I). Above the final shell's margin `rho_inf1 - sqrt((rho_inf1^2 + eps_1b)/2)` (0.088 m with Table I) and below this the guarantee is not assured: a warning, the law flies on the dead-reckoned estimate. Refused when the figures let 3 sigma pass the margin within two position-sample intervals (see *Position outage*)"),
     S("reference", "table", REQUIRED, "", "the reference, the same table as a scenario's `[reference]`"),
     *rows_under("reference", REFERENCE_ROWS),
     S("can", "table", {}, "only with output `\"can\"` / `\"both\"`", "the CAN output (see *Outputs*, docs/can.md)"),

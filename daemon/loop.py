@@ -656,6 +656,11 @@ class Daemon:
             if ch is not None:
                 event(log, "odometry_source", state=ch)
                 self.links.statustext(SEV_WARNING if ch != SourceState.STREAMING else SEV_NOTICE, "rtd: " + ch)
+        outage = self.odom.outage
+        if outage is not None and outage.notices:     # position uncertain / back (docs/daemon.md, Position outage)
+            for warning, text in outage.notices:
+                self.links.statustext(SEV_WARNING if warning else SEV_NOTICE, text)
+            outage.notices.clear()
         self.feed.service(now)
         self.params.service()
         self._mission_call(self.mission.service, now)

@@ -120,12 +120,14 @@ def position_report(cfg) -> list[str]:
         return out
     e, rate = cfg.estimator, cfg.position_rate_hz
     limit = (f"{cfg.position_limit_m:.3f} m (estimator.max_position_uncertainty_m"
-             + (" = 0: the final shell's margin)" if e.max_position_uncertainty_m == 0 else ")"))
+             + (" = 0: the final outer radius)" if e.max_position_uncertainty_m == 0 else ")"))
     src = "odometry.rate_hz" if cfg.odometry.rate_hz > 0 else "odometry.rate_hz = 0: assumed " + (
         "odometry.stream_rate_hz" if cfg.odometry.source == "ardupilot" else "loop.rate_hz")
-    out.append(f"position outage: lost (fail-safe) when the estimate's 3 sqrt(P_00) exceeds {limit}; from the "
-               f"steady state at {rate:g} Hz ({src}) that allows {cfg.outage_allowance_s():.2f} s without a "
-               f"position sample")
+    warn = cfg.position_warn_m
+    out.append(f"position outage: guarantee not assured (a warning, dead reckoning on) when the estimate's "
+               f"3 sqrt(P_00) exceeds {warn:.3f} m (the final shell's margin), lost (fail-safe) above {limit}; from "
+               f"the steady state at {rate:g} Hz ({src}) that allows {cfg.outage_allowance_s(warn):.2f} s and "
+               f"{cfg.outage_allowance_s():.2f} s without a position sample")
     if not cfg.split:
         out.append(f"  joined stream: a message older than safety.freshness_timeout_s = {s.freshness_timeout_s:g} s "
                    f"is stale too (it carries the attitude), whichever comes first")

@@ -26,8 +26,10 @@ Streams (``odometry.streams``): "joined" is the above; "split" (`SplitOdometryIn
 rates from ATTITUDE_QUATERNION and position and body velocity from ODOMETRY with q[0] = NaN, each an
 `OdometryInput` of its own with its part of the checks (`wire.odometry.check_attitude_part`,
 `check_position_part`). With the estimator on, `PositionOutage` (the position-variance rule) judges the
-position: lost when the estimate's 3 sqrt(P_00), grown since the last position sample, exceeds
-`estimator.max_position_uncertainty_m` (docs/daemon.md, *Position outage*).
+position on the estimate's 3 sqrt(P_00), grown since the last position sample: above the final shell's
+margin the guarantee is not assured (a warning; the law flies on the dead-reckoned estimate), above
+`estimator.max_position_uncertainty_m` (default: the final outer radius) the position is lost (a fault:
+the fail-safe) (docs/daemon.md, *Position outage*).
 """
 from __future__ import annotations
 
@@ -117,18 +119,25 @@ class ArduPilotOdometry:
 class PositionOutage:
     """The position-variance rule (docs/daemon.md, *Position outage*): the estimator's translational
     covariance, carried by its own recursion (`tracking.estimator.PositionCovariance`, fed the source times of
-    the accepted position samples), grows while none arrives; `fault(age)` is the position-lost fault once
-    3 sqrt(P_00) after `age` s without a sample exceeds `limit_m` (None below it: the next sample clears it).
-    Transitions are logged (`position_lost`, `position_restored`)."""
+    the accepted position samples), grows while none arrives. Two levels of 3 sqrt(P_00) after `age` s
+    without a sample: above `warn_m` (the final shell's margin) the guarantee is not assured, a warning
+    (`position_uncertain`, a STATUSTEXT in `notices`) while the law flies on the dead-reckoned estimate;
+    above `limit_m` `fault(age)` is the position-lost fault (the fail-safe). The next sample clears both
+    (`position_restored`, `position_certain`)."""
 
-    def __init__(self, spec, limit_m: float):
+    def __init__(self, spec, limit_m: float, warn_m: float | None = None):
         self.spec = spec
         self.limit = float(limit_m)
+        self.warn = self.limit if warn_m is None else min(float(warn_m), self.limit)
         self.cov = PositionCovariance(spec)
         self.lost = False
+        self.uncertain = False
         self.losses = 0                       # transitions to lost
+        self.uncertain_episodes = 0           # transitions above the warning level
+        self.uncertain_s = 0.0                # the longest episode above it (s without position at its end)
         self.sigma3 = math.inf                # 3 sqrt(P_00) at the last judgement
         self.sigma3_max = 0.0                 # the largest judged while not lost (how close it came)
+        self.notices: list[tuple[bool, str]] = []   # (warning?, text) for STATUSTEXT, drained by the loop
 
     def restart(self) -> None:
         """A new time base: the sample times start again."""
@@ -141,6 +150,19 @@ class PositionOutage:
         c = self.cov
         s3 = c.sigma3(c.t + max(0.0, age)) if c.t is not None else math.inf
         self.sigma3 = s3
+        if s3 > self.warn and c.t is not None:
+            if not self.uncertain:
+                self.uncertain = True
+                self.uncertain_episodes += 1
+                event(log, "position_uncertain", logging.WARNING, uncertainty_m=round(s3, 4),
+                      margin_m=round(self.warn, 4), age_s=round(age, 3))
+                self.notices.append((True, f"rtd: position uncertain {s3:.3f} m > shell margin {self.warn:.3f} m "
+                                           f"({age:.2f} s without position): guarantee not assured, dead reckoning"))
+            self.uncertain_s = max(self.uncertain_s, age)
+        elif self.uncertain:
+            self.uncertain = False
+            event(log, "position_certain", uncertainty_m=round(s3, 4), margin_m=round(self.warn, 4))
+            self.notices.append((False, f"rtd: position back within the shell margin ({s3:.3f} m)"))
         if s3 > self.limit:
             if not self.lost:
                 self.lost = True
@@ -158,7 +180,8 @@ class PositionOutage:
 
     def counters(self) -> dict:
         return {"position_lost": self.losses, "position_sigma3_max_m": round(self.sigma3_max, 6),
-                "position_limit_m": round(self.limit, 6)}
+                "position_limit_m": round(self.limit, 6), "position_uncertain": self.uncertain_episodes,
+                "position_uncertain_max_s": round(self.uncertain_s, 3), "position_warn_m": round(self.warn, 6)}
 
 
 class Ema:
@@ -227,7 +250,7 @@ class OdometryInput:
         if cfg.odometry.source == "ardupilot":
             o.source = ArduPilotOdometry(cfg.odometry.join_tolerance_ms)
         if cfg.outage_rule:
-            o.outage = PositionOutage(cfg.estimator, cfg.position_limit_m)
+            o.outage = PositionOutage(cfg.estimator, cfg.position_limit_m, cfg.position_warn_m)
         return o
 
     def reconfigure(self, cfg) -> None:
@@ -237,9 +260,10 @@ class OdometryInput:
         if not cfg.outage_rule:
             self.outage = None
         elif self.outage is None or self.outage.spec != cfg.estimator:
-            self.outage = PositionOutage(cfg.estimator, cfg.position_limit_m)
+            self.outage = PositionOutage(cfg.estimator, cfg.position_limit_m, cfg.position_warn_m)
         else:
             self.outage.limit = cfg.position_limit_m
+            self.outage.warn = min(cfg.position_warn_m, cfg.position_limit_m)
 
     @property
     def msg_ids(self) -> tuple:
@@ -453,7 +477,7 @@ class SplitOdometryInput:
         self.pos = stream(check_position_part, "position", NO_POSITION_STREAM)
         self.pos.judge_age = False
         self.pos.pace = self.att
-        self.pos.outage = PositionOutage(cfg.estimator, cfg.position_limit_m)
+        self.pos.outage = PositionOutage(cfg.estimator, cfg.position_limit_m, cfg.position_warn_m)
         self.lockstep = cfg.lockstep
         self.msg_ids = self.MSG_IDS
         self.tick_msg_id = M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
@@ -466,6 +490,7 @@ class SplitOdometryInput:
             o.limits = OdometryLimits.from_config(cfg.safety, cfg.links.odometry_system)
             o.timeout = cfg.safety.freshness_timeout_s
         self.pos.outage.limit = cfg.position_limit_m
+        self.pos.outage.warn = min(cfg.position_warn_m, cfg.position_limit_m)
 
     # ---- the interface of OdometryInput ----------------------------------------------------------------
     @property

@@ -106,6 +106,6 @@ def test_demo_stops_at_once_with_rtds_reason_when_rtd_refuses_the_config(tmp_pat
     name = tmp_path / "field-dvl-ahrs-1.toml"
     name.write_text(text)
     t0 = time.monotonic()
-    with pytest.raises(RuntimeError, match=r"rtd exited.*estimator\.max_position_uncertainty_m.*odometry\.rate_hz"):
+    with pytest.raises(RuntimeError, match=r"rtd exited.*estimator: its figures.*odometry\.rate_hz"):
         run_demo(tmp_path / "run", str(name), duration=3.0, plot=False)
     assert time.monotonic() - t0 < 30.0

@@ -239,21 +239,31 @@ def test_daemon_split_stays_active_through_a_short_gap_and_failsafes_on_a_long_o
         step(dm, clock, k, True)                 # the last position sample before the long gap
         k += 1
         gap_start = k - 1
-        while dm.safety.mode == Mode.ACTIVE and k < gap_start + 500:
+        warn_allow = dm.cfg.outage_allowance_s(dm.cfg.position_warn_m)
+        k_warn = None
+        while dm.safety.mode == Mode.ACTIVE and k < gap_start + 600:
             step(dm, clock, k, False)
+            if k_warn is None and dm.odom.outage.uncertain:
+                k_warn = k                       # above the shell's margin: a warning, the law flies on
+                assert dm.safety.mode == Mode.ACTIVE and cap.sent[-1][0].any()
+                dm.periodic()                    # the warning's STATUSTEXT goes out with the upkeep
             k += 1
         gap = (k - 1 - gap_start) * 0.02
+        assert k_warn is not None and warn_allow < allow
+        assert warn_allow - 0.02 <= (k_warn - gap_start) * 0.02 <= warn_allow + 0.04, (k_warn, warn_allow)
+        assert any("position uncertain" in t and "guarantee not assured" in t for _, t in vl.statustexts())
         assert dm.safety.mode == Mode.FAILSAFE and dm.safety.tripped.code == Fault.ODOM_STALE
         assert allow - 0.02 <= gap <= allow + 0.04, (gap, allow)    # not before the allowance, within a tick
         assert not cap.sent[-1][0].any()
         texts = [t for _, t in vl.statustexts() if "FAILSAFE" in t]
-        assert texts and "position lost: uncertainty" in texts[-1] and "limit 0.0877 m" in texts[-1]
+        assert texts and "position lost: uncertainty" in texts[-1] and "limit 0.5000 m" in texts[-1]
         for _ in range(20):                       # samples return: recovered after recovery_s
             step(dm, clock, k, k % 10 == 0)
             k += 1
-        assert dm.safety.mode == Mode.ACTIVE
+        assert dm.safety.mode == Mode.ACTIVE and not dm.odom.outage.uncertain
         c = dm.counters()
-        assert c["position_lost"] == 1 and c["position_limit_m"] == pytest.approx(0.0877, abs=1e-4)
+        assert c["position_lost"] == 1 and c["position_limit_m"] == pytest.approx(0.5)
+        assert c["position_uncertain"] == 1 and c["position_warn_m"] == pytest.approx(0.0877, abs=1e-4)
     finally:
         dm.close()
 
@@ -293,20 +303,24 @@ def test_config_errors_name_the_keys():
         split_cfg(odometry__rate_hz=0.0)
     with pytest.raises(ConfigError, match=r"^odometry\.streams: expected one of joined, split"):
         split_cfg(odometry__streams="both")
-    with pytest.raises(ConfigError, match=r"^estimator\.max_position_uncertainty_m: .*less than two position samples"
-                                          r".*odometry\.rate_hz"):
+    with pytest.raises(ConfigError, match=r"^estimator: its figures let .*pass 0\.0877 m \(the final shell's margin\)"
+                                          r".*less than two sample intervals.*odometry\.rate_hz"):
         split_cfg(estimator__acceleration_noise_m_s2=1.0, estimator__disturbance_rate_m_s3=1.0)   # field-dvl figures
     with pytest.raises(ConfigError, match=r"^estimator\.max_position_uncertainty_m: must be >= 0"):
         split_cfg(estimator__max_position_uncertainty_m=-0.1)
     cfg = split_cfg(estimator__max_position_uncertainty_m=0.05)
     assert cfg.position_limit_m == 0.05
-    assert split_cfg().position_limit_m == pytest.approx(shell_margin(0.5, 0.09))
+    assert split_cfg().position_limit_m == 0.5                              # 0: the final outer radius
+    assert split_cfg().position_warn_m == pytest.approx(shell_margin(0.5, 0.09))
+    assert cfg.position_warn_m == 0.05                  # a lost level below the margin: the warning is at it too
 
 
 def test_check_prints_the_outage_allowance():
     cfg = split_cfg()
     lines = "\n".join(check_report(cfg))
-    assert "split streams" in lines and f"allows {cfg.outage_allowance_s():.2f} s without a position sample" in lines
+    assert "split streams" in lines and (f"allows {cfg.outage_allowance_s(cfg.position_warn_m):.2f} s and "
+                                         f"{cfg.outage_allowance_s():.2f} s without a position sample") in lines
+    assert "guarantee not assured" in lines and "lost (fail-safe) above 0.500 m" in lines
     assert "from the steady state at 5 Hz (odometry.rate_hz)" in lines
     d = with_key(with_key(base_config(), "estimator.enabled", True), "links.gcs", "")
     joined = "\n".join(check_report(config_from_dict(d)))
