@@ -643,7 +643,10 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
             cfg.boundaries, gains_for("blf", tables.get("blf"), "controller.blf"), cfg.loop.rate_hz,
             cfg.loop.rate_rule, "loop.rate_hz", "loop.rate_rule")
     if cfg.estimator.enabled:     # the law on the estimator's prediction between the declared samples
-        check_odometry_rate(cfg.boundaries, cfg.vehicle, cfg.odometry.rate_hz, cfg.odometry.attitude_rate_hz,
+        # split: the attitude is the ATTITUDE_QUATERNION stream, not the position samples: 0 = unknown, the
+        # control rate (in lockstep it ticks every control period), as odometry.rate_hz = 0 is for one stream
+        att_hz = cfg.odometry.attitude_rate_hz or (cfg.loop.rate_hz if cfg.split else 0.0)
+        check_odometry_rate(cfg.boundaries, cfg.vehicle, cfg.odometry.rate_hz, att_hz,
                             "odometry.rate_hz", "odometry.attitude_rate_hz")
     elif kind == "blf" and 0 < cfg.odometry.rate_hz < cfg.loop.rate_hz:
         # no estimator: the law runs each tick on the last sample as received, so its feedback is sampled at
@@ -841,7 +844,7 @@ RTD_SETTINGS = SettingsTable("rtd", [
     S("odometry.stream_rate_hz", "number", 0.0, "[0, 200]", "ardupilot: rate asked with MAV_CMD_SET_MESSAGE_INTERVAL; 0 = `loop.rate_hz` capped at 200 (ArduPilot's cap)"),
     S("odometry.streams", "string", "joined", STREAMS, "`\"joined\"`: one ODOMETRY (#331) per sample (or the ArduPilot pair); `\"split\"`: attitude and rates from ATTITUDE_QUATERNION (#31, the tick's stream), position and body velocity from ODOMETRY with `q[0]` = NaN, each judged and fresh on its own (needs `estimator.enabled`, `odometry.source = \"odometry\"`; see *Split streams*)"),
     S("odometry.rate_hz", "number", 0.0, "[0, 1000] Hz; with `[estimator]`: at least the minimum for the band", "the declared rate position samples come at (a DVL: 5-10 Hz) (split: the position stream's; joined: the one stream's), for the position-outage allowance (see *Position outage*); 0 = unknown: `odometry.stream_rate_hz` with the ardupilot source, else `loop.rate_hz`; required (> 0) with `streams = \"split\"`; with `[estimator] enabled` a rate below the minimum for the final band's margin is refused, without it a rate below `loop.rate_hz` is the law's feedback rate and must pass the control-rate check (docs/control-law.md, *Rates*)"),
-    S("odometry.attitude_rate_hz", "number", 0.0, "[0, 2000], with `[estimator]`: at least the minimum for rho_inf2", "declared rate of the attitude samples (an AHRS), Hz, checked against the yaw margin with `[estimator] enabled`; 0 = they come with the position samples (`odometry.rate_hz`)"),
+    S("odometry.attitude_rate_hz", "number", 0.0, "[0, 2000], with `[estimator]`: at least the minimum for rho_inf2", "declared rate of the attitude samples (an AHRS), Hz, checked against the yaw margin with `[estimator] enabled`; 0 = they come with the position samples (`odometry.rate_hz`); with `streams = \"split\"` 0 = unknown: the attitude stream at `loop.rate_hz`"),
     S("odometry.latency_s", "number", 0.0, "[0, 10] s", "the odometry's latency (measurement to delivery), s; 0 = unknown: no check. Above the limit the gains, boundaries and `estimator.model_uncertainty` (or `estimator.effectiveness_residual` with the online effectiveness estimate) tolerate, rtd refuses to start naming the limit (docs/control-law.md \"Latency\")"),
     S("odometry.restream_after_s", "number", 0.5, "[0.05, 10] s", "ardupilot: a stream silent this long is requested again (at most once a second)"),
     S("rc_override", "table", {}, "", "the RC-override output (only with `output` containing `rc_override`; needs `loop.clock = \"wall\"`)"),

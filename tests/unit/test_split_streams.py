@@ -315,6 +315,19 @@ def test_config_errors_name_the_keys():
     assert cfg.position_warn_m == 0.05                  # a lost level below the margin: the warning is at it too
 
 
+
+def test_split_attitude_rate_is_the_attitude_stream_not_the_dvl():
+    """On split streams the yaw check judges the ATTITUDE_QUATERNION stream (0 = loop.rate_hz), not the DVL's
+    rate: a 2 Hz DVL (above the translational minimum, 1.09 Hz with Table I) is not refused for the yaw margin
+    (3.99 Hz); a declared slow AHRS is, and one stream at 2 Hz still is, naming its key."""
+    cfg = split_cfg(odometry__rate_hz=2.0)
+    assert cfg.odometry.rate_hz == 2.0 and cfg.odometry.attitude_rate_hz == 0.0
+    with pytest.raises(ConfigError, match=r"^odometry\.attitude_rate_hz: 2 Hz is below the minimum 3\.99 Hz"):
+        split_cfg(odometry__rate_hz=5.0, odometry__attitude_rate_hz=2.0)
+    d = with_key(with_key(with_key(base_config(), "estimator.enabled", True), "links.gcs", ""), "odometry.rate_hz", 2.0)
+    with pytest.raises(ConfigError, match=r"^odometry\.rate_hz \(attitude with the position samples\): 2 Hz"):
+        config_from_dict(d)
+
 def test_check_prints_the_outage_allowance():
     cfg = split_cfg()
     lines = "\n".join(check_report(cfg))
