@@ -453,10 +453,12 @@ class DaemonConfig:
 
     def outage_allowance_s(self, level_m: float | None = None) -> float:
         """The position outage a level of 3 sqrt(P_00) (default: the lost level, position_limit_m) allows from
-        the steady state at position_rate_hz (tracking.estimator.outage_allowance)."""
+        the steady state at position_rate_hz (tracking.estimator.outage_allowance), counted from the last
+        sample's arrival: less the declared odometry.latency_s (it was measured that much earlier)."""
         from tracking.estimator import outage_allowance
-        return outage_allowance(self.estimator, self.position_rate_hz,
-                                self.position_limit_m if level_m is None else level_m)
+        allow = outage_allowance(self.estimator, self.position_rate_hz,
+                                 self.position_limit_m if level_m is None else level_m)
+        return max(0.0, allow - self.odometry.latency_s)
 
     def reference(self):
         return reference_from_table(self.reference_table, "reference", self.reference_limits)
@@ -665,7 +667,9 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
                     else "estimator.max_position_uncertainty_m")
             raise ConfigError(
                 f"estimator: its figures let the estimate's 3 sqrt(P_00) pass {warn:.3g} m ({what}) {allow:.3g} s "
-                f"after a position sample at {rate:g} Hz (odometry.rate_hz), less than two sample intervals "
+                f"after a position sample at {rate:g} Hz (odometry.rate_hz) arrives"
+                + (f" (odometry.latency_s = {cfg.odometry.latency_s:g} s after its measurement)"
+                   if cfg.odometry.latency_s > 0 else "") + f", less than two sample intervals "
                 f"({2.0 / rate:.3g} s): lower estimator.acceleration_noise_m_s2 / estimator.disturbance_rate_m_s3, "
                 f"raise odometry.rate_hz, or (when it is below the margin) raise "
                 f"estimator.max_position_uncertainty_m")

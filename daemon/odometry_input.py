@@ -123,12 +123,15 @@ class PositionOutage:
     without a sample: above `warn_m` (the final shell's margin) the guarantee is not assured, a warning
     (`position_uncertain`, a STATUSTEXT in `notices`) while the law flies on the dead-reckoned estimate;
     above `limit_m` `fault(age)` is the position-lost fault (the fail-safe). The next sample clears both
-    (`position_restored`, `position_certain`)."""
+    (`position_restored`, `position_certain`). `latency_s` (the declared odometry.latency_s) is added to
+    every age: the sample was measured that much before it arrived, and the law's estimate is carried to
+    that much after the sample's time (lockstep: now = the tick's time + latency)."""
 
-    def __init__(self, spec, limit_m: float, warn_m: float | None = None):
+    def __init__(self, spec, limit_m: float, warn_m: float | None = None, latency_s: float = 0.0):
         self.spec = spec
         self.limit = float(limit_m)
         self.warn = self.limit if warn_m is None else min(float(warn_m), self.limit)
+        self.latency = float(latency_s)
         self.cov = PositionCovariance(spec)
         self.lost = False
         self.uncertain = False
@@ -146,9 +149,15 @@ class PositionOutage:
     def sample(self, t_src_s: float) -> None:
         self.cov.sample(t_src_s)
 
+    @classmethod
+    def from_config(cls, cfg) -> "PositionOutage":
+        return cls(cfg.estimator, cfg.position_limit_m, cfg.position_warn_m, cfg.odometry.latency_s)
+
     def fault(self, age: float) -> FaultReport | None:
+        """Judge 3 sqrt(P_00) `age` s after the last sample's arrival (plus `latency`: since its measurement)."""
         c = self.cov
-        s3 = c.sigma3(c.t + max(0.0, age)) if c.t is not None else math.inf
+        age = max(0.0, age) + self.latency
+        s3 = c.sigma3(c.t + age) if c.t is not None else math.inf
         self.sigma3 = s3
         if s3 > self.warn and c.t is not None:
             if not self.uncertain:
@@ -250,7 +259,7 @@ class OdometryInput:
         if cfg.odometry.source == "ardupilot":
             o.source = ArduPilotOdometry(cfg.odometry.join_tolerance_ms)
         if cfg.outage_rule:
-            o.outage = PositionOutage(cfg.estimator, cfg.position_limit_m, cfg.position_warn_m)
+            o.outage = PositionOutage.from_config(cfg)
         return o
 
     def reconfigure(self, cfg) -> None:
@@ -260,10 +269,11 @@ class OdometryInput:
         if not cfg.outage_rule:
             self.outage = None
         elif self.outage is None or self.outage.spec != cfg.estimator:
-            self.outage = PositionOutage(cfg.estimator, cfg.position_limit_m, cfg.position_warn_m)
+            self.outage = PositionOutage.from_config(cfg)
         else:
             self.outage.limit = cfg.position_limit_m
             self.outage.warn = min(cfg.position_warn_m, cfg.position_limit_m)
+            self.outage.latency = cfg.odometry.latency_s
 
     @property
     def msg_ids(self) -> tuple:
@@ -477,7 +487,7 @@ class SplitOdometryInput:
         self.pos = stream(check_position_part, "position", NO_POSITION_STREAM)
         self.pos.judge_age = False
         self.pos.pace = self.att
-        self.pos.outage = PositionOutage(cfg.estimator, cfg.position_limit_m, cfg.position_warn_m)
+        self.pos.outage = PositionOutage.from_config(cfg)
         self.lockstep = cfg.lockstep
         self.msg_ids = self.MSG_IDS
         self.tick_msg_id = M.MAVLINK_MSG_ID_ATTITUDE_QUATERNION
@@ -491,6 +501,7 @@ class SplitOdometryInput:
             o.timeout = cfg.safety.freshness_timeout_s
         self.pos.outage.limit = cfg.position_limit_m
         self.pos.outage.warn = min(cfg.position_warn_m, cfg.position_limit_m)
+        self.pos.outage.latency = cfg.odometry.latency_s
 
     # ---- the interface of OdometryInput ----------------------------------------------------------------
     @property

@@ -206,6 +206,29 @@ def test_outage_rule_trips_after_the_computed_allowance_not_before_and_clears():
     assert o.fault(0.0) is None and not o.lost
 
 
+
+def test_declared_latency_counts_in_the_outage_age():
+    """A sample arrives odometry.latency_s after it was measured, and the law's estimate is carried that
+    much past its time: the rule judges 3 sqrt(P_00) at age + latency, so it trips that much sooner after
+    the last arrival, and the allowances at config load (and the refusal) are that much shorter."""
+    spec = EstimatorSpec(enabled=True)
+    limit = shell_margin(0.5, 0.09)
+    allow = outage_allowance(spec, 5.0, limit)
+    o = PositionOutage(spec, limit, latency_s=0.05)
+    o.cov = converged(spec, 5.0)
+    assert o.fault(allow - 0.05 - 1e-3) is None
+    assert o.fault(allow - 0.05 + 1e-3) is not None and o.lost
+    ident = {"odometry__latency_s": 0.05, "estimator__effectiveness_time_s": 20.0}
+    cfg = split_cfg(**ident)
+    w = cfg.position_warn_m
+    assert cfg.outage_allowance_s(w) == pytest.approx(outage_allowance(cfg.estimator, 5.0, w) - 0.05, abs=1e-9)
+    assert OdometryInput.from_config(cfg).outage.latency == 0.05
+    noisy = {"estimator__acceleration_noise_m_s2": 0.18, "estimator__disturbance_rate_m_s3": 0.01}
+    assert 0.4 < split_cfg(estimator__effectiveness_time_s=20.0, **noisy).outage_allowance_s(w) < 0.45
+    with pytest.raises(ConfigError, match=r"^estimator: .* arrives \(odometry\.latency_s = 0\.05 s after its "
+                                          r"measurement\), less than two sample intervals"):
+        split_cfg(**ident, **noisy)
+
 def test_outage_allowance_is_the_first_crossing_of_the_limit():
     spec = EstimatorSpec(enabled=True, acceleration_noise_m_s2=0.01)
     qa, qd = spec.acceleration_noise_m_s2 ** 2, spec.disturbance_rate_m_s3 ** 2
