@@ -483,6 +483,9 @@ class Daemon:
         if sm.output_enabled:
             if self._reset_pending:
                 self.ctrl.reset()
+                # [estimator] (reset with the law): restart it from the newest sample of each stream at its own
+                # time, even one the last law tick took (not from an older position stamped at this tick)
+                self._est_rx = self._est_rx_a = -1
                 self.monitor.reset(arm=self._arm_reset)   # a recovery keeps the episode's outside time
                 self._reset_pending = self._arm_reset = False
                 self.mission.on_controller_reset()     # re-plans a run-time reference from the pose now

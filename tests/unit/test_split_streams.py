@@ -134,7 +134,7 @@ def test_lockstep_position_gap_longer_than_the_time_jump_is_accepted():
 # ---- the daemon on split streams (lockstep) -----------------------------------------------------------------
 
 def split_daemon(**over):
-    cfg = split_cfg(arming__auto_arm=True, arming__arm_healthy_s=0.0, safety__recovery_s=0.1, **over)
+    cfg = split_cfg(**{"arming__auto_arm": True, "arming__arm_healthy_s": 0.0, "safety__recovery_s": 0.1, **over})
     clock = FakeClock()
     cap = CaptureOutput()
     return build_daemon(cfg, clock, [cap]), clock, cap
@@ -176,6 +176,41 @@ def test_lockstep_ticks_on_the_attitude_and_feeds_each_part_at_its_time():
     finally:
         dm.close()
 
+
+
+def test_a_reset_restarts_the_estimator_from_the_newest_position_at_its_own_time():
+    """After a fail-safe recovery (law and estimator reset) the estimator starts again from the newest
+    position sample at its own time, even when it came before the last law tick: not from an older position
+    stamped with the attitude's time (0.1 m off at 0.5 m/s and 5 Hz, beyond the shell's margin)."""
+    dm, clock, cap = split_daemon(safety__recovery_s=0.04)
+    calls = []
+    real = dm.ctrl.step_sample
+
+    def spy(t, fresh, t_s, eta, nu, attitude=None):
+        calls.append((t, fresh, t_s, attitude, dm.ctrl.estimator.started))
+        return real(t, fresh, t_s, eta, nu, attitude)
+
+    dm.ctrl.step_sample = spy
+    try:
+        k = 0
+        for _ in range(101):                      # position samples at k % 10 == 0, the last at k = 100
+            step(dm, clock, k, k % 10 == 0)
+            k += 1
+        assert dm.safety.mode == Mode.ACTIVE
+        clock.t += 0.001
+        dm.on_odometry(aq(20 * k, nu=(0, 0, 0, NAN, 0, 0)), clock(), tick=True)     # an insane attitude: a fault
+        k += 1
+        assert dm.safety.mode == Mode.FAILSAFE
+        n = len(calls)
+        while dm.safety.mode != Mode.ACTIVE and k < 109:
+            step(dm, clock, k, False)
+            k += 1
+        assert dm.safety.mode == Mode.ACTIVE and len(calls) == n + 1
+        t, fresh, t_s, (fresh_a, t_a), started = calls[-1]
+        assert not started and fresh and t_s == pytest.approx(2.0) and t_a == pytest.approx(t) and t > 2.05
+        assert dm.ctrl.estimator.started
+    finally:
+        dm.close()
 
 # ---- the outage rule ---------------------------------------------------------------------------------------
 
