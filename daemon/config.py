@@ -401,6 +401,7 @@ class DaemonConfig:
     reference_limits: "VehicleLimits | None" = None   # what the vehicle can fly (tracking.feasibility)
     reference_note: str = ""                    # what the load did to [reference] (re-timed: by how much)
     rate_note: str = ""                         # what loop.rate_rule = "widen" did to [boundaries]
+    configured_boundaries: "Boundaries | None" = None   # [boundaries] as configured (before "widen"): the params
     estimator: RtdEstimatorSpec = field(default_factory=RtdEstimatorSpec)  # [estimator]: the law on a state estimate
 
     @property
@@ -641,6 +642,7 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
     # loop.rate_rule: a loop too slow for the BLF gains and band is refused (make_controller, naming the
     # minimum rate and the band that would pass) or, "widen", runs on that band (docs/control-law.md, Rates)
     if kind == "blf":
+        cfg.configured_boundaries = cfg.boundaries
         cfg.boundaries, cfg.rate_note = rate_rule_boundaries(
             cfg.boundaries, gains_for("blf", tables.get("blf"), "controller.blf"), cfg.loop.rate_hz,
             cfg.loop.rate_rule, "loop.rate_hz", "loop.rate_rule")

@@ -109,6 +109,8 @@ def _section_object(cfg, parts: list[str]):
     if parts[0] == "controller":
         from tracking.laws import gains_for
         return gains_for(parts[1], cfg.controller_tables.get(parts[1]), f"controller.{parts[1]}")
+    if parts[0] == "boundaries" and cfg.configured_boundaries is not None:
+        return cfg.configured_boundaries      # as configured: loop.rate_rule = "widen" widens it again at each load
     return getattr(cfg, parts[0])
 
 

@@ -112,6 +112,17 @@ def test_widen_runs_rtd_on_the_widened_band_and_says_so(capsys, tmp_path):
     assert "final band widened (h |lambda_f| <= 1)" in capsys.readouterr().err
 
 
+
+def test_widen_keeps_the_configured_band_in_the_parameters():
+    """BND_RHOINF1 / BND_RHOINF2 report the configured band, not the widened one (docs/control-law.md,
+    Rates): a GCS that writes back what it read does not pin the widened band into the state file."""
+    from daemon.params import BY_KEY, value_of
+    cfg = rtd(loop={"rate_hz": 20.0, "rate_rule": "widen"})
+    assert cfg.boundaries.rho_inf1 > 0.5 and cfg.boundaries.rho_inf2 > 0.1
+    assert value_of(cfg, BY_KEY["boundaries.rho_inf1"]) == 0.5 and value_of(cfg, BY_KEY["boundaries.rho_inf2"]) == 0.1
+    assert value_of(cfg, BY_KEY["boundaries.eps_1b"]) == pytest.approx(0.09)
+    assert value_of(rtd(loop={"rate_hz": 50.0}), BY_KEY["boundaries.rho_inf1"]) == 0.5
+
 def _pose_at(ctrl, t):
     import numpy as np
     eta = np.zeros(6)
