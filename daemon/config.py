@@ -401,6 +401,7 @@ class DaemonConfig:
     reference_limits: "VehicleLimits | None" = None   # what the vehicle can fly (tracking.feasibility)
     reference_note: str = ""                    # what the load did to [reference] (re-timed: by how much)
     rate_note: str = ""                         # what loop.rate_rule = "widen" did to [boundaries]
+    configured_boundaries: "Boundaries | None" = None   # [boundaries] as configured (before "widen"): the params
     estimator: RtdEstimatorSpec = field(default_factory=RtdEstimatorSpec)  # [estimator]: the law on a state estimate
 
     @property
@@ -453,10 +454,12 @@ class DaemonConfig:
 
     def outage_allowance_s(self, level_m: float | None = None) -> float:
         """The position outage a level of 3 sqrt(P_00) (default: the lost level, position_limit_m) allows from
-        the steady state at position_rate_hz (tracking.estimator.outage_allowance)."""
+        the steady state at position_rate_hz (tracking.estimator.outage_allowance), counted from the last
+        sample's arrival: less the declared odometry.latency_s (it was measured that much earlier)."""
         from tracking.estimator import outage_allowance
-        return outage_allowance(self.estimator, self.position_rate_hz,
-                                self.position_limit_m if level_m is None else level_m)
+        allow = outage_allowance(self.estimator, self.position_rate_hz,
+                                 self.position_limit_m if level_m is None else level_m)
+        return max(0.0, allow - self.odometry.latency_s)
 
     def reference(self):
         return reference_from_table(self.reference_table, "reference", self.reference_limits)
@@ -639,11 +642,15 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
     # loop.rate_rule: a loop too slow for the BLF gains and band is refused (make_controller, naming the
     # minimum rate and the band that would pass) or, "widen", runs on that band (docs/control-law.md, Rates)
     if kind == "blf":
+        cfg.configured_boundaries = cfg.boundaries
         cfg.boundaries, cfg.rate_note = rate_rule_boundaries(
             cfg.boundaries, gains_for("blf", tables.get("blf"), "controller.blf"), cfg.loop.rate_hz,
             cfg.loop.rate_rule, "loop.rate_hz", "loop.rate_rule")
     if cfg.estimator.enabled:     # the law on the estimator's prediction between the declared samples
-        check_odometry_rate(cfg.boundaries, cfg.vehicle, cfg.odometry.rate_hz, cfg.odometry.attitude_rate_hz,
+        # split: the attitude is the ATTITUDE_QUATERNION stream, not the position samples: 0 = unknown, the
+        # control rate (in lockstep it ticks every control period), as odometry.rate_hz = 0 is for one stream
+        att_hz = cfg.odometry.attitude_rate_hz or (cfg.loop.rate_hz if cfg.split else 0.0)
+        check_odometry_rate(cfg.boundaries, cfg.vehicle, cfg.odometry.rate_hz, att_hz,
                             "odometry.rate_hz", "odometry.attitude_rate_hz")
     elif kind == "blf" and 0 < cfg.odometry.rate_hz < cfg.loop.rate_hz:
         # no estimator: the law runs each tick on the last sample as received, so its feedback is sampled at
@@ -662,7 +669,9 @@ def config_from_dict(d: dict, source: str = "config", base_dir: Path | None = No
                     else "estimator.max_position_uncertainty_m")
             raise ConfigError(
                 f"estimator: its figures let the estimate's 3 sqrt(P_00) pass {warn:.3g} m ({what}) {allow:.3g} s "
-                f"after a position sample at {rate:g} Hz (odometry.rate_hz), less than two sample intervals "
+                f"after a position sample at {rate:g} Hz (odometry.rate_hz) arrives"
+                + (f" (odometry.latency_s = {cfg.odometry.latency_s:g} s after its measurement)"
+                   if cfg.odometry.latency_s > 0 else "") + f", less than two sample intervals "
                 f"({2.0 / rate:.3g} s): lower estimator.acceleration_noise_m_s2 / estimator.disturbance_rate_m_s3, "
                 f"raise odometry.rate_hz, or (when it is below the margin) raise "
                 f"estimator.max_position_uncertainty_m")
@@ -841,8 +850,8 @@ RTD_SETTINGS = SettingsTable("rtd", [
     S("odometry.stream_rate_hz", "number", 0.0, "[0, 200]", "ardupilot: rate asked with MAV_CMD_SET_MESSAGE_INTERVAL; 0 = `loop.rate_hz` capped at 200 (ArduPilot's cap)"),
     S("odometry.streams", "string", "joined", STREAMS, "`\"joined\"`: one ODOMETRY (#331) per sample (or the ArduPilot pair); `\"split\"`: attitude and rates from ATTITUDE_QUATERNION (#31, the tick's stream), position and body velocity from ODOMETRY with `q[0]` = NaN, each judged and fresh on its own (needs `estimator.enabled`, `odometry.source = \"odometry\"`; see *Split streams*)"),
     S("odometry.rate_hz", "number", 0.0, "[0, 1000] Hz; with `[estimator]`: at least the minimum for the band", "the declared rate position samples come at (a DVL: 5-10 Hz) (split: the position stream's; joined: the one stream's), for the position-outage allowance (see *Position outage*); 0 = unknown: `odometry.stream_rate_hz` with the ardupilot source, else `loop.rate_hz`; required (> 0) with `streams = \"split\"`; with `[estimator] enabled` a rate below the minimum for the final band's margin is refused, without it a rate below `loop.rate_hz` is the law's feedback rate and must pass the control-rate check (docs/control-law.md, *Rates*)"),
-    S("odometry.attitude_rate_hz", "number", 0.0, "[0, 2000], with `[estimator]`: at least the minimum for rho_inf2", "declared rate of the attitude samples (an AHRS), Hz, checked against the yaw margin with `[estimator] enabled`; 0 = they come with the position samples (`odometry.rate_hz`)"),
-    S("odometry.latency_s", "number", 0.0, "[0, 10] s", "the odometry's latency (measurement to delivery), s; 0 = unknown: no check. Above the limit the gains, boundaries and `estimator.model_uncertainty` (or `estimator.effectiveness_residual` with the online effectiveness estimate) tolerate, rtd refuses to start naming the limit (docs/control-law.md \"Latency\")"),
+    S("odometry.attitude_rate_hz", "number", 0.0, "[0, 2000], with `[estimator]`: at least the minimum for rho_inf2", "declared rate of the attitude samples (an AHRS), Hz, checked against the yaw margin with `[estimator] enabled`; 0 = they come with the position samples (`odometry.rate_hz`); with `streams = \"split\"` 0 = unknown: the attitude stream at `loop.rate_hz`"),
+    S("odometry.latency_s", "number", 0.0, "[0, 10] s", "the odometry's latency (measurement to delivery), s; 0 = unknown: no check. Above the limit the gains, boundaries and `estimator.model_uncertainty` (or `estimator.effectiveness_residual` with the online effectiveness estimate) tolerate, rtd refuses to start naming the limit (docs/control-law.md \"Latency\"); at most `estimator.history_s` with `[estimator]`, and 0.1 s (the validated range) with its prediction. With `[estimator]` each sample is placed this much before its arrival (lockstep: the law's now is the sample's time plus this) and the position-outage rule counts it in the age (see *Position outage*)"),
     S("odometry.restream_after_s", "number", 0.5, "[0.05, 10] s", "ardupilot: a stream silent this long is requested again (at most once a second)"),
     S("rc_override", "table", {}, "", "the RC-override output (only with `output` containing `rc_override`; needs `loop.clock = \"wall\"`)"),
     S("rc_override.channels", "integer[]", REQUIRED, "1..16 each, distinct, one per thruster", "RC channel of each thruster, e.g. `[9, 10, 11, 12, 13, 14, 15, 16]`"),

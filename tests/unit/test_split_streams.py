@@ -134,7 +134,7 @@ def test_lockstep_position_gap_longer_than_the_time_jump_is_accepted():
 # ---- the daemon on split streams (lockstep) -----------------------------------------------------------------
 
 def split_daemon(**over):
-    cfg = split_cfg(arming__auto_arm=True, arming__arm_healthy_s=0.0, safety__recovery_s=0.1, **over)
+    cfg = split_cfg(**{"arming__auto_arm": True, "arming__arm_healthy_s": 0.0, "safety__recovery_s": 0.1, **over})
     clock = FakeClock()
     cap = CaptureOutput()
     return build_daemon(cfg, clock, [cap]), clock, cap
@@ -177,6 +177,41 @@ def test_lockstep_ticks_on_the_attitude_and_feeds_each_part_at_its_time():
         dm.close()
 
 
+
+def test_a_reset_restarts_the_estimator_from_the_newest_position_at_its_own_time():
+    """After a fail-safe recovery (law and estimator reset) the estimator starts again from the newest
+    position sample at its own time, even when it came before the last law tick: not from an older position
+    stamped with the attitude's time (0.1 m off at 0.5 m/s and 5 Hz, beyond the shell's margin)."""
+    dm, clock, cap = split_daemon(safety__recovery_s=0.04)
+    calls = []
+    real = dm.ctrl.step_sample
+
+    def spy(t, fresh, t_s, eta, nu, attitude=None):
+        calls.append((t, fresh, t_s, attitude, dm.ctrl.estimator.started))
+        return real(t, fresh, t_s, eta, nu, attitude)
+
+    dm.ctrl.step_sample = spy
+    try:
+        k = 0
+        for _ in range(101):                      # position samples at k % 10 == 0, the last at k = 100
+            step(dm, clock, k, k % 10 == 0)
+            k += 1
+        assert dm.safety.mode == Mode.ACTIVE
+        clock.t += 0.001
+        dm.on_odometry(aq(20 * k, nu=(0, 0, 0, NAN, 0, 0)), clock(), tick=True)     # an insane attitude: a fault
+        k += 1
+        assert dm.safety.mode == Mode.FAILSAFE
+        n = len(calls)
+        while dm.safety.mode != Mode.ACTIVE and k < 109:
+            step(dm, clock, k, False)
+            k += 1
+        assert dm.safety.mode == Mode.ACTIVE and len(calls) == n + 1
+        t, fresh, t_s, (fresh_a, t_a), started = calls[-1]
+        assert not started and fresh and t_s == pytest.approx(2.0) and t_a == pytest.approx(t) and t > 2.05
+        assert dm.ctrl.estimator.started
+    finally:
+        dm.close()
+
 # ---- the outage rule ---------------------------------------------------------------------------------------
 
 def converged(spec, rate_hz, n=200):
@@ -205,6 +240,29 @@ def test_outage_rule_trips_after_the_computed_allowance_not_before_and_clears():
     o.sample(o.cov.t + allow + 1.0)                                    # a sample returns
     assert o.fault(0.0) is None and not o.lost
 
+
+
+def test_declared_latency_counts_in_the_outage_age():
+    """A sample arrives odometry.latency_s after it was measured, and the law's estimate is carried that
+    much past its time: the rule judges 3 sqrt(P_00) at age + latency, so it trips that much sooner after
+    the last arrival, and the allowances at config load (and the refusal) are that much shorter."""
+    spec = EstimatorSpec(enabled=True)
+    limit = shell_margin(0.5, 0.09)
+    allow = outage_allowance(spec, 5.0, limit)
+    o = PositionOutage(spec, limit, latency_s=0.05)
+    o.cov = converged(spec, 5.0)
+    assert o.fault(allow - 0.05 - 1e-3) is None
+    assert o.fault(allow - 0.05 + 1e-3) is not None and o.lost
+    ident = {"odometry__latency_s": 0.05, "estimator__effectiveness_time_s": 20.0}
+    cfg = split_cfg(**ident)
+    w = cfg.position_warn_m
+    assert cfg.outage_allowance_s(w) == pytest.approx(outage_allowance(cfg.estimator, 5.0, w) - 0.05, abs=1e-9)
+    assert OdometryInput.from_config(cfg).outage.latency == 0.05
+    noisy = {"estimator__acceleration_noise_m_s2": 0.18, "estimator__disturbance_rate_m_s3": 0.01}
+    assert 0.4 < split_cfg(estimator__effectiveness_time_s=20.0, **noisy).outage_allowance_s(w) < 0.45
+    with pytest.raises(ConfigError, match=r"^estimator: .* arrives \(odometry\.latency_s = 0\.05 s after its "
+                                          r"measurement\), less than two sample intervals"):
+        split_cfg(**ident, **noisy)
 
 def test_outage_allowance_is_the_first_crossing_of_the_limit():
     spec = EstimatorSpec(enabled=True, acceleration_noise_m_s2=0.01)
@@ -314,6 +372,19 @@ def test_config_errors_name_the_keys():
     assert split_cfg().position_warn_m == pytest.approx(shell_margin(0.5, 0.09))
     assert cfg.position_warn_m == 0.05                  # a lost level below the margin: the warning is at it too
 
+
+
+def test_split_attitude_rate_is_the_attitude_stream_not_the_dvl():
+    """On split streams the yaw check judges the ATTITUDE_QUATERNION stream (0 = loop.rate_hz), not the DVL's
+    rate: a 2 Hz DVL (above the translational minimum, 1.09 Hz with Table I) is not refused for the yaw margin
+    (3.99 Hz); a declared slow AHRS is, and one stream at 2 Hz still is, naming its key."""
+    cfg = split_cfg(odometry__rate_hz=2.0)
+    assert cfg.odometry.rate_hz == 2.0 and cfg.odometry.attitude_rate_hz == 0.0
+    with pytest.raises(ConfigError, match=r"^odometry\.attitude_rate_hz: 2 Hz is below the minimum 3\.99 Hz"):
+        split_cfg(odometry__rate_hz=5.0, odometry__attitude_rate_hz=2.0)
+    d = with_key(with_key(with_key(base_config(), "estimator.enabled", True), "links.gcs", ""), "odometry.rate_hz", 2.0)
+    with pytest.raises(ConfigError, match=r"^odometry\.rate_hz \(attitude with the position samples\): 2 Hz"):
+        config_from_dict(d)
 
 def test_check_prints_the_outage_allowance():
     cfg = split_cfg()
