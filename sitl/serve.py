@@ -202,6 +202,11 @@ def lockstep_refusal(spec, rate_hz: float) -> str | None:
     can): rtd ticks on each message of the stream it ticks on (`SensorSpec.udp_unsupported`), so a stream
     slower than the control rate could not tick it every control step. The message names the key and the
     ways out."""
+    if spec.attitude_rate_hz > 0 and rate_hz > 1000.0:
+        # the attitude stream's time is ATTITUDE_QUATERNION.time_boot_ms, whole milliseconds: above 1 kHz two
+        # steps would carry the same time and rtd would take the second for a repeat
+        return (f"control_rate_hz: {rate_hz:g} Hz with sensors.attitude_rate_hz (split streams) in lockstep: the "
+                f"tick's time is ATTITUDE_QUATERNION.time_boot_ms, whole milliseconds, so at most 1000 Hz")
     bad = spec.udp_unsupported(True, rate_hz)
     if not bad:
         return None

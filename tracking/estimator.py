@@ -479,8 +479,9 @@ def ident_update(E, A, UH, n_rows, ts, nu_m, parts, r_t, r_r, tau_f, lo, hi, pg0
     the previous interval's (y', a'),
         phi = a - a',  z = (y - y') - phi,  K = P phi / (r + P phi^2),  theta += K (z - theta phi),
         P = (1 - K phi) P / lambda,  lambda = e^{-h / tau_f}
-    with theta clamped to [lo, hi] and P to pg0 (no wind-up without excitation). r_t, r_r: the variance
-    of a velocity, a rate sample (the noise of z is 6 r / h^2 for equal intervals)."""
+    with theta clamped to [lo, hi] and P to pg0 (no wind-up without excitation). r_t, r_r: the noise
+    variance taken for a velocity, a rate sample; the caller passes twice the figure's sigma^2, a factor-2
+    margin (z's noise is 6 sigma^2 / h^2 for equal intervals; the update takes 6 r / h^2)."""
     for grp in range(2):
         if (parts & (grp + 1)) == 0:
             continue

@@ -301,3 +301,12 @@ def test_split_streams_on_the_wall_clock_send_each_sample_once():
     # 5 Hz DVL and 50 Hz AHRS on their grids (a step caught up after an overrun takes no sample)
     assert odo == sorted(set(odo)) and set(odo) <= {0, 200000, 400000} and len(odo) >= 2
     assert att == sorted(set(att)) and all(t % 20 == 0 for t in att) and len(att) >= 30 - srv.caught_up
+
+
+def test_lockstep_split_streams_are_refused_above_1_khz_time_boot_ms_is_whole_ms():
+    from sitl.serve import lockstep_refusal
+    spec = SensorSpec(odometry_rate_hz=5.0, attitude_rate_hz=2000.0)
+    assert lockstep_refusal(spec, 1000.0) is None                # 1 ms steps: distinct time_boot_ms
+    why = lockstep_refusal(spec, 2000.0)
+    assert why is not None and "time_boot_ms" in why and why.startswith("control_rate_hz: 2000 Hz")
+    assert lockstep_refusal(SensorSpec(), 2000.0) is None        # one stream: time_usec, no such limit
