@@ -47,6 +47,8 @@ TELEMETRY_HZ = 50.0
 RSS_GROWTH_MB_H = 20.0       # more than this per hour of wall time (and > 5 MB in all) is a drift
 P99_GROWTH = 2.0             # last window's tick p99 above this times the first window's is a drift ...
 P99_MIN_US = 500.0           # ... if it also rose by more than this (scheduling noise on a shared CPU)
+GCS_LIVE_S = 20.0            # rtd's GCS link must send telemetry within this before the SITL starts
+DRAIN_S = 0.3                # after the SITL's END, rtd's telemetry is read this long (the last window's samples)
 
 
 def rss_mb(pid: int) -> float:
@@ -182,14 +184,9 @@ def run_soak(duration_s: float, window_s: float = 60.0, out: Path | None = None,
     sitl = rtd = gcs = None
     stats_path = out / "rtd-stats.json"
     try:
-        sitl = ChildProcess([py, "-m", "sitl.cli", "serve", "--scenario", scenario, "--seed", str(sc.seed),
-                             "--duration", repr(sc.duration_s), "--url", "udpin:127.0.0.1:0", "--mode", "lockstep",
-                             "--ready", "--connect-timeout", "30"], env=env, stderr_path=out / "sitl.log")
-        ready = sitl.wait_out("READY ", 30.0)
-        if ready is None:
-            raise RuntimeError(f"rt-sitl serve did not start (see {out / 'sitl.log'})")
-        port = int(json.loads(ready)["local"].rsplit(":", 1)[1])
-        gport = _free_udp_port()
+        # rtd first, and its GCS link live, then the SITL: in lockstep the SITL steps as fast as rtd answers
+        # (rtf 50+), so a GCS joining after the start missed the first window's telemetry
+        port, gport = _free_udp_port(), _free_udp_port()
         cfg = daemon_config_for(sc, scenario, controller, port, gport, out / "unused.npz", False)
         cfg["log"] = {"format": "kv"}                       # no per-tick log: it grows by design
         cfg["telemetry"] = {"rate_hz": TELEMETRY_HZ, "named_value_float": False}
@@ -197,6 +194,21 @@ def run_soak(duration_s: float, window_s: float = 60.0, out: Path | None = None,
         rtd = ChildProcess([py, "-m", "daemon.main", "--config", str(out / "rtd.toml"), "--stats", str(stats_path)],
                            env=env, stderr_path=out / "rtd.log")
         gcs = Link(f"udpout:127.0.0.1:{gport}", "soak-gcs", 255, 190)
+        live_by = time.monotonic() + GCS_LIVE_S
+        live = False
+        while not live:
+            if time.monotonic() > live_by:
+                raise RuntimeError(f"rtd's GCS link sent no telemetry within {GCS_LIVE_S:g} s (see {out / 'rtd.log'})")
+            if rtd.poll() is not None:
+                raise RuntimeError(f"rtd exited with status {rtd.poll()} (see {out / 'rtd.log'})")
+            gcs.send(heartbeat(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE))
+            if select.select([gcs], [], [], 0.2)[0]:
+                live = any(decode_funnel(m) is not None for m in gcs.read())
+        sitl = ChildProcess([py, "-m", "sitl.cli", "serve", "--scenario", scenario, "--seed", str(sc.seed),
+                             "--duration", repr(sc.duration_s), "--url", f"udpin:127.0.0.1:{port}", "--mode",
+                             "lockstep", "--ready", "--connect-timeout", "30"], env=env, stderr_path=out / "sitl.log")
+        if sitl.wait_out("READY ", 30.0) is None:
+            raise RuntimeError(f"rt-sitl serve did not start (see {out / 'sitl.log'})")
         win = Windows(window_s, sc.control_rate_hz)
         budget = time.monotonic() + 60.0 + 2.0 * sc.duration_s
         next_hb = 0.0
@@ -219,6 +231,18 @@ def run_soak(duration_s: float, window_s: float = 60.0, out: Path | None = None,
                             lines.append(w)
                             emit(w)
             ended = sitl.wait_out("END ", 0.001)
+        # the last window's telemetry may still be on its way (rtd sends on wall time; under load the run's
+        # end can come before the window's second sample): read on for DRAIN_S, bounded
+        drain_end = time.monotonic() + DRAIN_S
+        while time.monotonic() < drain_end and rtd.poll() is None:
+            if select.select([gcs], [], [], 0.02)[0]:
+                for m in gcs.read():
+                    tel = decode_funnel(m)
+                    if tel is not None:
+                        w = win.add(tel, time.monotonic(), (rss_mb(rtd.pid), rss_mb(sitl.pid)))
+                        if w is not None:
+                            lines.append(w)
+                            emit(w)
         w = win.finish((rss_mb(rtd.pid), rss_mb(sitl.pid)))
         if w is not None:
             lines.append(w)
