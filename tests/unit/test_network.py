@@ -256,6 +256,19 @@ def gcs_daemon(tmp_path=None, **keys):
     return Daemon(cfg, open_links(cfg), [CaptureOutput()], clock=clock), clock
 
 
+def serve_gcs_until(dm, n_datagrams: int, timeout: float = 15.0) -> int:
+    """`dm.service_links` whenever the GCS link is readable, until it has received `n_datagrams` in all or
+    `timeout` ran out; returns the count. One call reads a bounded batch (READ_MAX, a 2 ms wall-clock
+    budget), so on a loaded machine it may read only part of what was sent; waiting on the link (not a
+    fixed sleep) spends no GCS quota on empty reads."""
+    g = dm.links.gcs
+    end = time.monotonic() + timeout
+    while g.rx_datagrams < n_datagrams and time.monotonic() < end:
+        if select.select([g], [], [], 0.05)[0]:
+            dm.service_links(False)
+    return g.rx_datagrams
+
+
 def test_ack_only_to_the_sender_and_broadcast_arm_ignored():
     dm, clock = gcs_daemon()
     g = dm.links.gcs
@@ -364,16 +377,14 @@ def test_daemon_with_key_refuses_unsigned_and_wrong_key_arms_with_the_key(tmp_pa
         for s in (unsigned, wrong):
             s.send(hb())
             s.send(force_arm)
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 4) == 4, g.rx_errors
         assert not dm.safety.armed and g.clients == {}
-        assert g.rx_errors["unsigned"] == 2 and g.rx_errors["bad_signature"] == 2
+        assert g.rx_errors.get("unsigned") == 2 and g.rx_errors.get("bad_signature") == 2, g.rx_errors
         good.send(hb())
         good.send(force_arm)
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 6) == 6, g.rx_errors
         assert dm.safety.armed and list(g.clients) == [good.addr]
-        acks = [m for m in good.recv_all() if m.get_type() == "COMMAND_ACK"]
+        acks = [m for m in good.recv_all(1.0) if m.get_type() == "COMMAND_ACK"]
         assert len(acks) == 1 and acks[0].result == M.MAV_RESULT_ACCEPTED
         # the state file was written before acting: a restarted rtd refuses the replayed command
         import json
