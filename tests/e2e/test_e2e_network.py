@@ -75,6 +75,25 @@ class Client:
                 return fs[-1]
         return None
 
+    def funnel_until(self, pred, timeout: float = 15.0) -> dict | None:
+        """The first funnel telemetry satisfying `pred` within `timeout` (else the last one seen, or None).
+        A funnel read right after sending may predate rtd's reading of what was sent (rtd lags on a loaded
+        machine): wait for the state the assertion needs, e.g. a counter that says the frames were read."""
+        last = None
+        end = time.monotonic() + timeout
+        next_hb = 0.0
+        while time.monotonic() < end:
+            if time.monotonic() >= next_hb:                   # stay a served client
+                self.send(hb())
+                next_hb = time.monotonic() + 0.5
+            n0 = len(self.msgs)
+            self.pump(0.1)
+            for f in filter(None, map(telemetry.decode_funnel, self.msgs[n0:])):
+                last = f
+                if pred(f):
+                    return f
+        return last
+
     def of_type(self, t):
         return [m for m in self.msgs if m.get_type() == t]
 
@@ -118,25 +137,27 @@ def test_signing_end_to_end_attacks_counted_key_accepted_replay_refused_after_re
         from pymavlink.dialects.v10 import common as mavlink1
         m1 = mavlink1.MAVLink(None, srcSystem=203, srcComponent=190)
         s.sendto(mavlink1.MAVLink_command_long_message(1, 191, 400, 0, 1, 21196, 0, 0, 0, 0, 0).pack(m1), dest)
-        f = good.funnel(2.0)
+        f = good.funnel_until(lambda f: f["auth_rejected"] >= 41)       # every attack frame read by now
         assert f["armed"] == 0 and f["auth_rejected"] >= 41, f
         assert plain.pump(0.3) == [] and wrong.pump(0.1) == []         # unauthenticated: not served at all
         # the key: accepted, ACK to this client
         arm_frame = good.link.pack(cmd(**FORCE_ARM))
         good.link.write(arm_frame)
-        f = good.funnel(2.0)
-        assert f["armed"] == 1
+        f = good.funnel_until(lambda f: f["armed"] == 1)
+        assert f["armed"] == 1, f
         assert [a.result for a in good.of_type("COMMAND_ACK")] == [M.MAV_RESULT_ACCEPTED]
         # replay of a recorded signed disarm: no effect
         disarm_frame = good.link.pack(cmd(**DISARM))
         good.link.write(disarm_frame)
-        assert good.funnel(2.0)["armed"] == 0
+        assert good.funnel_until(lambda f: f["armed"] == 0)["armed"] == 0
         good.send(cmd(**FORCE_ARM))
-        assert good.funnel(2.0)["armed"] == 1
+        f = good.funnel_until(lambda f: f["armed"] == 1)
+        assert f["armed"] == 1, f
+        n_auth = f["auth_rejected"]
         for _ in range(5):
             good.link.write(disarm_frame)
-        f = good.funnel(2.0)
-        assert f["armed"] == 1
+        f = good.funnel_until(lambda f: f["auth_rejected"] >= n_auth + 5)   # the five replays read (refused)
+        assert f["auth_rejected"] >= n_auth + 5 and f["armed"] == 1, f
         # rtctl: right key works, wrong key fails clearly, no key fails
         r = rtctl("disarm", "--connect", f"udpout:127.0.0.1:{gport}", "--signing-key", keyf)
         assert r.returncode == 0 and "disarm: ACCEPTED" in r.stdout, r.stdout + r.stderr
@@ -169,8 +190,8 @@ def test_signing_end_to_end_attacks_counted_key_accepted_replay_refused_after_re
             s.sendto(arm_frame, dest)
             time.sleep(0.05)
         c = Client(gport2, 200, key)
-        f = c.funnel(5.0)
-        assert f is not None and f["armed"] == 0
+        f = c.funnel_until(lambda f: f["auth_rejected"] >= 3)             # the three replays read (refused)
+        assert f is not None and f["auth_rejected"] >= 3 and f["armed"] == 0, f
         c.close()
     finally:
         s.close()
