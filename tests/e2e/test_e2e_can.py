@@ -362,10 +362,16 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         assert wait_for(lambda: gcs.funnel and gcs.funnel["esc_status_rx"] > 16 and gcs.funnel["can_link"] == 1
                         and gcs.funnel["esc_fault_mask"] == 0 and set(gcs.esc_info) == {0, 4}
                         and gcs.esc_info[0].info == 0xFF, 5.0, step=service), gcs.funnel
-        pump(0.3)                                       # Status of the last command reported by now
+        # the ESCs report the last command in their next Status, rtd forwards it in its next ESC_STATUS: wait for
+        # it (each hop runs when its process gets the CPU; a fixed pause was too short under load)
+        want = np.round(3000 * u_can)
+
+        def esc_rpm():
+            st = [gcs.esc_status.get(i) for i in (0, 4)]
+            return None if None in st else np.array(st[0].rpm + st[1].rpm)
+        wait_for(lambda: esc_rpm() is not None and np.all(np.abs(esc_rpm() - want) <= 1), 10.0, step=service)
         st = {i: gcs.esc_status[i] for i in (0, 4)}
-        rpm = st[0].rpm + st[4].rpm
-        np.testing.assert_allclose(rpm, np.round(3000 * u_can), atol=1)
+        np.testing.assert_allclose(esc_rpm(), want, atol=1)
         assert all(v == 48.0 for v in st[0].voltage + st[4].voltage)
         info = gcs.esc_info[0]
         assert info.count == 8 and info.connection_type == 4 and info.failure_flags == [0, 0, 0, 0]

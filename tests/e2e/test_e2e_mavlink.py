@@ -352,9 +352,20 @@ def test_malformed_input_rejected_counted_never_crashes(procs, tmp_path):
         for m in veh.cmds:
             c = np.array(m.controls)
             assert np.all(np.isfinite(c)) and np.all(np.abs(c) <= 1.0)
-        f = gcs.wait(lambda m: (funnel_of(m) or {}).get("law_ticks", 0) > 0
-                     and funnel_of(m)["rej_total"] >= 8, 5.0)
-        assert f is not None, "telemetry never showed the rejections"
+        # the GCS client has not read since its hello: its socket holds every funnel rtd sent since, in order
+        # (on a loaded machine some from between the rejections and the resume, mode 2): wait for the first one
+        # that shows all the rejections counted *and* control resumed (mode 1)
+        last: dict = {}
+
+        def counted_and_resumed(m):
+            fm = funnel_of(m)
+            if fm is None:
+                return False
+            last.update(fm)
+            return fm["law_ticks"] > 0 and fm["rej_total"] >= 8 and fm["mode"] == 1
+
+        f = gcs.wait(counted_and_resumed, 15.0)
+        assert f is not None, f"telemetry never showed the rejections with control resumed; last funnel: {last}"
         d = funnel_of(f)
         assert d["rej_nonfinite"] >= 2 and d["rej_quaternion"] >= 1 and d["rej_frame"] >= 2
         assert d["rej_limits"] >= 1 and d["rej_time"] >= 2
