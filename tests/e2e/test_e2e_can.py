@@ -42,6 +42,9 @@ from procs import PY, ROOT, env
 
 DEMO_S = 20.0
 OUR_NODE = 10
+#: deadline of a wait for an event (a 2-core machine shared with other jobs: each hop, ESC emulation in this
+#: test -> rtd -> telemetry, runs when its process gets the CPU); a wait ends as soon as its event is seen
+EVENT_S = 10.0
 
 
 
@@ -241,7 +244,7 @@ class FakeVehicle:
                 self.link.read()
         assert self.link.clients, "rtd never contacted the vehicle link"
 
-    def step(self, eta, nu, service, timeout=3.0):
+    def step(self, eta, nu, service, timeout=EVENT_S):
         """One ODOMETRY; returns rtd's HIL_ACTUATOR_CONTROLS answer (lockstep). `service()` runs meanwhile."""
         t_us = self.k * 10000
         self.k += 1
@@ -348,7 +351,7 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         def step():
             seq0 = escs.latest_commands()[2]
             m = veh.step(ETA0, NU0, service)
-            assert wait_for(lambda: escs.latest_commands()[2] > seq0, 2.0, step=service) or not srv["s"].connected
+            assert wait_for(lambda: escs.latest_commands()[2] > seq0, EVENT_S, step=service) or not srv["s"].connected
             return m
 
         # A. healthy: both outputs carry the same commands (CAN quantised to 1/8191)
@@ -361,7 +364,7 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         # ESC_STATUS / ESC_INFO (index 0 and 4) with what the ESCs report
         assert wait_for(lambda: gcs.funnel and gcs.funnel["esc_status_rx"] > 16 and gcs.funnel["can_link"] == 1
                         and gcs.funnel["esc_fault_mask"] == 0 and set(gcs.esc_info) == {0, 4}
-                        and gcs.esc_info[0].info == 0xFF, 5.0, step=service), gcs.funnel
+                        and gcs.esc_info[0].info == 0xFF, EVENT_S, step=service), gcs.funnel
         # the ESCs report the last command in their next Status, rtd forwards it in its next ESC_STATUS: wait for
         # it (each hop runs when its process gets the CPU; a fixed pause was too short under load)
         want = np.round(3000 * u_can)
@@ -369,7 +372,7 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         def esc_rpm():
             st = [gcs.esc_status.get(i) for i in (0, 4)]
             return None if None in st else np.array(st[0].rpm + st[1].rpm)
-        wait_for(lambda: esc_rpm() is not None and np.all(np.abs(esc_rpm() - want) <= 1), 10.0, step=service)
+        wait_for(lambda: esc_rpm() is not None and np.all(np.abs(esc_rpm() - want) <= 1), EVENT_S, step=service)
         st = {i: gcs.esc_status[i] for i in (0, 4)}
         np.testing.assert_allclose(esc_rpm(), want, atol=1)
         assert all(v == 48.0 for v in st[0].voltage + st[4].voltage)
@@ -384,23 +387,23 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         assert wait_for(lambda: gcs.funnel["esc_fault_mask"] == (1 << 2) | (1 << 5)
                         and not gcs.esc_info[0].info & (1 << 2)
                         and gcs.esc_info[4].failure_flags[1] == 64 and gcs.esc_info[4].error_count[1] == 3,
-                        5.0, step=service), (gcs.funnel["esc_fault_mask"], gcs.esc_info[4])
+                        EVENT_S, step=service), (gcs.funnel["esc_fault_mask"], gcs.esc_info[4])
         assert gcs.esc_info[0].info & (1 << 5) and gcs.funnel["mode"] == 1    # flags only: control goes on
         silent.clear()
-        assert wait_for(lambda: gcs.funnel["esc_fault_mask"] == 0, 5.0, step=service)   # error hold 1 s
+        assert wait_for(lambda: gcs.funnel["esc_fault_mask"] == 0, EVENT_S, step=service)   # error hold 1 s
 
         # C. the adapter goes away (server gone, port closed): reported, fail-safe, neutral on MAVLink
         server.stop()
-        assert wait_for(lambda: any("CAN link lost" in t for t in gcs.texts), 3.0, step=service), gcs.texts
+        assert wait_for(lambda: any("CAN link lost" in t for t in gcs.texts), EVENT_S, step=service), gcs.texts
         m = veh.step(ETA0, NU0, service)
         assert not any(m.controls) and not m.mode & M.MAV_MODE_FLAG_SAFETY_ARMED
-        assert wait_for(lambda: any(t.startswith("rtd: FAILSAFE CAN link lost") for t in gcs.texts), 3.0,
+        assert wait_for(lambda: any(t.startswith("rtd: FAILSAFE CAN link lost") for t in gcs.texts), EVENT_S,
                         step=service), gcs.texts
         for _ in range(20):
             m = veh.step(ETA0, NU0, service)
             assert not any(m.controls) and not m.mode & M.MAV_MODE_FLAG_SAFETY_ARMED
         assert wait_for(lambda: gcs.funnel["mode"] == 2 and gcs.funnel["fault"] == telemetry.Fault.CAN_LINK
-                        and gcs.funnel["can_link"] == 0 and gcs.funnel["esc_fault_mask"] == 0xFF, 3.0,
+                        and gcs.funnel["can_link"] == 0 and gcs.funnel["esc_fault_mask"] == 0xFF, EVENT_S,
                         step=service), gcs.funnel
         assert gcs.funnel["cmd_tx_errors"] > 0
         # rtctl, connected after the trip, tells why from the telemetry alone
@@ -425,7 +428,7 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
 
         # D. the adapter is back on the same port: link restored, control resumes after recovery_s
         server = srv["s"] = SlcanServer(port=port).start()
-        assert wait_for(lambda: any("CAN link restored" in t for t in gcs.texts), 5.0, step=service), gcs.texts
+        assert wait_for(lambda: any("CAN link restored" in t for t in gcs.texts), EVENT_S, step=service), gcs.texts
         resumed = None
         for _ in range(30):
             seq0 = escs.latest_commands()[2]
@@ -437,11 +440,11 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
                 break
         assert resumed is not None, "control did not resume"
         # the STATUSTEXT goes out off the hot path, after that tick's answer: wait for it (bounded)
-        assert wait_for(lambda: any(t.startswith("rtd: recovered") for t in gcs.texts), 3.0, step=service), \
+        assert wait_for(lambda: any(t.startswith("rtd: recovered") for t in gcs.texts), EVENT_S, step=service), \
             gcs.texts
         rtd.p.send_signal(signal.SIGTERM)
         assert rtd.p.wait(10) == 0
-        stopped = parse_kv_line(wait_for(lambda: rtd.err_match(r"event=stopped"), 5.0))
+        stopped = parse_kv_line(wait_for(lambda: rtd.err_match(r"event=stopped"), EVENT_S))
         assert stopped["outputs.can.link_ok"] == "true" and int(stopped["outputs.can.dev_reopens"]) >= 1
         assert rtd.err_match(r"event=can_link_lost .*failsafe=true")
         assert rtd.err_match(r"event=can_link_restored")
