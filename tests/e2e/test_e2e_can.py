@@ -393,12 +393,14 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         assert wait_for(lambda: gcs.funnel["esc_fault_mask"] == 0, EVENT_S, step=service)   # error hold 1 s
 
         # C. the adapter goes away (server gone, port closed): reported, fail-safe, neutral on MAVLink
+        n_texts = len(gcs.texts)                        # only what rtd says from now on (not an earlier text)
         server.stop()
-        assert wait_for(lambda: any("CAN link lost" in t for t in gcs.texts), EVENT_S, step=service), gcs.texts
+        assert wait_for(lambda: any("CAN link lost" in t for t in gcs.texts[n_texts:]), EVENT_S, step=service), \
+            gcs.texts
         m = veh.step(ETA0, NU0, service)
-        assert not any(m.controls) and not m.mode & M.MAV_MODE_FLAG_SAFETY_ARMED
-        assert wait_for(lambda: any(t.startswith("rtd: FAILSAFE CAN link lost") for t in gcs.texts), EVENT_S,
-                        step=service), gcs.texts
+        assert not any(m.controls) and not m.mode & M.MAV_MODE_FLAG_SAFETY_ARMED, (m.controls, gcs.texts)
+        assert wait_for(lambda: any(t.startswith("rtd: FAILSAFE CAN link lost") for t in gcs.texts[n_texts:]),
+                        EVENT_S, step=service), gcs.texts
         for _ in range(20):
             m = veh.step(ETA0, NU0, service)
             assert not any(m.controls) and not m.mode & M.MAV_MODE_FLAG_SAFETY_ARMED

@@ -297,7 +297,11 @@ NU0 = np.zeros(6)
 
 def test_malformed_input_rejected_counted_never_crashes(procs, tmp_path):
     veh = FakeVehicle()
-    rtd, gport = start_daemon(procs, tmp_path, daemon_cfg(f"udpout:127.0.0.1:{veh.port}"))
+    # rtd's watchdog judges odometry freshness on the wall clock, also in lockstep: this test pauses between
+    # its steps (on a loaded machine for longer than TIMEOUT), and each insane frame must trip its own
+    # fail-safe, not a staleness one, so its freshness timeout is long
+    cfg = daemon_cfg(f"udpout:127.0.0.1:{veh.port}", safety={"freshness_timeout_s": 5.0})
+    rtd, gport = start_daemon(procs, tmp_path, cfg)
     gcs = Gcs(gport)
     try:
         veh.wait_peer()
