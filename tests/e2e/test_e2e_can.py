@@ -478,11 +478,15 @@ def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_no
     server = SlcanServer(port=0).start()
     escs = EmulatedEscs(8, node_id=60, accept_from={OUR_NODE}, status_rate_hz=10.0)
     veh = FakeVehicle()
+    # this test is the odometry source (50 Hz from its own loop): on a loaded machine its loop stalls for a few
+    # hundred ms, which a 0.3 s freshness timeout took for lost odometry (a real fail-safe in phase A). Phase B
+    # (odometry stopped) is judged from fresh_s + 0.5 s after the stop on
+    fresh_s = 1.0
     cfg = {
         "vehicle": "odin", "output": "can",
         "links": {"vehicle": f"udpout:127.0.0.1:{veh.port}"},
         "loop": {"rate_hz": 50.0, "clock": "wall"},
-        "safety": {"freshness_timeout_s": 0.3, "recovery_s": 0.1},
+        "safety": {"freshness_timeout_s": fresh_s, "recovery_s": 0.1},
         "arming": {"auto_arm": True, "arm_healthy_s": 0.0},
         "log": {"format": "kv"},
         "controller": {"type": "blf"},
@@ -517,7 +521,7 @@ def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_no
         t_start = time.time()
         run(2.2, True)                                   # A. healthy: armed (auto), active
         t_stop = time.time()
-        run(2.3, False)                                  # B. odometry stops: fail-safe, neutral
+        run(fresh_s + 2.0, False)                        # B. odometry stops: fail-safe, neutral
         logger.p.send_signal(signal.SIGINT)              # python-can's logger stops and closes its file on ^C
         assert logger.p.wait(10) is not None
         rtd.p.send_signal(signal.SIGTERM)
@@ -540,7 +544,7 @@ def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_no
     assert all(a == 0 for a, ts in arming if ts < t_start)       # disarmed before
     before = [p for p, ts in ns if ts < t_start]          # rtd up, no odometry yet: disarmed, a fault present
     healthy = [p for p, ts in ns if t_start + 0.3 < ts < t_stop]
-    tripped = [p for p, ts in ns if ts > t_stop + 1.0]
+    tripped = [p for p, ts in ns if ts > t_stop + fresh_s + 0.5]     # NodeStatus is 1 Hz: >= 1 in 1.5 s
     assert all((p.health, p.mode) == (1, 2) for p in before), [(p.health, p.mode) for p in before]
     assert healthy and all((p.health, p.mode) == (0, 0) for p in healthy), [(p.health, p.mode) for p in healthy]
     assert any(p.vendor_specific_status_code == 0x0100 for p in healthy)  # ACTIVE, no fault
