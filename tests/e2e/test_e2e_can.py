@@ -303,7 +303,10 @@ NU0 = np.zeros(6)
 def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_path):
     server = SlcanServer(port=0).start()
     port = server.port
-    escs = EmulatedEscs(8, node_id=list(range(60, 68)), accept_from={OUR_NODE}, status_rate_hz=20.0)
+    # temp_tau_s=0: the winding temperature stays at ambient (288 K), the value the ESC_INFO check expects; its
+    # first-order model runs on the wall clock and passed 20 degC at full thrust when the test ran slowly
+    escs = EmulatedEscs(8, node_id=list(range(60, 68)), accept_from={OUR_NODE}, status_rate_hz=20.0,
+                        temp_tau_s=0.0)
     silent = set()                                      # ESC node ids whose Status frames are dropped
     veh = FakeVehicle()
     cfg = {
