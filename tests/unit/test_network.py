@@ -276,28 +276,25 @@ def test_ack_only_to_the_sender_and_broadcast_arm_ignored():
     try:
         for s in (a, b):
             s.send(hb())
-        dm.service_links(False)
+        serve_gcs_until(dm, 2)
         assert len(g.clients) == 2
         for s in (a, b):
             s.recv_all(0.05)
         a.send(M.MAVLink_command_long_message(1, 191, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196, 0, 0, 0, 0, 0))
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 3) == 3
         got_a = [m for m in a.recv_all() if m.get_type() == "COMMAND_ACK"]
         assert len(got_a) == 1 and got_a[0].result == M.MAV_RESULT_ACCEPTED and dm.safety.armed
         assert not [m for m in b.recv_all(0.1) if m.get_type() == "COMMAND_ACK"]
         # a broadcast disarm (and an unknown broadcast command) from b: no effect, no answer, counted
         b.send(M.MAVLink_command_long_message(0, 0, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0))
         b.send(M.MAVLink_command_long_message(0, 0, M.MAV_CMD_DO_SET_MODE, 0, 1, 0, 0, 0, 0, 0, 0))
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 5) == 5
         assert dm.safety.armed and dm.commands.ignored["broadcast"] == 2
         assert not [m for m in b.recv_all(0.1) + a.recv_all(0.1) if m.get_type() == "COMMAND_ACK"]
         # REQUEST_MESSAGE: the requested message to the requester only
         b.send(M.MAVLink_command_long_message(1, 191, M.MAV_CMD_REQUEST_MESSAGE, 0,
                                               M.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY, 0, 0, 0, 0, 0, 0))
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 6) == 6
         assert {m.get_type() for m in b.recv_all()} >= {"COMMAND_ACK", "DEBUG_FLOAT_ARRAY"}
         assert "DEBUG_FLOAT_ARRAY" not in {m.get_type() for m in a.recv_all(0.1)}
     finally:
@@ -354,8 +351,7 @@ def test_daemon_without_key_says_anyone_can_command_it():
     a = Sender(port_of(g))
     try:
         a.send(hb())
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 1) == 1
         dm.announce_signing()
         texts = "".join(m.text if isinstance(m.text, str) else m.text.decode()
                         for m in a.recv_all() if m.get_type() == "STATUSTEXT")
@@ -405,13 +401,15 @@ def test_gcs_flood_costs_a_bounded_quota_per_control_period():
         for _ in range(3 * GCS_PER_PERIOD):
             s.send(hb())
         time.sleep(0.1)
-        for _ in range(10):                                   # many wake-ups within one period
+        # many wake-ups within one period; each read costs >= 1 of the quota (a read is also bounded by a 2 ms
+        # wall budget: on a loaded machine one reads fewer than READ_MAX), so the quota ends the reads
+        for _ in range(2 * GCS_PER_PERIOD):
             if g in dm.readable_links():
                 dm.service_links(False)
         assert g.rx_datagrams == GCS_PER_PERIOD and dm.readable_links() == [dm.links.vehicle]
         clock.t += dm.period                                  # next period: the quota is back
         assert g in dm.readable_links()
-        for _ in range(20):
+        for _ in range(2 * GCS_PER_PERIOD):
             if g in dm.readable_links():
                 dm.service_links(False)
         assert g.rx_datagrams == 2 * GCS_PER_PERIOD and dm.readable_links() == [dm.links.vehicle]
@@ -461,12 +459,10 @@ def test_set_message_interval_per_client_through_the_daemon():
     try:
         for s in (a, b):
             s.send(hb())
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 2) == 2
         a.send(M.MAVLink_command_long_message(1, 191, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                               M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, -1, 0, 0, 0, 0, 0))
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 3) == 3
         ra, rb = [], []
         for _ in range(10):                                   # 1 s of telemetry at 10 Hz
             clock.t += 0.1
