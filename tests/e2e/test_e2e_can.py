@@ -351,11 +351,22 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
 
         lsb = 1.01 / 8191                               # float32 (MAVLink) vs 1/8191 (CAN) rounding
 
+        last_step = [time.monotonic()]
+
         def step():
             seq0 = escs.latest_commands()[2]
             m = veh.step(ETA0, NU0, service)
+            last_step[0] = time.monotonic()
             assert wait_for(lambda: escs.latest_commands()[2] > seq0, EVENT_S, step=service) or not srv["s"].connected
             return m
+
+        def service_fresh():
+            """service(), and a step once the last is 1 s old: rtd judges odometry freshness on the wall clock
+            (5 s here, the most it allows), and the waits of phases A-B outlasted that on a loaded machine
+            (a stale fail-safe first, so no CAN one in phase C)"""
+            service()
+            if time.monotonic() - last_step[0] > 1.0:
+                step()
 
         # A. healthy: both outputs carry the same commands (CAN quantised to 1/8191)
         for _ in range(30):
@@ -367,7 +378,8 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         # ESC_STATUS / ESC_INFO (index 0 and 4) with what the ESCs report
         assert wait_for(lambda: gcs.funnel and gcs.funnel["esc_status_rx"] > 16 and gcs.funnel["can_link"] == 1
                         and gcs.funnel["esc_fault_mask"] == 0 and set(gcs.esc_info) == {0, 4}
-                        and gcs.esc_info[0].info == 0xFF, EVENT_S, step=service), gcs.funnel
+                        and gcs.esc_info[0].info == 0xFF, EVENT_S, step=service_fresh), gcs.funnel
+        u_can = escs.latest_commands()[0]               # (service_fresh may have stepped)
         # the ESCs report the last command in their next Status, rtd forwards it in its next ESC_STATUS: wait for
         # it (each hop runs when its process gets the CPU; a fixed pause was too short under load)
         want = np.round(3000 * u_can)
@@ -390,10 +402,10 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         assert wait_for(lambda: gcs.funnel["esc_fault_mask"] == (1 << 2) | (1 << 5)
                         and not gcs.esc_info[0].info & (1 << 2)
                         and gcs.esc_info[4].failure_flags[1] == 64 and gcs.esc_info[4].error_count[1] == 3,
-                        EVENT_S, step=service), (gcs.funnel["esc_fault_mask"], gcs.esc_info[4])
+                        EVENT_S, step=service_fresh), (gcs.funnel["esc_fault_mask"], gcs.esc_info[4])
         assert gcs.esc_info[0].info & (1 << 5) and gcs.funnel["mode"] == 1    # flags only: control goes on
         silent.clear()
-        assert wait_for(lambda: gcs.funnel["esc_fault_mask"] == 0, EVENT_S, step=service)   # error hold 1 s
+        assert wait_for(lambda: gcs.funnel["esc_fault_mask"] == 0, EVENT_S, step=service_fresh)   # error hold 1 s
 
         # C. the adapter goes away (server gone, port closed): reported, fail-safe, neutral on MAVLink
         n_texts = len(gcs.texts)                        # only what rtd says from now on (not an earlier text)
