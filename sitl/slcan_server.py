@@ -297,15 +297,17 @@ class SlcanServer:
         return self.open_clients() >= clients
 
     def stop(self) -> None:
-        """Close the clients and the listening socket; join the thread."""
+        """Close the listening socket, then the clients; join the thread. The listener first: a host that
+        reconnects at once (rtd's reopen) is refused, not taken into the backlog between the two closes (a
+        brief false "restored" of the unplugged adapter)."""
         self._stop.set()
-        self.disconnect_client()
         ls, self._lsock = self._lsock, None
         if ls is not None:
             try:
                 ls.close()
             except OSError:
                 pass
+        self.disconnect_client()
         th, self._thread = self._thread, None
         if th is not None:
             th.join(timeout=2.0)
