@@ -42,6 +42,9 @@ from procs import PY, ROOT, env
 
 DEMO_S = 20.0
 OUR_NODE = 10
+#: deadline of a wait for an event (a 2-core machine shared with other jobs: each hop, ESC emulation in this
+#: test -> rtd -> telemetry, runs when its process gets the CPU); a wait ends as soon as its event is seen
+EVENT_S = 10.0
 
 
 
@@ -241,7 +244,7 @@ class FakeVehicle:
                 self.link.read()
         assert self.link.clients, "rtd never contacted the vehicle link"
 
-    def step(self, eta, nu, service, timeout=3.0):
+    def step(self, eta, nu, service, timeout=EVENT_S):
         """One ODOMETRY; returns rtd's HIL_ACTUATOR_CONTROLS answer (lockstep). `service()` runs meanwhile."""
         t_us = self.k * 10000
         self.k += 1
@@ -300,7 +303,10 @@ NU0 = np.zeros(6)
 def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_path):
     server = SlcanServer(port=0).start()
     port = server.port
-    escs = EmulatedEscs(8, node_id=list(range(60, 68)), accept_from={OUR_NODE}, status_rate_hz=20.0)
+    # temp_tau_s=0: the winding temperature stays at ambient (288 K), the value the ESC_INFO check expects; its
+    # first-order model runs on the wall clock and passed 20 degC at full thrust when the test ran slowly
+    escs = EmulatedEscs(8, node_id=list(range(60, 68)), accept_from={OUR_NODE}, status_rate_hz=20.0,
+                        temp_tau_s=0.0)
     silent = set()                                      # ESC node ids whose Status frames are dropped
     veh = FakeVehicle()
     cfg = {
@@ -345,11 +351,22 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
 
         lsb = 1.01 / 8191                               # float32 (MAVLink) vs 1/8191 (CAN) rounding
 
+        last_step = [time.monotonic()]
+
         def step():
             seq0 = escs.latest_commands()[2]
             m = veh.step(ETA0, NU0, service)
-            assert wait_for(lambda: escs.latest_commands()[2] > seq0, 2.0, step=service) or not srv["s"].connected
+            last_step[0] = time.monotonic()
+            assert wait_for(lambda: escs.latest_commands()[2] > seq0, EVENT_S, step=service) or not srv["s"].connected
             return m
+
+        def service_fresh():
+            """service(), and a step once the last is 1 s old: rtd judges odometry freshness on the wall clock
+            (5 s here, the most it allows), and the waits of phases A-B outlasted that on a loaded machine
+            (a stale fail-safe first, so no CAN one in phase C)"""
+            service()
+            if time.monotonic() - last_step[0] > 1.0:
+                step()
 
         # A. healthy: both outputs carry the same commands (CAN quantised to 1/8191)
         for _ in range(30):
@@ -361,11 +378,18 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         # ESC_STATUS / ESC_INFO (index 0 and 4) with what the ESCs report
         assert wait_for(lambda: gcs.funnel and gcs.funnel["esc_status_rx"] > 16 and gcs.funnel["can_link"] == 1
                         and gcs.funnel["esc_fault_mask"] == 0 and set(gcs.esc_info) == {0, 4}
-                        and gcs.esc_info[0].info == 0xFF, 5.0, step=service), gcs.funnel
-        pump(0.3)                                       # Status of the last command reported by now
+                        and gcs.esc_info[0].info == 0xFF, EVENT_S, step=service_fresh), gcs.funnel
+        u_can = escs.latest_commands()[0]               # (service_fresh may have stepped)
+        # the ESCs report the last command in their next Status, rtd forwards it in its next ESC_STATUS: wait for
+        # it (each hop runs when its process gets the CPU; a fixed pause was too short under load)
+        want = np.round(3000 * u_can)
+
+        def esc_rpm():
+            st = [gcs.esc_status.get(i) for i in (0, 4)]
+            return None if None in st else np.array(st[0].rpm + st[1].rpm)
+        wait_for(lambda: esc_rpm() is not None and np.all(np.abs(esc_rpm() - want) <= 1), EVENT_S, step=service)
         st = {i: gcs.esc_status[i] for i in (0, 4)}
-        rpm = st[0].rpm + st[4].rpm
-        np.testing.assert_allclose(rpm, np.round(3000 * u_can), atol=1)
+        np.testing.assert_allclose(esc_rpm(), want, atol=1)
         assert all(v == 48.0 for v in st[0].voltage + st[4].voltage)
         info = gcs.esc_info[0]
         assert info.count == 8 and info.connection_type == 4 and info.failure_flags == [0, 0, 0, 0]
@@ -378,23 +402,25 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
         assert wait_for(lambda: gcs.funnel["esc_fault_mask"] == (1 << 2) | (1 << 5)
                         and not gcs.esc_info[0].info & (1 << 2)
                         and gcs.esc_info[4].failure_flags[1] == 64 and gcs.esc_info[4].error_count[1] == 3,
-                        5.0, step=service), (gcs.funnel["esc_fault_mask"], gcs.esc_info[4])
+                        EVENT_S, step=service_fresh), (gcs.funnel["esc_fault_mask"], gcs.esc_info[4])
         assert gcs.esc_info[0].info & (1 << 5) and gcs.funnel["mode"] == 1    # flags only: control goes on
         silent.clear()
-        assert wait_for(lambda: gcs.funnel["esc_fault_mask"] == 0, 5.0, step=service)   # error hold 1 s
+        assert wait_for(lambda: gcs.funnel["esc_fault_mask"] == 0, EVENT_S, step=service_fresh)   # error hold 1 s
 
         # C. the adapter goes away (server gone, port closed): reported, fail-safe, neutral on MAVLink
+        n_texts = len(gcs.texts)                        # only what rtd says from now on (not an earlier text)
         server.stop()
-        assert wait_for(lambda: any("CAN link lost" in t for t in gcs.texts), 3.0, step=service), gcs.texts
+        assert wait_for(lambda: any("CAN link lost" in t for t in gcs.texts[n_texts:]), EVENT_S, step=service), \
+            gcs.texts
         m = veh.step(ETA0, NU0, service)
-        assert not any(m.controls) and not m.mode & M.MAV_MODE_FLAG_SAFETY_ARMED
-        assert wait_for(lambda: any(t.startswith("rtd: FAILSAFE CAN link lost") for t in gcs.texts), 3.0,
-                        step=service), gcs.texts
+        assert not any(m.controls) and not m.mode & M.MAV_MODE_FLAG_SAFETY_ARMED, (m.controls, gcs.texts)
+        assert wait_for(lambda: any(t.startswith("rtd: FAILSAFE CAN link lost") for t in gcs.texts[n_texts:]),
+                        EVENT_S, step=service), gcs.texts
         for _ in range(20):
             m = veh.step(ETA0, NU0, service)
             assert not any(m.controls) and not m.mode & M.MAV_MODE_FLAG_SAFETY_ARMED
         assert wait_for(lambda: gcs.funnel["mode"] == 2 and gcs.funnel["fault"] == telemetry.Fault.CAN_LINK
-                        and gcs.funnel["can_link"] == 0 and gcs.funnel["esc_fault_mask"] == 0xFF, 3.0,
+                        and gcs.funnel["can_link"] == 0 and gcs.funnel["esc_fault_mask"] == 0xFF, EVENT_S,
                         step=service), gcs.funnel
         assert gcs.funnel["cmd_tx_errors"] > 0
         # rtctl, connected after the trip, tells why from the telemetry alone
@@ -419,7 +445,7 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
 
         # D. the adapter is back on the same port: link restored, control resumes after recovery_s
         server = srv["s"] = SlcanServer(port=port).start()
-        assert wait_for(lambda: any("CAN link restored" in t for t in gcs.texts), 5.0, step=service), gcs.texts
+        assert wait_for(lambda: any("CAN link restored" in t for t in gcs.texts), EVENT_S, step=service), gcs.texts
         resumed = None
         for _ in range(30):
             seq0 = escs.latest_commands()[2]
@@ -431,11 +457,11 @@ def test_both_outputs_esc_telemetry_link_loss_failsafe_and_recovery(procs, tmp_p
                 break
         assert resumed is not None, "control did not resume"
         # the STATUSTEXT goes out off the hot path, after that tick's answer: wait for it (bounded)
-        assert wait_for(lambda: any(t.startswith("rtd: recovered") for t in gcs.texts), 3.0, step=service), \
+        assert wait_for(lambda: any(t.startswith("rtd: recovered") for t in gcs.texts), EVENT_S, step=service), \
             gcs.texts
         rtd.p.send_signal(signal.SIGTERM)
         assert rtd.p.wait(10) == 0
-        stopped = parse_kv_line(wait_for(lambda: rtd.err_match(r"event=stopped"), 5.0))
+        stopped = parse_kv_line(wait_for(lambda: rtd.err_match(r"event=stopped"), EVENT_S))
         assert stopped["outputs.can.link_ok"] == "true" and int(stopped["outputs.can.dev_reopens"]) >= 1
         assert rtd.err_match(r"event=can_link_lost .*failsafe=true")
         assert rtd.err_match(r"event=can_link_restored")
@@ -467,11 +493,15 @@ def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_no
     server = SlcanServer(port=0).start()
     escs = EmulatedEscs(8, node_id=60, accept_from={OUR_NODE}, status_rate_hz=10.0)
     veh = FakeVehicle()
+    # this test is the odometry source (50 Hz from its own loop): on a loaded machine its loop stalls for a few
+    # hundred ms, which a 0.3 s freshness timeout took for lost odometry (a real fail-safe in phase A). Phase B
+    # (odometry stopped) is judged from fresh_s + 0.5 s after the stop on
+    fresh_s = 1.0
     cfg = {
         "vehicle": "odin", "output": "can",
         "links": {"vehicle": f"udpout:127.0.0.1:{veh.port}"},
         "loop": {"rate_hz": 50.0, "clock": "wall"},
-        "safety": {"freshness_timeout_s": 0.3, "recovery_s": 0.1},
+        "safety": {"freshness_timeout_s": fresh_s, "recovery_s": 0.1},
         "arming": {"auto_arm": True, "arm_healthy_s": 0.0},
         "log": {"format": "kv"},
         "controller": {"type": "blf"},
@@ -506,7 +536,7 @@ def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_no
         t_start = time.time()
         run(2.2, True)                                   # A. healthy: armed (auto), active
         t_stop = time.time()
-        run(2.3, False)                                  # B. odometry stops: fail-safe, neutral
+        run(fresh_s + 2.0, False)                        # B. odometry stops: fail-safe, neutral
         logger.p.send_signal(signal.SIGINT)              # python-can's logger stops and closes its file on ^C
         assert logger.p.wait(10) is not None
         rtd.p.send_signal(signal.SIGTERM)
@@ -529,7 +559,7 @@ def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_no
     assert all(a == 0 for a, ts in arming if ts < t_start)       # disarmed before
     before = [p for p, ts in ns if ts < t_start]          # rtd up, no odometry yet: disarmed, a fault present
     healthy = [p for p, ts in ns if t_start + 0.3 < ts < t_stop]
-    tripped = [p for p, ts in ns if ts > t_stop + 1.0]
+    tripped = [p for p, ts in ns if ts > t_stop + fresh_s + 0.5]     # NodeStatus is 1 Hz: >= 1 in 1.5 s
     assert all((p.health, p.mode) == (1, 2) for p in before), [(p.health, p.mode) for p in before]
     assert healthy and all((p.health, p.mode) == (0, 0) for p in healthy), [(p.health, p.mode) for p in healthy]
     assert any(p.vendor_specific_status_code == 0x0100 for p in healthy)  # ACTIVE, no fault

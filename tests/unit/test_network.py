@@ -256,6 +256,19 @@ def gcs_daemon(tmp_path=None, **keys):
     return Daemon(cfg, open_links(cfg), [CaptureOutput()], clock=clock), clock
 
 
+def serve_gcs_until(dm, n_datagrams: int, timeout: float = 15.0) -> int:
+    """`dm.service_links` whenever the GCS link is readable, until it has received `n_datagrams` in all or
+    `timeout` ran out; returns the count. One call reads a bounded batch (READ_MAX, a 2 ms wall-clock
+    budget), so on a loaded machine it may read only part of what was sent; waiting on the link (not a
+    fixed sleep) spends no GCS quota on empty reads."""
+    g = dm.links.gcs
+    end = time.monotonic() + timeout
+    while g.rx_datagrams < n_datagrams and time.monotonic() < end:
+        if select.select([g], [], [], 0.05)[0]:
+            dm.service_links(False)
+    return g.rx_datagrams
+
+
 def test_ack_only_to_the_sender_and_broadcast_arm_ignored():
     dm, clock = gcs_daemon()
     g = dm.links.gcs
@@ -263,28 +276,25 @@ def test_ack_only_to_the_sender_and_broadcast_arm_ignored():
     try:
         for s in (a, b):
             s.send(hb())
-        dm.service_links(False)
+        serve_gcs_until(dm, 2)
         assert len(g.clients) == 2
         for s in (a, b):
             s.recv_all(0.05)
         a.send(M.MAVLink_command_long_message(1, 191, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 21196, 0, 0, 0, 0, 0))
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 3) == 3
         got_a = [m for m in a.recv_all() if m.get_type() == "COMMAND_ACK"]
         assert len(got_a) == 1 and got_a[0].result == M.MAV_RESULT_ACCEPTED and dm.safety.armed
         assert not [m for m in b.recv_all(0.1) if m.get_type() == "COMMAND_ACK"]
         # a broadcast disarm (and an unknown broadcast command) from b: no effect, no answer, counted
         b.send(M.MAVLink_command_long_message(0, 0, M.MAV_CMD_COMPONENT_ARM_DISARM, 0, 0, 0, 0, 0, 0, 0, 0))
         b.send(M.MAVLink_command_long_message(0, 0, M.MAV_CMD_DO_SET_MODE, 0, 1, 0, 0, 0, 0, 0, 0))
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 5) == 5
         assert dm.safety.armed and dm.commands.ignored["broadcast"] == 2
         assert not [m for m in b.recv_all(0.1) + a.recv_all(0.1) if m.get_type() == "COMMAND_ACK"]
         # REQUEST_MESSAGE: the requested message to the requester only
         b.send(M.MAVLink_command_long_message(1, 191, M.MAV_CMD_REQUEST_MESSAGE, 0,
                                               M.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY, 0, 0, 0, 0, 0, 0))
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 6) == 6
         assert {m.get_type() for m in b.recv_all()} >= {"COMMAND_ACK", "DEBUG_FLOAT_ARRAY"}
         assert "DEBUG_FLOAT_ARRAY" not in {m.get_type() for m in a.recv_all(0.1)}
     finally:
@@ -341,8 +351,7 @@ def test_daemon_without_key_says_anyone_can_command_it():
     a = Sender(port_of(g))
     try:
         a.send(hb())
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 1) == 1
         dm.announce_signing()
         texts = "".join(m.text if isinstance(m.text, str) else m.text.decode()
                         for m in a.recv_all() if m.get_type() == "STATUSTEXT")
@@ -364,16 +373,14 @@ def test_daemon_with_key_refuses_unsigned_and_wrong_key_arms_with_the_key(tmp_pa
         for s in (unsigned, wrong):
             s.send(hb())
             s.send(force_arm)
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 4) == 4, g.rx_errors
         assert not dm.safety.armed and g.clients == {}
-        assert g.rx_errors["unsigned"] == 2 and g.rx_errors["bad_signature"] == 2
+        assert g.rx_errors.get("unsigned") == 2 and g.rx_errors.get("bad_signature") == 2, g.rx_errors
         good.send(hb())
         good.send(force_arm)
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 6) == 6, g.rx_errors
         assert dm.safety.armed and list(g.clients) == [good.addr]
-        acks = [m for m in good.recv_all() if m.get_type() == "COMMAND_ACK"]
+        acks = [m for m in good.recv_all(1.0) if m.get_type() == "COMMAND_ACK"]
         assert len(acks) == 1 and acks[0].result == M.MAV_RESULT_ACCEPTED
         # the state file was written before acting: a restarted rtd refuses the replayed command
         import json
@@ -394,13 +401,15 @@ def test_gcs_flood_costs_a_bounded_quota_per_control_period():
         for _ in range(3 * GCS_PER_PERIOD):
             s.send(hb())
         time.sleep(0.1)
-        for _ in range(10):                                   # many wake-ups within one period
+        # many wake-ups within one period; each read costs >= 1 of the quota (a read is also bounded by a 2 ms
+        # wall budget: on a loaded machine one reads fewer than READ_MAX), so the quota ends the reads
+        for _ in range(2 * GCS_PER_PERIOD):
             if g in dm.readable_links():
                 dm.service_links(False)
         assert g.rx_datagrams == GCS_PER_PERIOD and dm.readable_links() == [dm.links.vehicle]
         clock.t += dm.period                                  # next period: the quota is back
         assert g in dm.readable_links()
-        for _ in range(20):
+        for _ in range(2 * GCS_PER_PERIOD):
             if g in dm.readable_links():
                 dm.service_links(False)
         assert g.rx_datagrams == 2 * GCS_PER_PERIOD and dm.readable_links() == [dm.links.vehicle]
@@ -450,12 +459,10 @@ def test_set_message_interval_per_client_through_the_daemon():
     try:
         for s in (a, b):
             s.send(hb())
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 2) == 2
         a.send(M.MAVLink_command_long_message(1, 191, M.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                               M.MAVLINK_MSG_ID_NAMED_VALUE_FLOAT, -1, 0, 0, 0, 0, 0))
-        time.sleep(0.05)
-        dm.service_links(False)
+        assert serve_gcs_until(dm, 3) == 3
         ra, rb = [], []
         for _ in range(10):                                   # 1 s of telemetry at 10 Hz
             clock.t += 0.1
