@@ -84,7 +84,17 @@ def test_ardusub_demo_odin_model_stopped_by_breach_policy(tmp_path):
           f"{np.unique(pwm[k_stop + 1:]).astype(int).tolist()}; {breach[0] if breach else 'no breach'}")
     assert breach and "policy neutral" in breach[0]
     grace = 0.5                                          # rtd's default safety.breach_grace_s
-    assert 0.0 <= t_stop - t_out <= grace + 0.1          # stopped within the grace time (+ a tick or so)
+    # on rtd's own clock (its per-tick log, a row per law tick): its last law tick, the breach tick that sends
+    # neutral, within the grace of its first tick outside (+ a tick or so)
+    r = np.load(out / "daemon-log.npz")
+    rl = {c: r["data"][:, i] for i, c in enumerate(list(r["columns"]))}
+    r_out = (rl["dist"] >= rl["r_outer"]) | (np.abs(rl["yaw_err"]) >= rl["yaw_bound"])
+    assert r_out.any()
+    t_out_rtd, t_law_end = float(rl["t"][np.flatnonzero(r_out)[0]]), float(rl["t"][-1])
+    assert 0.0 <= t_law_end - t_out_rtd <= grace + 0.1, (t_out_rtd, t_law_end)
+    # on the plant's clock (the truth, wall-paced: a starved rtd or SITL stretches it; 2.0 s once with CPU
+    # hogs beside a full test run): the overrides stopped within the grace and a scheduling allowance
+    assert 0.0 <= t_stop - t_out <= grace + 2.5, (t_out, t_stop)
     assert np.any((pwm[k_stop] <= 1100) | (pwm[k_stop] >= 1900))   # it was pushing at the limits
     after = pwm[k_stop + 1:]
     assert after.shape[0] > 100 and np.all(after == NEUTRAL)       # neutral from then on, no re-try
