@@ -210,6 +210,17 @@ def run_soak(duration_s: float, window_s: float = 60.0, out: Path | None = None,
         if sitl.wait_out("READY ", 30.0) is None:
             raise RuntimeError(f"rt-sitl serve did not start (see {out / 'sitl.log'})")
         win = Windows(window_s, sc.control_rate_hz)
+
+        def read_telemetry(wait_s: float) -> None:
+            """rtd's funnel telemetry readable within wait_s into the windows; each closed one emitted."""
+            if select.select([gcs], [], [], wait_s)[0]:
+                for m in gcs.read():
+                    tel = decode_funnel(m)
+                    if tel is not None:
+                        w = win.add(tel, time.monotonic(), (rss_mb(rtd.pid), rss_mb(sitl.pid)))
+                        if w is not None:
+                            lines.append(w)
+                            emit(w)
         budget = time.monotonic() + 60.0 + 2.0 * sc.duration_s
         next_hb = 0.0
         ended = None
@@ -222,27 +233,13 @@ def run_soak(duration_s: float, window_s: float = 60.0, out: Path | None = None,
             if now >= next_hb:
                 gcs.send(heartbeat(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, M.MAV_STATE_ACTIVE))
                 next_hb = now + 0.5
-            if select.select([gcs], [], [], 0.05)[0]:
-                for m in gcs.read():
-                    tel = decode_funnel(m)
-                    if tel is not None:
-                        w = win.add(tel, time.monotonic(), (rss_mb(rtd.pid), rss_mb(sitl.pid)))
-                        if w is not None:
-                            lines.append(w)
-                            emit(w)
+            read_telemetry(0.05)
             ended = sitl.wait_out("END ", 0.001)
         # the last window's telemetry may still be on its way (rtd sends on wall time; under load the run's
         # end can come before the window's second sample): read on for DRAIN_S, bounded
         drain_end = time.monotonic() + DRAIN_S
         while time.monotonic() < drain_end and rtd.poll() is None:
-            if select.select([gcs], [], [], 0.02)[0]:
-                for m in gcs.read():
-                    tel = decode_funnel(m)
-                    if tel is not None:
-                        w = win.add(tel, time.monotonic(), (rss_mb(rtd.pid), rss_mb(sitl.pid)))
-                        if w is not None:
-                            lines.append(w)
-                            emit(w)
+            read_telemetry(0.02)
         w = win.finish((rss_mb(rtd.pid), rss_mb(sitl.pid)))
         if w is not None:
             lines.append(w)

@@ -148,8 +148,8 @@ def step(dm, clock, k, with_position: bool):
     dm.on_odometry(aq(20 * k), clock(), tick=True)
 
 
-def test_lockstep_ticks_on_the_attitude_and_feeds_each_part_at_its_time():
-    dm, clock, cap = split_daemon()
+def spy_samples(dm) -> list:
+    """Record each (t, fresh, t_s, attitude) the loop hands the estimating controller's step_sample."""
     calls = []
     real = dm.ctrl.step_sample
 
@@ -158,6 +158,12 @@ def test_lockstep_ticks_on_the_attitude_and_feeds_each_part_at_its_time():
         return real(t, fresh, t_s, eta, nu, attitude)
 
     dm.ctrl.step_sample = spy
+    return calls
+
+
+def test_lockstep_ticks_on_the_attitude_and_feeds_each_part_at_its_time():
+    dm, clock, cap = split_daemon()
+    calls = spy_samples(dm)
     try:
         for k in range(50):
             n = len(cap.sent)
@@ -403,14 +409,7 @@ def test_wall_clock_takes_the_newest_sample_of_each_stream_at_its_age():
     cfg = split_cfg(loop__clock="wall", arming__auto_arm=True, arming__arm_healthy_s=0.0)
     clock = FakeClock()
     dm = build_daemon(cfg, clock, [CaptureOutput()])
-    calls = []
-    real = dm.ctrl.step_sample
-
-    def spy(t, fresh, t_s, eta, nu, attitude=None):
-        calls.append((t, fresh, t_s, attitude))
-        return real(t, fresh, t_s, eta, nu, attitude)
-
-    dm.ctrl.step_sample = spy
+    calls = spy_samples(dm)
     try:
         t0 = clock.t
         dm.on_odometry(pos(0), clock())                  # no tick on the wall clock: stored
@@ -438,14 +437,7 @@ def test_declared_latency_places_each_sample_that_much_earlier():
     clock each sample is its age plus the latency old (docs/daemon.md, *Split streams*)."""
     lat = 0.04
     dm, clock, cap = split_daemon(odometry__latency_s=lat, estimator__effectiveness_time_s=20.0)
-    calls = []
-    real = dm.ctrl.step_sample
-
-    def spy(t, fresh, t_s, eta, nu, attitude=None):
-        calls.append((t, fresh, t_s, attitude))
-        return real(t, fresh, t_s, eta, nu, attitude)
-
-    dm.ctrl.step_sample = spy
+    calls = spy_samples(dm)
     try:
         for k in range(20):
             step(dm, clock, k, k % 10 == 0)
@@ -461,9 +453,7 @@ def test_declared_latency_places_each_sample_that_much_earlier():
                     odometry__streams="joined", odometry__latency_s=lat, estimator__effectiveness_time_s=20.0)
     clock = FakeClock()
     dm = build_daemon(cfg, clock, [CaptureOutput()])
-    calls.clear()
-    real = dm.ctrl.step_sample
-    dm.ctrl.step_sample = spy
+    calls = spy_samples(dm)
     try:
         for k in range(5):
             clock.t += 0.02
