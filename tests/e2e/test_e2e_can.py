@@ -538,7 +538,7 @@ def test_python_can_logger_on_the_emulated_bus_sees_rtd_commands_and_truthful_no
         t_stop = time.time()
         run(fresh_s + 2.0, False)                        # B. odometry stops: fail-safe, neutral
         logger.p.send_signal(signal.SIGINT)              # python-can's logger stops and closes its file on ^C
-        assert logger.p.wait(10) is not None
+        assert logger.p.wait(30) is not None             # (10 s ran out once on a loaded 2-core machine)
         rtd.p.send_signal(signal.SIGTERM)
         assert rtd.p.wait(10) == 0
     finally:

@@ -273,7 +273,11 @@ def _pty_run(argv, timeout: float, until=None, on_match=None):
                     on_match(p)
             elif p.poll() is not None:
                 break
-        rc = p.wait(max(0.1, end - time.monotonic()))
+        try:
+            rc = p.wait(max(0.1, end - time.monotonic()))
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{argv[2:4]} still running after {timeout:g} s; its output:\n"
+                                 f"{buf.decode(errors='replace')[-2000:]}") from None
     finally:
         if p.poll() is None:
             os.killpg(p.pid, signal.SIGKILL)
@@ -283,7 +287,8 @@ def _pty_run(argv, timeout: float, until=None, on_match=None):
 
 
 def test_watch_in_a_pty(inside):
-    rc, out = _pty_run(RTCTL + ["watch", "--connect", inside["url"], "--count", "5", "--interval", "0.3"], 25.0)
+    # bounds of a minute: a fresh rtctl process took 10 s to start on a loaded 2-core machine
+    rc, out = _pty_run(RTCTL + ["watch", "--connect", inside["url"], "--count", "5", "--interval", "0.3"], 60.0)
     assert rc == 0, out[-3000:]
     assert "Traceback" not in out
     frames = re.findall(r"rtctl watch  #(\d+)", out)
@@ -293,7 +298,7 @@ def test_watch_in_a_pty(inside):
     assert re.search("shell      [\x1b\\[0-9;m]*[▁▂▃▄▅▆▇█]", out), "no sparkline"
     assert "% of the band from the inner sphere" in out
     # Ctrl-C (SIGINT, what the terminal sends) ends it cleanly: exit 0, cursor restored, no traceback
-    rc, out = _pty_run(RTCTL + ["watch", "--connect", inside["url"], "--interval", "0.2"], 20.0,
+    rc, out = _pty_run(RTCTL + ["watch", "--connect", inside["url"], "--interval", "0.2"], 60.0,
                        until=rb"rtctl watch  #3", on_match=lambda p: p.send_signal(signal.SIGINT))
     assert rc == 0, out[-3000:]
     assert "Traceback" not in out and "KeyboardInterrupt" not in out
