@@ -84,17 +84,20 @@ def test_ardusub_demo_odin_model_stopped_by_breach_policy(tmp_path):
           f"{np.unique(pwm[k_stop + 1:]).astype(int).tolist()}; {breach[0] if breach else 'no breach'}")
     assert breach and "policy neutral" in breach[0]
     grace = 0.5                                          # rtd's default safety.breach_grace_s
-    # on rtd's own clock (its per-tick log, a row per law tick): its last law tick, the breach tick that sends
-    # neutral, within the grace of its first tick outside (+ a tick or so)
+    # on rtd's own clock (its per-tick log, a row per law tick): the guarantee is lost after `grace` outside
+    # WITHOUT interruption (daemon.safety.GuaranteeMonitor; a brief return inside restarts the grace), so the
+    # last law tick, the breach tick that sends neutral, ends a run of ticks outside that lasted the grace
     r = np.load(out / "daemon-log.npz")
     rl = {c: r["data"][:, i] for i, c in enumerate(list(r["columns"]))}
-    r_out = (rl["dist"] >= rl["r_outer"]) | (np.abs(rl["yaw_err"]) >= rl["yaw_bound"])
-    assert r_out.any()
-    t_out_rtd, t_law_end = float(rl["t"][np.flatnonzero(r_out)[0]]), float(rl["t"][-1])
-    assert 0.0 <= t_law_end - t_out_rtd <= grace + 0.1, (t_out_rtd, t_law_end)
-    # on the plant's clock (the truth, wall-paced: a starved rtd or SITL stretches it; 2.0 s once with CPU
-    # hogs beside a full test run): the overrides stopped within the grace and a scheduling allowance
-    assert 0.0 <= t_stop - t_out <= grace + 2.5, (t_out, t_stop)
+    r_out = ~(rl["dist"] <= rl["r_outer"]) | ~(np.abs(rl["yaw_err"]) <= rl["yaw_bound"])   # the monitor's test
+    assert r_out[-1], "the last law tick is not outside: not stopped by the breach policy"
+    inside = np.flatnonzero(~r_out)
+    k_run = int(inside[-1]) + 1 if inside.size else 0            # the first tick of the last run outside
+    t_run, t_law_end = float(rl["t"][k_run]), float(rl["t"][-1])
+    assert grace - 0.05 <= t_law_end - t_run <= grace + 0.1, (t_run, t_law_end)
+    # on the plant's clock: the overrides stopped after the vehicle first left (the first exit can come
+    # before the run that fired, 1.5-2 s earlier in loaded runs: measured on rtd's clock above)
+    assert t_stop >= t_out, (t_out, t_stop)
     assert np.any((pwm[k_stop] <= 1100) | (pwm[k_stop] >= 1900))   # it was pushing at the limits
     after = pwm[k_stop + 1:]
     assert after.shape[0] > 100 and np.all(after == NEUTRAL)       # neutral from then on, no re-try
