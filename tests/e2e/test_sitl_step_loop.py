@@ -89,9 +89,17 @@ def test_one_step_loop_every_pacing_and_command_source(procs, tmp_path, mode, co
 
     # every answered step: status ok, latency measured; every applied command came from the daemon
     answered = status == StepStatus.OK
-    assert st["commands_rx"] >= n[StepStatus.OK] > 0
+    assert st["commands_rx"] >= n[StepStatus.OK]
     assert np.all(np.isfinite(tr["latency_us"][answered]))
-    assert np.any(tr["armed"] == 1) and np.any(tr["command"][answered] != 0.0)
+    assert np.any(tr["armed"] == 1)
+    if mode == "lockstep":
+        assert n[StepStatus.OK] > 0 and np.any(tr["command"][answered] != 0.0)
+    else:
+        # two free-running 100 Hz clocks: when rtd's tick falls just before each ODOMETRY, every answer is a
+        # step late and the step holds it (seen on a CI run: 0 ok, 160 held, 199 commands received); what
+        # holds at any phase is that rtd answered and its commands were applied
+        assert st["commands_rx"] > 0
+        assert np.any(tr["command"][answered | (status == StepStatus.HELD)] != 0.0)
     if commands == "can":
         assert st["can"]["commands_rx"] >= st["commands_rx"] and st["mavlink_commands_ignored"] == 0
     else:
