@@ -13,39 +13,25 @@ from daemon.config import config_from_dict
 from wire.mavlink import NAN21, M, Link, new_mav
 from vehicle.kinematics import euler_to_quaternion
 
-from test_e2e_mavlink import Gcs, daemon_cfg, start_daemon, txt
+from test_e2e_mavlink import FakeVehicle, Gcs, daemon_cfg, start_daemon, txt
 
 LIMIT_M = 0.03            # estimator.max_position_uncertainty_m: allows ~1.4 s at 5 Hz with the INS figures
 ETA = (1.0, 1.0, 1.4, 0.17, 0.17, -0.35)
 
 
-class Bridge:
-    """The vehicle side: rtd's vehicle link is udpout to this socket; attitude and position streams."""
+class Bridge(FakeVehicle):
+    """The vehicle side (test_e2e_mavlink's fake vehicle: rtd's vehicle link is udpout to its socket) sending
+    attitude and position streams."""
 
     def __init__(self):
-        self.link = Link("udpin:127.0.0.1:0", "fake-bridge", 1, 197)
-        self.port = int(self.link.local_address.rsplit(":", 1)[1])
-        self.mav = new_mav(1, 197)
+        super().__init__()
         self.t0 = time.monotonic()
-        self.cmds: list = []
         self.q = [float(c) for c in euler_to_quaternion(*ETA[3:])]
 
     def send(self, m):
         addr = next(iter(self.link.clients))
         self.link._sock.sendto(m.pack(self.mav), addr)
         self.mav.seq = (self.mav.seq + 1) % 256
-
-    def wait_peer(self, timeout=20.0):
-        end = time.monotonic() + timeout
-        while not self.link.clients and time.monotonic() < end:
-            if select.select([self.link], [], [], 0.1)[0]:
-                self.collect()
-        assert self.link.clients, "rtd never contacted the vehicle link"
-
-    def collect(self):
-        for m in self.link.read():
-            if m.get_type() == "HIL_ACTUATOR_CONTROLS":
-                self.cmds.append(m)
 
     def run(self, seconds: float, position: bool, gcs: Gcs, until=None):
         """Stream for `seconds` (the position too when `position`); stop early when `until(msg)` holds for

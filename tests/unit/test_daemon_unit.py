@@ -398,15 +398,20 @@ def build_daemon(cfg, clock=None, outputs=None):
     return Daemon(cfg, links, outputs, clock=clock) if clock is not None else Daemon(cfg, links, outputs)
 
 
-def make_daemon(**over):
+def quiet_config() -> dict:
+    """base_config on a loopback vehicle link, no GCS, with the arm gate and the breach policy out of the way:
+    ETA is far from the reference (yaw error 2.9 rad), and these tests are not about them
+    (tests/unit/test_breach_policy.py is)."""
     d = base_config()
     d = with_key(d, "links.vehicle", "udpin:127.0.0.1:0")
     d = with_key(d, "links.gcs", "")
-    # ETA is far from the reference (yaw error 2.9 rad): these tests are not about the arm gate or the breach
-    # policy (tests/unit/test_breach_policy.py is), so both are kept out of their way
     d = with_key(d, "arming.check_funnel", False)
     d = with_key(d, "safety.breach_grace_s", 10.0)
-    d = with_key(d, "safety.divergence_growth_m", 1000.0)
+    return with_key(d, "safety.divergence_growth_m", 1000.0)
+
+
+def make_daemon(**over):
+    d = quiet_config()
     for k, v in over.items():
         d = with_key(d, k.replace("__", "."), v)
     cfg = config_from_dict(d)

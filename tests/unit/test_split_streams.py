@@ -22,7 +22,7 @@ from wire.odometry import (AttitudeSample, OdometryLimits, check_attitude_part, 
                            odometry_state_f, reason_key)
 from wire.telemetry import Fault
 
-from test_daemon_unit import CaptureOutput, FakeClock, base_config, build_daemon, odo, wire, with_key
+from test_daemon_unit import CaptureOutput, FakeClock, base_config, build_daemon, odo, quiet_config, wire, with_key
 
 ETA = (1.0, -2.0, 2.5, 0.1, -0.2, 2.9)
 NU = (0.2, -0.1, 0.05, 0.01, -0.02, 0.3)
@@ -73,12 +73,7 @@ def test_part_checks_judge_their_parts_with_the_odometry_reasons():
 # ---- the split input (daemon.odometry_input.SplitOdometryInput) ---------------------------------------------
 
 def split_cfg(**over):
-    d = base_config()
-    d = with_key(d, "links.vehicle", "udpin:127.0.0.1:0")
-    d = with_key(d, "links.gcs", "")
-    d = with_key(d, "arming.check_funnel", False)
-    d = with_key(d, "safety.breach_grace_s", 10.0)
-    d = with_key(d, "safety.divergence_growth_m", 1000.0)
+    d = quiet_config()
     d = with_key(d, "loop.rate_hz", 50.0)
     d = with_key(d, "odometry.streams", "split")
     d = with_key(d, "odometry.rate_hz", 5.0)
